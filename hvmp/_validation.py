@@ -1,0 +1,91 @@
+"""Argument checks shared by the primitives.
+
+Every public entry point checks its inputs before any work starts and names the offending argument, so a
+user sees ``ValueError: y_via has shape ...`` instead of a broadcasting error deep inside an einsum.
+"""
+
+from __future__ import annotations
+
+import contextlib
+
+import torch
+
+_FLOATS = (torch.float16, torch.bfloat16, torch.float32, torch.float64)
+
+
+def as_tensor(value, name: str, *, like: torch.Tensor | None = None) -> torch.Tensor:
+    """Turn ``value`` into a floating tensor; match ``like``'s dtype/device when ``value`` is not a tensor.
+
+    A tensor argument must already agree with ``like`` in dtype and device: silently moving or casting
+    it would hide a mistake (a float64 via point against a float32 primitive, a CPU tensor against a CUDA
+    model) and cost a copy in a hot loop.
+    """
+    if isinstance(value, torch.Tensor):
+        if value.dtype not in _FLOATS:
+            raise TypeError(f"{name} must be a floating-point tensor, got dtype {value.dtype}")
+        if like is not None:
+            if value.dtype != like.dtype:
+                raise TypeError(
+                    f"{name} has dtype {value.dtype} but the primitive uses {like.dtype}; "
+                    f"cast with .to({like.dtype}) or convert the primitive with .to(dtype=...)"
+                )
+            if value.device != like.device:
+                raise TypeError(
+                    f"{name} is on {value.device} but the primitive is on {like.device}; "
+                    f"move one of them with .to(device)"
+                )
+        return value
+    if like is not None:
+        return torch.as_tensor(value, dtype=like.dtype, device=like.device)
+    out = torch.as_tensor(value)
+    return out if out.dtype in _FLOATS else out.to(torch.get_default_dtype())
+
+
+_ENABLED = True
+
+
+def enabled() -> bool:
+    """Whether value checks (NaN, phase range, ...) run; shape, dtype and device checks always run."""
+    return _ENABLED
+
+
+@contextlib.contextmanager
+def validation(enabled: bool):
+    """Turn value checks on or off inside a block.
+
+    Value checks read tensor contents, which on a GPU waits for the device. Environments validate their
+    actions once at the boundary and switch the checks off for the primitives they call in the hot loop, the
+    way ``torch.distributions`` offers ``validate_args=False``.
+    """
+    global _ENABLED
+    previous, _ENABLED = _ENABLED, bool(enabled)
+    try:
+        yield
+    finally:
+        _ENABLED = previous
+
+
+def check_finite(value: torch.Tensor, name: str) -> None:
+    if _ENABLED and not bool(torch.isfinite(value).all()):
+        raise ValueError(f"{name} contains NaN or inf")
+
+
+def check_phase_range(z: torch.Tensor, name: str) -> None:
+    if not _ENABLED:
+        return
+    if bool(((z < 0) | (z > 1)).any()) or not bool(torch.isfinite(z).all()):
+        lo, hi = float(z.min()), float(z.max())
+        raise ValueError(f"{name} must lie in [0, 1] (phase 0 = start, 1 = goal), got values in [{lo}, {hi}]")
+
+
+def check_positive(value: torch.Tensor, name: str) -> None:
+    if _ENABLED and not bool((value > 0).all()) or not bool(torch.isfinite(value).all()):
+        raise ValueError(f"{name} must be positive and finite, got min {float(value.min())}")
+
+
+def promote(*named: tuple[str, object]) -> list[torch.Tensor]:
+    """Convert ``(name, value)`` pairs to tensors sharing the dtype and device of the first tensor among them."""
+    like = next((v for _, v in named if isinstance(v, torch.Tensor)), None)
+    if like is None:
+        like = torch.as_tensor(0.0)
+    return [as_tensor(v, n, like=like) for n, v in named]

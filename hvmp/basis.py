@@ -1,0 +1,109 @@
+"""Basis functions over phase (thesis eqs. 2.13, 2.14)."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+from hvmp._validation import as_tensor
+
+__all__ = ["NormalizedRBF"]
+
+
+def _in_unit_range(z: torch.Tensor) -> bool:
+    # only checked when value validation is on; the primitives already restrict phases to [0, 1]
+    from hvmp._validation import enabled
+
+    return not enabled() or bool(((z >= 0) & (z <= 1)).all())
+
+
+class NormalizedRBF:
+    """Normalized Gaussian radial basis functions over phase z in [0, 1].
+
+    ``b_i(z) = exp(-(z - c_i)^2 / (2 h))`` and ``phi_i(z) = b_i(z) / sum_j b_j(z)`` (eqs. 2.13, 2.14), with
+    ``n_basis`` centers ``c_i`` spread evenly over ``[-margin, 1 + margin]``.
+
+    Parameters
+    ----------
+    n_basis : int
+        Number of basis functions K (per degree of freedom).
+    width : float, optional
+        The variance ``h`` of each Gaussian. Default: ``(width_factor * spacing)^2`` where ``spacing`` is the
+        distance between neighbouring centers, which overlaps neighbours enough for smooth trajectories while
+        still fitting the corners of the LASA shapes.
+    width_factor : float
+        Used when ``width`` is None; see above.
+    margin : float
+        Extends the centers beyond [0, 1] so the start and goal are not fitted by a single edge basis.
+
+    The basis holds only Python numbers, so one instance serves any dtype and device; the centers are
+    materialized next to the phases they are evaluated at.
+    """
+
+    def __init__(
+        self, n_basis: int, width: float | None = None, width_factor: float = 0.7, margin: float = 0.0
+    ):
+        if not isinstance(n_basis, int) or isinstance(n_basis, bool) or n_basis < 1:
+            raise ValueError(f"n_basis must be a positive integer, got {n_basis!r}")
+        if margin < 0 or not math.isfinite(margin):
+            raise ValueError(f"margin must be non-negative, got {margin!r}")
+        self.n_basis = n_basis
+        self.margin = float(margin)
+        spacing = (1.0 + 2.0 * margin) / max(n_basis - 1, 1)
+        if width is None:
+            if width_factor <= 0:
+                raise ValueError(f"width_factor must be positive, got {width_factor!r}")
+            width = (width_factor * spacing) ** 2
+        if not width > 0 or not math.isfinite(width):
+            raise ValueError(f"width must be positive, got {width!r}")
+        self.width = float(width)
+        self._centers: dict[tuple[torch.dtype, torch.device], torch.Tensor] = {}
+
+    def centers(self, like: torch.Tensor) -> torch.Tensor:
+        """The centers ``c_i``, shape (n_basis,), with ``like``'s dtype and device."""
+        key = (like.dtype, like.device)
+        c = self._centers.get(key)
+        if c is None:
+            c = torch.linspace(-self.margin, 1.0 + self.margin, self.n_basis, dtype=like.dtype, device=like.device)
+            self._centers[key] = c
+        return c
+
+    def __call__(self, z) -> torch.Tensor:
+        """Basis activations.
+
+        Parameters
+        ----------
+        z : tensor, shape (*S,)
+            Phases.
+
+        Returns
+        -------
+        phi : tensor, shape (*S, n_basis), each row sums to 1
+        """
+        z = as_tensor(z, "z")
+        if not _in_unit_range(z):
+            # far outside the centers every Gaussian underflows; softmax normalizes in log space instead
+            return torch.softmax((z.unsqueeze(-1) - self.centers(z)).square() * (-0.5 / self.width), dim=-1)
+        b = z.unsqueeze(-1) - self.centers(z)
+        # Clamping the exponent at -80 (e^-80 ~ 1e-35, negligible next to the nearest center's ~1) keeps
+        # exp() out of the subnormal range, where CPUs take a slow microcode path: 7x faster here.
+        if torch.is_grad_enabled() and z.requires_grad:
+            b = (b.square() * (-0.5 / self.width)).clamp_min(-80.0).exp()
+            return b / b.sum(-1, keepdim=True)
+        # Inside [0, 1] the nearest center is at most half a spacing away, so the sum cannot underflow;
+        # in place and without softmax's per-row kernel.
+        b.square_().mul_(-0.5 / self.width).clamp_min_(-80.0).exp_()
+        return b.div_(b.sum(-1, keepdim=True))
+
+    def __eq__(self, other) -> bool:
+        return (
+            isinstance(other, NormalizedRBF)
+            and (self.n_basis, self.width, self.margin) == (other.n_basis, other.width, other.margin)
+        )
+
+    def __hash__(self) -> int:
+        return hash((self.n_basis, self.width, self.margin))
+
+    def __repr__(self) -> str:
+        return f"NormalizedRBF(n_basis={self.n_basis}, width={self.width:.4g}, margin={self.margin:g})"

@@ -1,0 +1,549 @@
+"""Probabilistic Movement Primitives (thesis section 2.1.2), batched and differentiable.
+
+A ProMP is a Gaussian over basis weights, ``w ~ N(mu_w, Sigma_w)``, decoded to a trajectory distribution
+``y(z) = Phi(z) w + eps``, ``eps ~ N(0, Sigma_y)`` (eqs. 2.5-2.10). Weights are laid out per degree of freedom:
+``mean_w`` has shape ``[*B, n_dof, n_basis]`` and the flattened weight vector is dof-major, so ``Sigma_w`` is
+``[*B, n_dof * n_basis, n_dof * n_basis]``, the layout of the block-diagonal ``Psi`` of eq. 2.9.
+
+Conditioning (eqs. 2.15-2.18) returns a new ProMP whose batch shape is that of the via points. The posterior
+covariance is kept in factored form ``Sigma_w - W W^T`` (``W`` has one column per conditioned scalar), so
+conditioning thousands of trajectories only materializes a ``[*B, n_dof * n_basis, n_dof * n_basis]`` matrix
+if someone asks for ``cov_w``; ``mean``, ``cov`` and ``sample`` work from the factors directly.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from hvmp import _linalg
+from hvmp import _validation as V
+from hvmp.basis import NormalizedRBF
+
+__all__ = ["ProMP"]
+
+
+def _check_demos(demos) -> torch.Tensor:
+    if hasattr(demos, "positions"):  # hvmp.data.Demonstrations
+        demos = demos.positions
+    if isinstance(demos, (list, tuple)):
+        lengths = {len(d) for d in demos}
+        if len(lengths) > 1:
+            raise ValueError(
+                f"demos are ragged (lengths {sorted(lengths)}); resample them to a common phase grid first, "
+                "e.g. hvmp.data.Demonstrations.from_ragged(demos, n_steps=...)"
+            )
+        demos = torch.stack([torch.as_tensor(d) for d in demos])
+    demos = V.as_tensor(demos, "demos")
+    if demos.dim() != 3:
+        raise ValueError(f"demos must have shape [n_demos, n_steps, n_dof], got {tuple(demos.shape)}")
+    n_demos, n_steps, _ = demos.shape
+    if n_demos < 2:
+        raise ValueError(
+            "demos holds a single demonstration; the weight covariance needs at least two "
+            "(add demonstrations, or build ProMP(basis, mean_w, cov_w) with a covariance of your choice)"
+        )
+    if not bool(torch.isfinite(demos).all()):
+        raise ValueError("demos contains NaN or inf")
+    return demos
+
+
+class ProMP:
+    """A (batch of) ProMP(s).
+
+    Parameters
+    ----------
+    basis : NormalizedRBF
+        Basis over phase; K = ``basis.n_basis``.
+    mean_w : tensor, shape (*B, n_dof, K)
+        Weight mean.
+    cov_w : tensor, shape (*Bc, n_dof * K, n_dof * K)
+        Weight covariance (prior part). ``Bc`` broadcasts with ``B``.
+    obs_cov : tensor, shape (n_dof, n_dof), optional
+        Observation noise ``Sigma_y`` of eq. 2.10, added by :meth:`cov` and used by :meth:`mahalanobis`.
+        Default: zero.
+    downdate : tensor, shape (*B, n_dof * K, M), optional
+        Posterior factor ``W``: the weight covariance is ``cov_w - W W^T``. Built by :meth:`condition`.
+
+    Examples
+    --------
+    >>> import torch
+    >>> from hvmp import ProMP
+    >>> from hvmp.data import load_lasa
+    >>> demos = load_lasa("Angle").standardize().positions            # [7, 1000, 2]
+    >>> promp = ProMP.from_demos(demos, n_basis=25)
+    >>> z = torch.linspace(0, 1, 200)
+    >>> via_z = torch.tensor([[0.0, 0.5]]).expand(4096, 2)              # [4096, 2]
+    >>> via_y = promp.mean(via_z) + 0.3 * torch.randn(4096, 2, 2)       # [4096, 2, 2]
+    >>> promp.condition(via_z, via_y).mean(z).shape
+    torch.Size([4096, 200, 2])
+    """
+
+    def __init__(
+        self,
+        basis: NormalizedRBF,
+        mean_w: torch.Tensor,
+        cov_w: torch.Tensor,
+        obs_cov: torch.Tensor | None = None,
+        downdate: torch.Tensor | None = None,
+        prior_factor: tuple[torch.Tensor, float] | None = None,
+    ):
+        if not isinstance(basis, NormalizedRBF):
+            raise TypeError(f"basis must be a NormalizedRBF, got {type(basis).__name__}")
+        mean_w = V.as_tensor(mean_w, "mean_w")
+        cov_w = V.as_tensor(cov_w, "cov_w", like=mean_w)
+        if mean_w.dim() < 2 or mean_w.shape[-1] != basis.n_basis:
+            raise ValueError(f"mean_w must have shape [*B, n_dof, {basis.n_basis}], got {tuple(mean_w.shape)}")
+        n = mean_w.shape[-2] * basis.n_basis
+        if cov_w.dim() < 2 or cov_w.shape[-2:] != (n, n):
+            raise ValueError(f"cov_w must have shape [*B, {n}, {n}], got {tuple(cov_w.shape)}")
+        if obs_cov is None:
+            obs_cov = torch.zeros(mean_w.shape[-2], mean_w.shape[-2], dtype=mean_w.dtype, device=mean_w.device)
+        obs_cov = V.as_tensor(obs_cov, "obs_cov", like=mean_w)
+        if obs_cov.shape != (mean_w.shape[-2],) * 2:
+            raise ValueError(f"obs_cov must have shape [n_dof, n_dof], got {tuple(obs_cov.shape)}")
+        if downdate is not None and not isinstance(downdate, _Pending):
+            downdate = V.as_tensor(downdate, "downdate", like=mean_w)
+            if downdate.shape[-2] != n:
+                raise ValueError(f"downdate must have shape [*B, {n}, M], got {tuple(downdate.shape)}")
+        self.basis = basis
+        self.mean_w = mean_w
+        self.prior_cov_w = cov_w
+        self.obs_cov = obs_cov
+        self._downdate = downdate
+        self._cov_w: torch.Tensor | None = None if downdate is not None else cov_w
+        if prior_factor is not None:
+            factor, lam = prior_factor
+            factor = V.as_tensor(factor, "prior_factor", like=mean_w)
+            if factor.dim() != 2 or factor.shape[0] != n or cov_w.dim() != 2:
+                raise ValueError(f"prior_factor must be ([{n}, R], lam) for an unbatched cov_w")
+            prior_factor = (factor, float(lam))
+        #: optional exact structure of the prior, ``cov_w = F F^T + lam I``; from_demos sets it (R = n_demos)
+        self._prior_factor = prior_factor
+        self._sig_k: torch.Tensor | None = None
+        self._fac_k: torch.Tensor | None = None
+
+    # -- construction --------------------------------------------------------------------------------
+    @classmethod
+    def from_demos(
+        cls,
+        demos,
+        n_basis: int = 20,
+        ridge: float = 1e-6,
+        cov_reg: float = 1e-4,
+        width: float | None = None,
+        width_factor: float = 0.7,
+        margin: float = 0.0,
+    ) -> ProMP:
+        """Learn a ProMP from demonstrations sampled on a uniform phase grid.
+
+        Each demonstration is fitted by ridge regression (eq. 2.6); the weights' sample mean and covariance
+        (across DoFs, unbiased) define the distribution. With fewer demonstrations than weights the sample
+        covariance is singular, so ``cov_reg * I`` is added: a weight standard deviation of ``sqrt(cov_reg)``
+        (0.01 in standardized units by default) in every direction the demonstrations do not span.
+        ``obs_cov`` is the per-DoF variance of the fit residuals.
+
+        Parameters
+        ----------
+        demos : tensor, shape (n_demos, n_steps, n_dof), or Demonstrations
+            At least two demonstrations; step ``i`` is taken at phase ``i / (n_steps - 1)``.
+        n_basis : int
+            Basis functions per DoF.
+        ridge : float
+            Ridge regularizer lambda of eq. 2.6.
+        cov_reg : float
+            Diagonal regularizer added to the weight covariance (see above).
+        width, width_factor, margin
+            Passed to :class:`~hvmp.basis.NormalizedRBF`.
+        """
+        demos = _check_demos(demos)
+        if not ridge >= 0:
+            raise ValueError(f"ridge must be non-negative, got {ridge!r}")
+        if not cov_reg >= 0:
+            raise ValueError(f"cov_reg must be non-negative, got {cov_reg!r}")
+        basis = NormalizedRBF(n_basis, width=width, width_factor=width_factor, margin=margin)
+        mean_w, cov_w, obs_cov, factor = _fit_weights(demos, basis, ridge, cov_reg)
+        return cls(basis, mean_w, cov_w, obs_cov, prior_factor=(factor, cov_reg))
+
+    # -- properties ----------------------------------------------------------------------------------
+    @property
+    def n_dof(self) -> int:
+        return self.mean_w.shape[-2]
+
+    @property
+    def n_weights(self) -> int:
+        return self.mean_w.shape[-2] * self.mean_w.shape[-1]
+
+    @property
+    def batch_shape(self) -> torch.Size:
+        shapes = [self.mean_w.shape[:-2], self.prior_cov_w.shape[:-2]]
+        if self._downdate is not None:
+            shapes.append(self._downdate.shape[:-2])
+        return torch.broadcast_shapes(*shapes)
+
+    @property
+    def dtype(self) -> torch.dtype:
+        return self.mean_w.dtype
+
+    @property
+    def device(self) -> torch.device:
+        return self.mean_w.device
+
+    @property
+    def downdate(self) -> torch.Tensor | None:
+        """The posterior factor ``W`` [*B, n_dof * K, M] with ``cov_w = prior_cov_w - W W^T`` (None: prior)."""
+        if isinstance(self._downdate, _Pending):
+            self._downdate = self._downdate.resolve()
+        return self._downdate
+
+    @property
+    def cov_w(self) -> torch.Tensor:
+        """Weight covariance, shape (*B, n_dof * K, n_dof * K) (materialized on first access)."""
+        if self._cov_w is None:
+            w = self.downdate
+            cov = self.prior_cov_w - w @ w.transpose(-1, -2)
+            self._cov_w = 0.5 * (cov + cov.transpose(-1, -2))
+        return self._cov_w
+
+    def to(self, device=None, dtype=None) -> ProMP:
+        """A copy on another device and/or in another floating dtype."""
+
+        def move(x):
+            return None if x is None else x.to(device=device, dtype=dtype)
+
+        factor = None
+        if self._prior_factor is not None:
+            factor = (move(self._prior_factor[0]), self._prior_factor[1])
+        return type(self)(
+            self.basis,
+            move(self.mean_w),
+            move(self.prior_cov_w),
+            move(self.obs_cov),
+            move(self.downdate),
+            prior_factor=factor,
+        )
+
+    def __getitem__(self, index) -> ProMP:
+        """Index the batch dimensions, e.g. ``promp[3]`` or ``promp[mask]``."""
+        batch = self.batch_shape
+        if not batch:
+            raise IndexError("this ProMP has no batch dimensions to index")
+
+        def take(x):
+            return None if x is None else x.expand(*batch, *x.shape[-2:])[index]
+
+        shared_cov = self.prior_cov_w.dim() == 2
+        cov = self.prior_cov_w if shared_cov else take(self.prior_cov_w)
+        factor = self._prior_factor if shared_cov else None
+        return type(self)(
+            self.basis, take(self.mean_w), cov, self.obs_cov, take(self.downdate), prior_factor=factor
+        )
+
+    # -- decoding ------------------------------------------------------------------------------------
+    def _phases(self, z, name: str = "z") -> torch.Tensor:
+        z = V.as_tensor(z, name, like=self.mean_w)
+        if z.dim() == 0:
+            raise ValueError(f"{name} must have shape [*B, n_z] (or [n_z]), got a scalar; use z.reshape(1)")
+        V.check_phase_range(z, name)
+        return z
+
+    def mean(self, z) -> torch.Tensor:
+        """Mean trajectory at phases ``z``.
+
+        Parameters
+        ----------
+        z : tensor, shape (*Bz, n_z)
+            Phases in [0, 1]; ``Bz`` broadcasts with the batch shape.
+
+        Returns
+        -------
+        mean : tensor, shape (*B, n_z, n_dof)
+        """
+        phi = self.basis(self._phases(z))  # [*Bz, n_z, K]
+        return self._decode(phi, self.mean_w)
+
+    @staticmethod
+    def _decode(phi: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+        # phi [*Bz, n_z, K], weights [*B, D, K] -> [*B', n_z, D]; a shared phase grid is one matmul
+        if phi.dim() == 2:
+            return torch.matmul(weights, phi.transpose(-1, -2)).transpose(-1, -2)
+        return torch.matmul(phi, weights.transpose(-1, -2))
+
+    def cov(self, z, observation_noise: bool = True) -> torch.Tensor:
+        """Per-phase covariance between DoFs at phases ``z``.
+
+        Parameters
+        ----------
+        z : tensor, shape (*Bz, n_z)
+        observation_noise : bool
+            Add ``obs_cov`` (the marginal of eq. 2.10); ``False`` gives the covariance of the mean function.
+
+        Returns
+        -------
+        cov : tensor, shape (*B, n_z, n_dof, n_dof)
+        """
+        phi = self.basis(self._phases(z))  # [*Bz, n_z, K]
+        d, k = self.n_dof, self.basis.n_basis
+        sig = self.prior_cov_w.reshape(*self.prior_cov_w.shape[:-2], d, k, d, k)
+        cov = torch.einsum("...zk,...dkel,...zl->...zde", phi, sig, phi)
+        if self.downdate is not None:
+            w = self.downdate.reshape(*self.downdate.shape[:-2], d, k, -1)
+            pw = torch.einsum("...zk,...dkm->...zdm", phi, w)
+            cov = cov - pw @ pw.transpose(-1, -2)
+        cov = 0.5 * (cov + cov.transpose(-1, -2))
+        return cov + self.obs_cov if observation_noise else cov
+
+    def sample(self, n: int, z, generator: torch.Generator | None = None) -> torch.Tensor:
+        """Draw ``n`` trajectories (noise-free mean functions of sampled weights).
+
+        Returns
+        -------
+        y : tensor, shape (n, *B, n_z, n_dof)
+        """
+        if not isinstance(n, int) or n < 1:
+            raise ValueError(f"n must be a positive integer, got {n!r}")
+        phi = self.basis(self._phases(z))
+        cov = self.cov_w.expand(*self.batch_shape, self.n_weights, self.n_weights)
+        # eigh, not Cholesky: conditioned covariances are only semi-definite
+        evals, evecs = torch.linalg.eigh(cov)
+        root = evecs * evals.clamp_min(0).sqrt().unsqueeze(-2)
+        eps = torch.randn(
+            n, *self.batch_shape, self.n_weights, 1, dtype=self.dtype, device=self.device, generator=generator
+        )
+        w = self.mean_w.reshape(*self.mean_w.shape[:-2], -1, 1) + root @ eps
+        w = w.reshape(n, *self.batch_shape, self.n_dof, self.basis.n_basis)
+        return self._decode(phi, w)
+
+    def mahalanobis(self, z, y, cov_extra=None) -> torch.Tensor:
+        """Squared Mahalanobis distance of points ``y`` from the marginal at phases ``z``.
+
+        Parameters
+        ----------
+        z : tensor, shape (*B, n)
+        y : tensor, shape (*B, n, n_dof)
+        cov_extra : tensor, shape (*B, n, n_dof, n_dof), optional
+            Uncertainty of the points themselves (``Sigma_via`` of eq. 2.30).
+
+        Returns
+        -------
+        d2 : tensor, shape (*B, n)
+        """
+        from hvmp.similarity import mahalanobis
+
+        cov = self.cov(z)
+        if cov_extra is not None:
+            cov = cov + cov_extra
+        return mahalanobis(y, self.mean(z), cov, squared=True)
+
+    # -- conditioning ----------------------------------------------------------------------------------
+    def _via(self, z_via, y_via, cov_via):
+        z_via = V.as_tensor(z_via, "z_via", like=self.mean_w)
+        y_via = V.as_tensor(y_via, "y_via", like=self.mean_w)
+        if z_via.dim() < 1:
+            raise ValueError(f"z_via must have shape [*B, n_via], got a scalar; use z_via.reshape(1)")
+        if y_via.dim() != z_via.dim() + 1 or y_via.shape[-1] != self.n_dof:
+            raise ValueError(
+                f"y_via must have shape [*B, n_via, {self.n_dof}] matching z_via {tuple(z_via.shape)}, "
+                f"got {tuple(y_via.shape)}"
+            )
+        try:
+            torch.broadcast_shapes(z_via.shape, y_via.shape[:-1])
+        except RuntimeError:
+            raise ValueError(
+                f"z_via {tuple(z_via.shape)} and y_via {tuple(y_via.shape)} disagree on [*B, n_via]"
+            ) from None
+        V.check_phase_range(z_via, "z_via")
+        V.check_finite(y_via, "y_via")
+        if cov_via is not None:
+            cov_via = V.as_tensor(cov_via, "cov_via", like=self.mean_w)
+            if cov_via.dim() == 2:  # one covariance for every via point
+                cov_via = cov_via.expand(z_via.shape[-1], *cov_via.shape)
+            if cov_via.dim() < 3 or cov_via.shape[-2:] != (self.n_dof, self.n_dof):
+                raise ValueError(
+                    f"cov_via must have shape [*B, n_via, {self.n_dof}, {self.n_dof}], got {tuple(cov_via.shape)}"
+                )
+            V.check_finite(cov_via, "cov_via")
+        return z_via, y_via, cov_via
+
+    def condition(self, z_via, y_via, cov_via=None) -> ProMP:
+        """Condition on via points (all at once, eqs. 2.15-2.18).
+
+        Parameters
+        ----------
+        z_via : tensor, shape (*B, n_via)
+            Phases of the via points, in [0, 1]. Two via points may share (nearly) the same phase.
+        y_via : tensor, shape (*B, n_via, n_dof)
+            Positions the trajectory must pass through.
+        cov_via : tensor, shape (*B, n_via, n_dof, n_dof), optional
+            Uncertainty of each via point (``Sigma_y^*``); ``None`` means an exact via point. A relative jitter
+            (1e-6 of the prior variance there, 1e-10 in float64) keeps the solve regular even then.
+
+        Returns
+        -------
+        ProMP
+            Batch shape ``broadcast(self.batch_shape, B)``. Its mean passes through every via point.
+        """
+        z_via, y_via, cov_via = self._via(z_via, y_via, cov_via)
+        return self._condition(z_via, y_via, cov_via)
+
+    def _gain_terms(self, z_via) -> _Gain:
+        """What conditioning at phases ``z_via`` needs: the basis there, ``S = H Sigma_w H^T`` and products
+        with the cross-covariance ``U = Sigma_w H^T`` (``H`` is the observation matrix of eq. 2.9)."""
+        d, k = self.n_dof, self.basis.n_basis
+        n_via = z_via.shape[-1]
+        phi = self.basis(z_via)  # [*B, V, K]
+        if self._prior_factor is not None and self._downdate is None:
+            # Sigma_w = F F^T + lam I with F [DK, R], R = n_demos: every product goes through rank R
+            factor, lam = self._prior_factor
+            r = factor.shape[-1]
+            hf = (phi.reshape(-1, k) @ self._factor_by_basis()).reshape(*phi.shape[:-2], n_via * d, r)
+            pp = phi @ phi.transpose(-1, -2)  # [*B, V, V]
+            eye_d = torch.eye(d, dtype=phi.dtype, device=phi.device)
+            hh = (pp[..., :, None, :, None] * eye_d[:, None, :]).reshape(*pp.shape[:-2], n_via * d, n_via * d)
+            s = hf @ hf.transpose(-1, -2) + lam * hh
+            return _Gain(phi, s, hf=hf, factor=factor, lam=lam)
+        sig = self.prior_cov_w
+        if sig.dim() == 2:
+            # shared prior: one GEMM over the whole batch instead of a batched einsum with copies
+            ut = (phi.reshape(-1, k) @ self._sigma_by_basis()).reshape(*phi.shape[:-2], n_via * d, d * k)
+        else:
+            ut = torch.einsum("...vl,...dli->...vdi", phi, sig.reshape(*sig.shape[:-2], d, k, d * k))
+            ut = ut.reshape(*ut.shape[:-3], n_via * d, d * k)
+        if self._downdate is not None:
+            w = self.downdate  # [*B, DK, M]
+            hw = torch.einsum("...vl,...dlm->...vdm", phi, w.reshape(*w.shape[:-2], d, k, -1))
+            ut = ut - (hw.reshape(*hw.shape[:-3], n_via * d, -1) @ w.transpose(-1, -2))
+        # S[n, (u, e)] = sum_l U^T[n, (e, l)] phi[u, l]: a batched matmul with the via and DoF axes folded
+        s = ut.reshape(*ut.shape[:-2], n_via * d * d, k) @ phi.transpose(-1, -2)  # [*B, V*D*D, V]
+        s = s.reshape(*s.shape[:-2], n_via * d, d, n_via).transpose(-1, -2).reshape(*s.shape[:-2], n_via * d, -1)
+        return _Gain(phi, 0.5 * (s + s.transpose(-1, -2)), ut=ut)
+
+    def _sigma_by_basis(self) -> torch.Tensor:
+        """The shared prior covariance rearranged to [K, D * DK] so that ``phi @ it`` is ``H Sigma_w``."""
+        if self._sig_k is None:
+            d, k = self.n_dof, self.basis.n_basis
+            sig_k = self.prior_cov_w.reshape(d, k, d * k).transpose(0, 1).reshape(k, d * d * k)
+            self._sig_k = sig_k.contiguous()
+        return self._sig_k
+
+    def _factor_by_basis(self) -> torch.Tensor:
+        """The prior factor F [DK, R] rearranged to [K, D * R] so that ``phi @ it`` is ``H F``."""
+        if self._fac_k is None:
+            d, k = self.n_dof, self.basis.n_basis
+            f = self._prior_factor[0]
+            self._fac_k = f.reshape(d, k, -1).transpose(0, 1).reshape(k, -1).contiguous()
+        return self._fac_k
+
+    def _condition(self, z_via, y_via, cov_via, terms: _Gain | None = None) -> ProMP:
+        d = self.n_dof
+        n_via = z_via.shape[-1]
+        gain = self._gain_terms(z_via) if terms is None else terms
+        s = gain.s
+        residual = (y_via - self._decode(gain.phi, self.mean_w)).reshape(*y_via.shape[:-2], n_via * d, 1)
+        eye = torch.eye(n_via * d, dtype=s.dtype, device=s.device)
+        rel = 1e-10 if s.dtype == torch.float64 else 1e-6
+        scale = s.diagonal(dim1=-2, dim2=-1).mean(-1, keepdim=True).unsqueeze(-1).clamp_min(1e-12)
+        s = s + (rel * scale) * eye
+        if cov_via is not None:
+            eye_v = torch.eye(n_via, dtype=s.dtype, device=s.device)
+            r = torch.einsum("...vde,vu->...vdue", cov_via.expand(*cov_via.shape[:-3], n_via, d, d), eye_v)
+            s = s + r.reshape(*r.shape[:-4], n_via * d, n_via * d)
+        chol = _linalg.cholesky(s)
+        # mean += U S^-1 r; the covariance downdate U S^-1 U^T stays factored until someone needs it
+        c = _linalg.cholesky_solve(residual, chol)  # [*B, V*D, 1]
+        mean_w = self.mean_w + gain.delta_mean(c)
+        return type(self)(
+            self.basis,
+            mean_w,
+            self.prior_cov_w,
+            self.obs_cov,
+            _Pending(self._downdate, gain, chol),
+            prior_factor=self._prior_factor,
+        )
+
+    def __repr__(self) -> str:
+        return (
+            f"ProMP(n_dof={self.n_dof}, basis={self.basis}, batch_shape={tuple(self.batch_shape)}, "
+            f"dtype={self.dtype}, device={self.device})"
+        )
+
+
+class _Gain:
+    """Conditioning terms at fixed via phases; ``U^T = H Sigma_w`` [*B, V*D, D*K] is built only on demand."""
+
+    __slots__ = ("_ut", "factor", "hf", "lam", "phi", "s")
+
+    def __init__(self, phi, s, ut=None, hf=None, factor=None, lam=0.0):
+        self.phi, self.s, self._ut, self.hf, self.factor, self.lam = phi, s, ut, hf, factor, lam
+
+    def h_matrix(self) -> torch.Tensor:
+        """The observation matrix ``H`` [*B, V*D, D*K]: ``H[(v, d), (e, k)] = delta_de phi[v, k]``."""
+        phi = self.phi
+        d = self.hf.shape[-2] // phi.shape[-2]
+        eye = torch.eye(d, dtype=phi.dtype, device=phi.device)
+        h = phi[..., :, None, None, :] * eye[:, :, None]  # [*B, V, D, D, K]
+        return h.reshape(*phi.shape[:-2], phi.shape[-2] * d, d * phi.shape[-1])
+
+    def ut(self) -> torch.Tensor:
+        if self._ut is None:
+            self._ut = self.hf @ self.factor.transpose(-1, -2) + self.lam * self.h_matrix()
+        return self._ut
+
+    def delta_mean(self, c: torch.Tensor) -> torch.Tensor:
+        """``U c`` for ``c [*B, V*D, 1]``, as weights [*B, D, K]."""
+        phi = self.phi
+        n_via, k = phi.shape[-2:]
+        if self._ut is not None:
+            d = self._ut.shape[-1] // k
+            return (self._ut * c).sum(-2).reshape(*self._ut.shape[:-2], d, k)
+        d = self.hf.shape[-2] // n_via
+        low = (self.hf * c).sum(-2) @ self.factor.transpose(-1, -2)  # F (HF)^T c, [*B, DK]
+        ht_c = (c.reshape(*c.shape[:-2], n_via, d, 1) * phi.unsqueeze(-2)).sum(-3)  # H^T c, [*B, D, K]
+        return low.reshape(*low.shape[:-1], d, k) + self.lam * ht_c
+
+
+class _Pending:
+    """A conditioning's covariance downdate ``W = [W_old, U L^-T]``, solved only when first needed.
+
+    Decoding the mean of a conditioned ProMP, the common case in an environment step, then never pays for the
+    cross-covariance against all weights nor the triangular solve.
+    """
+
+    __slots__ = ("chol", "gain", "old")
+
+    def __init__(self, old, gain: _Gain, chol):
+        self.old, self.gain, self.chol = old, gain, chol
+
+    @property
+    def shape(self) -> torch.Size:
+        s = self.gain.s
+        m = s.shape[-1] + (0 if self.old is None else self.old.shape[-1])
+        n = self.gain.phi.shape[-1] * (s.shape[-1] // self.gain.phi.shape[-2])
+        return torch.Size([*torch.broadcast_shapes(s.shape[:-2], self.chol.shape[:-2]), n, m])
+
+    def resolve(self) -> torch.Tensor:
+        old = self.old.resolve() if isinstance(self.old, _Pending) else self.old
+        w_new = torch.linalg.solve_triangular(self.chol, self.gain.ut(), upper=False).transpose(-1, -2)
+        if old is None:
+            return w_new
+        batch = torch.broadcast_shapes(w_new.shape[:-2], old.shape[:-2])
+        old = old.expand(*batch, *old.shape[-2:])
+        return torch.cat([old, w_new.expand(*batch, *w_new.shape[-2:])], dim=-1)
+
+
+def _fit_weights(demos: torch.Tensor, basis: NormalizedRBF, ridge: float, cov_reg: float):
+    """Ridge-regress every demo on one basis matrix (eq. 2.6); return weight mean, covariance, obs noise."""
+    n_demos, n_steps, d = demos.shape
+    z = torch.linspace(0.0, 1.0, n_steps, dtype=demos.dtype, device=demos.device)
+    phi = basis(z)  # [T, K]
+    k = basis.n_basis
+    gram = phi.T @ phi + ridge * torch.eye(k, dtype=demos.dtype, device=demos.device)
+    w = torch.linalg.solve(gram, phi.T @ demos)  # [N, K, D]
+    w = w.transpose(-1, -2)  # [N, D, K]
+    resid = demos - ProMP._decode(phi, w)
+    obs_cov = torch.diag(resid.square().mean(dim=(0, 1)).clamp_min(1e-10))
+    flat = w.reshape(n_demos, d * k)
+    mean = flat.mean(0)
+    centered = flat - mean
+    factor = centered.T / (n_demos - 1) ** 0.5  # [DK, N]: sample covariance = F F^T
+    cov = factor @ factor.T + cov_reg * torch.eye(d * k, dtype=demos.dtype, device=demos.device)
+    return mean.reshape(d, k), cov, obs_cov, factor

@@ -1,0 +1,95 @@
+"""Similarity of trajectories and via points to a learned distribution (thesis section 2.2).
+
+The thesis measures similarity with the Mahalanobis distance (eq. 2.33) and calls a via point *inside* the
+demonstrations when its squared distance is below the chi-square quantile of the chosen confidence (0.95).
+"""
+
+from __future__ import annotations
+
+import functools
+
+import torch
+
+__all__ = ["chi2_quantile", "mahalanobis"]
+
+
+def _jittered_cholesky(cov: torch.Tensor) -> torch.Tensor:
+    """Cholesky factor of a (nearly) positive-definite batch, adding diagonal jitter only where needed."""
+    chol, info = torch.linalg.cholesky_ex(cov)
+    if bool((info == 0).all()):
+        return chol
+    n = cov.shape[-1]
+    eye = torch.eye(n, dtype=cov.dtype, device=cov.device)
+    scale = cov.diagonal(dim1=-2, dim2=-1).abs().mean(-1, keepdim=True).unsqueeze(-1).clamp_min(1e-30)
+    eps = 1e-12 if cov.dtype == torch.float64 else 1e-6
+    for _ in range(8):
+        chol, info = torch.linalg.cholesky_ex(cov + eps * scale * eye)
+        if bool((info == 0).all()):
+            return chol
+        eps *= 100.0
+    raise ValueError("cov is not positive semi-definite (Cholesky failed even with jitter)")
+
+
+def mahalanobis(y: torch.Tensor, mean: torch.Tensor, cov: torch.Tensor, squared: bool = False) -> torch.Tensor:
+    """Mahalanobis distance of points from Gaussians, batched (eq. 2.33).
+
+    Parameters
+    ----------
+    y : tensor, shape (*B, D)
+        Points.
+    mean : tensor, shape (*B, D)
+        Means (broadcast against ``y``).
+    cov : tensor, shape (*B, D, D)
+        Symmetric positive-definite covariances (broadcast against ``y``). Semi-definite ones get a small
+        diagonal jitter.
+    squared : bool
+        Return ``d^2`` instead of ``d``; the squared form is the one compared with chi-square quantiles.
+
+    Returns
+    -------
+    d : tensor, shape (*B,)
+    """
+    for name, value, rank in (("y", y, 1), ("mean", mean, 1), ("cov", cov, 2)):
+        if not isinstance(value, torch.Tensor):
+            raise TypeError(f"{name} must be a torch.Tensor, got {type(value).__name__}")
+        if value.dim() < rank:
+            raise ValueError(f"{name} must have at least {rank} dimension(s), got shape {tuple(value.shape)}")
+    d = y.shape[-1]
+    if mean.shape[-1] != d or cov.shape[-2:] != (d, d):
+        raise ValueError(
+            f"shapes do not match: y {tuple(y.shape)}, mean {tuple(mean.shape)}, cov {tuple(cov.shape)}; "
+            f"expected (*B, {d}), (*B, {d}), (*B, {d}, {d})"
+        )
+    diff = (y - mean).unsqueeze(-1)
+    batch = torch.broadcast_shapes(diff.shape[:-2], cov.shape[:-2])
+    chol = _jittered_cholesky(cov)
+    sol = torch.linalg.solve_triangular(chol.expand(*batch, d, d), diff.expand(*batch, d, 1), upper=False)
+    d2 = sol.squeeze(-1).square().sum(-1)
+    return d2 if squared else d2.clamp_min(0).sqrt()
+
+
+@functools.lru_cache(maxsize=64)
+def chi2_quantile(confidence: float, dof: int) -> float:
+    """The ``confidence`` quantile of the chi-square distribution with ``dof`` degrees of freedom.
+
+    Used as the threshold on squared Mahalanobis distances: with ``dof = 2`` and ``confidence = 0.95`` this is
+    5.991, the 95 % confidence ellipse of the thesis's figures. Solved by bisection on the regularized lower
+    incomplete gamma function, so hvmp needs no SciPy.
+    """
+    if not 0.0 < confidence < 1.0:
+        raise ValueError(f"confidence must lie in (0, 1), got {confidence!r}")
+    if not isinstance(dof, int) or dof < 1:
+        raise ValueError(f"dof must be a positive integer, got {dof!r}")
+    k = torch.tensor(dof / 2.0, dtype=torch.float64)
+    lo, hi = 0.0, 1.0
+    while float(torch.special.gammainc(k, torch.tensor(hi / 2.0, dtype=torch.float64))) < confidence:
+        hi *= 2.0
+    for _ in range(200):
+        mid = 0.5 * (lo + hi)
+        if float(torch.special.gammainc(k, torch.tensor(mid / 2.0, dtype=torch.float64))) < confidence:
+            lo = mid
+        else:
+            hi = mid
+        if hi - lo < 1e-12 * max(hi, 1.0):
+            break
+    return 0.5 * (lo + hi)

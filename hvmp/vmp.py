@@ -1,0 +1,303 @@
+"""Via-point Movement Primitives (thesis section 2.1.3), batched and differentiable.
+
+A VMP splits a trajectory into a deterministic *elementary trajectory* ``h`` and a probabilistic *shape term*
+``f`` (a :class:`~hvmp.ProMP` learned on ``y - h``): ``y(z) = h(z) + f(z)``. The nominal ``h`` is the straight
+line from the demonstrations' mean start (z = 0) to their mean goal (z = 1); the thesis's eq. 2.25 writes the
+same line with the reversed phase, ``h(z) = (y0 - g) z + g``.
+
+Conditioning picks one of two modulations per batch element (section 2.1.3):
+
+* every via point inside the nominal distribution (squared Mahalanobis distance at most the chi-square quantile
+  of ``confidence``): condition ``f`` on ``y_via - h(z_via)`` (eqs. 2.22-2.24), ``h`` stays;
+* any via point outside: bend ``h`` piecewise-linearly in phase through ``h_via = y_via - f(z_via)`` at every
+  via point plus the start and goal (eq. 2.29 for any number of via points), and condition ``f`` on its own
+  mean at the via phases, so ``f`` keeps its shape and only its variance shrinks (Figure 2.4).
+
+Both branches run batched in one pass (masks and ``torch.where``); ``VMP.inside`` tells which one each element
+took. Either way the conditioned mean passes through every via point.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from hvmp import _validation as V
+from hvmp.promp import ProMP, _check_demos
+from hvmp.similarity import chi2_quantile, mahalanobis
+
+__all__ = ["VMP"]
+
+
+class VMP:
+    """A (batch of) VMP(s): ``y(z) = h(z) + f(z)``.
+
+    Parameters
+    ----------
+    shape : ProMP
+        The shape term ``f``.
+    knot_z : tensor, shape (*B, M)
+        Phases of the knots of ``h``, ascending, the first 0 and the last 1.
+    knot_y : tensor, shape (*B, M, n_dof)
+        Values of ``h`` at its knots; ``h`` is linear in phase between them.
+    confidence : float
+        Confidence of the inside/outside test in :meth:`condition` (0.95: the thesis's 95 % ellipse).
+    inside : tensor of bool, shape (*B,), optional
+        Set by :meth:`condition`: True where ``f`` was conditioned, False where ``h`` was bent.
+    via_d2 : tensor, shape (*B, n_via), optional
+        Set by :meth:`condition`: squared Mahalanobis distance of each via point from the distribution it
+        was tested against.
+
+    Examples
+    --------
+    >>> import torch
+    >>> from hvmp import VMP
+    >>> from hvmp.data import load_lasa
+    >>> vmp = VMP.from_demos(load_lasa("Angle").standardize(), n_basis=25)
+    >>> far = vmp.condition(torch.tensor([0.5]), vmp.mean(torch.tensor([0.5])) + 2.0)   # 2 std. off
+    >>> bool(far.inside)          # h was bent, f kept its shape
+    False
+    """
+
+    def __init__(
+        self,
+        shape: ProMP,
+        knot_z: torch.Tensor,
+        knot_y: torch.Tensor,
+        confidence: float = 0.95,
+        inside: torch.Tensor | None = None,
+        via_d2: torch.Tensor | None = None,
+    ):
+        if not isinstance(shape, ProMP):
+            raise TypeError(f"shape must be a ProMP, got {type(shape).__name__}")
+        knot_z = V.as_tensor(knot_z, "knot_z", like=shape.mean_w)
+        knot_y = V.as_tensor(knot_y, "knot_y", like=shape.mean_w)
+        if knot_z.dim() < 1 or knot_z.shape[-1] < 2:
+            raise ValueError(f"knot_z must have shape [*B, M] with M >= 2, got {tuple(knot_z.shape)}")
+        if knot_y.shape[-2:] != (knot_z.shape[-1], shape.n_dof):
+            raise ValueError(
+                f"knot_y must have shape [*B, {knot_z.shape[-1]}, {shape.n_dof}], got {tuple(knot_y.shape)}"
+            )
+        if not 0.0 < confidence < 1.0:
+            raise ValueError(f"confidence must lie in (0, 1), got {confidence!r}")
+        self.shape = shape
+        self.knot_z = knot_z
+        self.knot_y = knot_y
+        self.confidence = float(confidence)
+        self.inside = inside
+        self.via_d2 = via_d2
+
+    # -- construction --------------------------------------------------------------------------------
+    @classmethod
+    def from_demos(
+        cls,
+        demos,
+        n_basis: int = 20,
+        ridge: float = 1e-6,
+        cov_reg: float = 1e-4,
+        width: float | None = None,
+        width_factor: float = 0.7,
+        margin: float = 0.0,
+        confidence: float = 0.95,
+    ) -> VMP:
+        """Learn a VMP: ``h`` from the mean start and goal, ``f`` as a ProMP on ``demos - h``.
+
+        Takes the same arguments as :meth:`ProMP.from_demos <hvmp.ProMP.from_demos>`, plus ``confidence``.
+        """
+        demos = _check_demos(demos)
+        start, goal = demos[:, 0].mean(0), demos[:, -1].mean(0)
+        knot_z = torch.tensor([0.0, 1.0], dtype=demos.dtype, device=demos.device)
+        knot_y = torch.stack([start, goal])
+        z = torch.linspace(0.0, 1.0, demos.shape[1], dtype=demos.dtype, device=demos.device)
+        h = start + z[:, None] * (goal - start)
+        shape = ProMP.from_demos(
+            demos - h,
+            n_basis=n_basis,
+            ridge=ridge,
+            cov_reg=cov_reg,
+            width=width,
+            width_factor=width_factor,
+            margin=margin,
+        )
+        return cls(shape, knot_z, knot_y, confidence=confidence)
+
+    # -- properties ----------------------------------------------------------------------------------
+    @property
+    def n_dof(self) -> int:
+        return self.shape.n_dof
+
+    @property
+    def batch_shape(self) -> torch.Size:
+        return torch.broadcast_shapes(self.shape.batch_shape, self.knot_z.shape[:-1], self.knot_y.shape[:-2])
+
+    @property
+    def dtype(self) -> torch.dtype:
+        return self.shape.dtype
+
+    @property
+    def device(self) -> torch.device:
+        return self.shape.device
+
+    @property
+    def threshold(self) -> float:
+        """Squared-Mahalanobis threshold of the inside test: the chi-square quantile of ``confidence``."""
+        return chi2_quantile(self.confidence, self.n_dof)
+
+    def to(self, device=None, dtype=None) -> VMP:
+        def move(x):
+            return None if x is None else x.to(device=device, dtype=dtype if x.is_floating_point() else None)
+
+        return type(self)(
+            self.shape.to(device, dtype),
+            move(self.knot_z),
+            move(self.knot_y),
+            self.confidence,
+            move(self.inside),
+            move(self.via_d2),
+        )
+
+    def __getitem__(self, index) -> VMP:
+        batch = self.batch_shape
+        if not batch:
+            raise IndexError("this VMP has no batch dimensions to index")
+        shape = self.shape
+        if shape.batch_shape != batch:
+            shape = ProMP(
+                shape.basis,
+                shape.mean_w.expand(*batch, *shape.mean_w.shape[-2:]),
+                shape.prior_cov_w,
+                shape.obs_cov,
+                None if shape.downdate is None else shape.downdate.expand(*batch, *shape.downdate.shape[-2:]),
+            )
+
+        def take(x, tail):
+            return None if x is None else x.expand(*batch, *x.shape[x.dim() - tail :])[index]
+
+        return type(self)(
+            shape[index],
+            take(self.knot_z, 1),
+            take(self.knot_y, 2),
+            self.confidence,
+            take(self.inside, 0),
+            take(self.via_d2, 1),
+        )
+
+    # -- decoding ------------------------------------------------------------------------------------
+    def elementary(self, z) -> torch.Tensor:
+        """The elementary trajectory ``h`` at phases ``z``.
+
+        Parameters
+        ----------
+        z : tensor, shape (*Bz, n_z)
+
+        Returns
+        -------
+        h : tensor, shape (*B, n_z, n_dof)
+        """
+        z = self.shape._phases(z)
+        return _interp(self.knot_z, self.knot_y, z)
+
+    def mean(self, z) -> torch.Tensor:
+        """Mean trajectory ``h(z) + E[f(z)]``, shape (*B, n_z, n_dof)."""
+        z = self.shape._phases(z)
+        return _interp(self.knot_z, self.knot_y, z) + self.shape.mean(z)
+
+    def cov(self, z, observation_noise: bool = True) -> torch.Tensor:
+        """Covariance at phases ``z`` (all of it from ``f``; ``h`` is deterministic), (*B, n_z, n_dof, n_dof)."""
+        return self.shape.cov(z, observation_noise=observation_noise)
+
+    def sample(self, n: int, z, generator: torch.Generator | None = None) -> torch.Tensor:
+        """Draw ``n`` trajectories, shape (n, *B, n_z, n_dof)."""
+        return self.elementary(z) + self.shape.sample(n, z, generator=generator)
+
+    def mahalanobis(self, z, y, cov_extra=None) -> torch.Tensor:
+        """Squared Mahalanobis distance of ``y [*B, n, n_dof]`` from the marginal at ``z [*B, n]``."""
+        cov = self.cov(z)
+        if cov_extra is not None:
+            cov = cov + cov_extra
+        return mahalanobis(y, self.mean(z), cov, squared=True)
+
+    # -- conditioning ----------------------------------------------------------------------------------
+    def condition(self, z_via, y_via, cov_via=None) -> VMP:
+        """Condition on via points, choosing the modulation per batch element (see the module docstring).
+
+        Parameters
+        ----------
+        z_via : tensor, shape (*B, n_via)
+            Phases in [0, 1]; a via point at 0 or 1 replaces the start or goal knot of ``h``.
+        y_via : tensor, shape (*B, n_via, n_dof)
+        cov_via : tensor, shape (*B, n_via, n_dof, n_dof), optional
+            Via-point uncertainty; widens the inside test (eq. 2.30) and softens the ``f`` conditioning.
+
+        Returns
+        -------
+        VMP
+            With ``inside`` (*B,) and ``via_d2`` (*B, n_via) set.
+        """
+        z_via, y_via, cov_via = self.shape._via(z_via, y_via, cov_via)
+        d, n_via = self.n_dof, z_via.shape[-1]
+        terms = self.shape._gain_terms(z_via)
+        phi, s = terms.phi, terms.s
+        f_mean = self.shape._decode(phi, self.shape.mean_w)  # [*B, V, D]
+        h_via = _interp(self.knot_z, self.knot_y, z_via)
+        # the marginal covariance at each via point is a diagonal block of S = H Sigma_w H^T
+        blocks = s.reshape(*s.shape[:-2], n_via, d, n_via, d).diagonal(dim1=-4, dim2=-2)  # [*B, D, D, V]
+        cov = blocks.movedim(-1, -3) + self.shape.obs_cov
+        if cov_via is not None:
+            cov = cov + cov_via
+        d2 = mahalanobis(y_via, h_via + f_mean, cov, squared=True)  # [*B, V]
+        inside = (d2 <= self.threshold).all(-1)  # [*B]
+        mask = inside[..., None, None]
+        # inside: f absorbs the via point; outside: h does, and f is pinned to its own mean there
+        f_target = torch.where(mask, y_via - h_via, f_mean)
+        knot_vals = torch.where(mask, h_via, y_via - f_mean)
+        shape = self.shape._condition(z_via, f_target, cov_via, terms=terms)
+        knot_z, knot_y = _merge_knots(self.knot_z, self.knot_y, z_via, knot_vals)
+        return type(self)(shape, knot_z, knot_y, self.confidence, inside=inside, via_d2=d2)
+
+    def __repr__(self) -> str:
+        return (
+            f"VMP(n_dof={self.n_dof}, basis={self.shape.basis}, batch_shape={tuple(self.batch_shape)}, "
+            f"n_knots={self.knot_z.shape[-1]}, confidence={self.confidence})"
+        )
+
+
+def _interp(knot_z: torch.Tensor, knot_y: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
+    """Piecewise-linear interpolation as a sum of clamped ramps: no gather, batched, differentiable.
+
+    ``h(z) = y_0 + sum_j (y_{j+1} - y_j) * clamp((z - z_j) / (z_{j+1} - z_j), 0, 1)``; a zero-length
+    segment becomes a step at its phase, so duplicated knots need no special case.
+
+    knot_z [*B, M], knot_y [*B, M, D], z [*Bz, n_z] -> [*B', n_z, D]
+    """
+    z0 = knot_z[..., :-1]
+    span = (knot_z[..., 1:] - z0).clamp_min(torch.finfo(knot_z.dtype).tiny ** 0.5)
+    ramp = ((z.unsqueeze(-1) - z0.unsqueeze(-2)) / span.unsqueeze(-2)).clamp(0.0, 1.0)  # [*, n_z, M-1]
+    steps = knot_y[..., 1:, :] - knot_y[..., :-1, :]  # [*B, M-1, D]
+    return knot_y[..., :1, :] + ramp @ steps
+
+
+def _merge_knots(knot_z, knot_y, z_via, y_via):
+    """Insert via knots into ``h``'s knots, keeping the goal knot last; the newest knot wins at equal phases."""
+    batch = torch.broadcast_shapes(knot_z.shape[:-1], knot_y.shape[:-2], z_via.shape[:-1], y_via.shape[:-2])
+    d = knot_y.shape[-1]
+
+    def ex(x, tail):
+        return x.expand(*batch, *x.shape[x.dim() - tail :])
+
+    kz, ky, vz, vy = ex(knot_z, 1), ex(knot_y, 2), ex(z_via, 1), ex(y_via, 2)
+    # order [existing knots but the goal, new vias, goal]: a stable sort keeps that order among equal phases
+    all_z = torch.cat([kz[..., :-1], vz, kz[..., -1:]], dim=-1)
+    all_y = torch.cat([ky[..., :-1, :], vy, ky[..., -1:, :]], dim=-2)
+    all_z, order = torch.sort(all_z, dim=-1, stable=True)
+    all_y = torch.gather(all_y, -2, order.unsqueeze(-1).expand(*order.shape, d))
+    m = all_z.shape[-1]
+    # a via point at phase 0 (1) replaces the start (goal): give the whole group the newest value
+    at0 = all_z <= 0
+    at1 = all_z >= 1
+    i0 = (at0.sum(-1, keepdim=True) - 1).clamp_min(0)  # last knot at 0: the newest
+    i1 = torch.where(at1.sum(-1, keepdim=True) >= 2, m - 2, m - 1)  # last non-goal knot at 1: the newest
+    y0 = torch.gather(all_y, -2, i0.unsqueeze(-1).expand(*i0.shape, d))
+    y1 = torch.gather(all_y, -2, i1.unsqueeze(-1).expand(*i1.shape, d))
+    all_y = torch.where(at0.unsqueeze(-1), y0, all_y)
+    all_y = torch.where(at1.unsqueeze(-1), y1, all_y)
+    return all_z, all_y
