@@ -1,0 +1,90 @@
+"""Normalized Gaussian RBF basis over phase (thesis eqs. 2.13, 2.14)."""
+
+import math
+
+import pytest
+import torch
+
+from hvmp import NormalizedRBF
+
+F64 = torch.float64
+
+
+def reference_basis(z, centers, width):
+    """eqs. 2.13/2.14 written out: b_i = exp(-(z - c_i)^2 / (2 h)), phi_i = b_i / sum_j b_j."""
+    b = torch.exp(-((z[:, None] - centers[None, :]) ** 2) / (2 * width))
+    return b / b.sum(-1, keepdim=True)
+
+
+@pytest.mark.parametrize(("n_basis", "margin"), [(5, 0.0), (12, 0.0), (12, 0.1)])
+def test_matches_thesis_formula(n_basis, margin):
+    basis = NormalizedRBF(n_basis, margin=margin)
+    z = torch.linspace(0.0, 1.0, 57, dtype=F64)
+    centers = torch.linspace(-margin, 1 + margin, n_basis, dtype=F64)
+    # documented default width: (0.7 * spacing)^2
+    width = (0.7 * (1 + 2 * margin) / (n_basis - 1)) ** 2
+    assert basis.width == pytest.approx(width, rel=1e-15)
+    torch.testing.assert_close(basis.centers(z), centers, atol=0, rtol=0)
+    # the exponent clamp at -80 drops terms below e^-80 ~ 2e-35 relative to the nearest center's ~1
+    torch.testing.assert_close(basis(z), reference_basis(z, centers, width), atol=1e-15, rtol=0)
+
+
+def test_explicit_width_is_the_variance():
+    h = 0.004
+    basis = NormalizedRBF(8, width=h)
+    z = torch.linspace(0.0, 1.0, 33, dtype=F64)
+    torch.testing.assert_close(basis(z), reference_basis(z, basis.centers(z), h), atol=1e-15, rtol=0)
+
+
+@pytest.mark.parametrize(("dtype", "tol"), [(torch.float32, 1e-6), (F64, 1e-14)])
+def test_partition_of_unity(dtype, tol):
+    z = torch.rand(4, 3, 50, dtype=dtype)
+    phi = NormalizedRBF(15)(z)
+    assert phi.shape == (4, 3, 50, 15) and phi.dtype == dtype
+    assert bool((phi >= 0).all())
+    # a sum of 15 terms in [0, 1]: a few ulps of 1
+    torch.testing.assert_close(phi.sum(-1), torch.ones(4, 3, 50, dtype=dtype), atol=tol, rtol=0)
+
+
+def test_peaks_at_its_centers():
+    basis = NormalizedRBF(6)
+    z = torch.linspace(0.0, 1.0, 6, dtype=F64)  # exactly the centers
+    assert torch.equal(basis(z).argmax(-1), torch.arange(6))
+
+
+def test_grad_and_no_grad_paths_agree():
+    # the no-grad path works in place; the autograd path must give the same numbers
+    basis = NormalizedRBF(10)
+    z = torch.rand(200, dtype=F64)
+    with torch.no_grad():
+        fast = basis(z)
+    slow = basis(z.clone().requires_grad_())
+    torch.testing.assert_close(slow.detach(), fast, atol=1e-16, rtol=0)
+
+
+def test_gradcheck_wrt_phase():
+    z = torch.tensor([0.03, 0.31, 0.5, 0.77, 0.99], dtype=F64, requires_grad=True)
+    assert torch.autograd.gradcheck(NormalizedRBF(7), (z,))
+
+
+def test_phases_far_outside_stay_finite():
+    # far outside the centers every Gaussian underflows; the basis must normalize in log space instead of
+    # returning 0/0 (with value checks on; under validation(False) callers promise z in [0, 1])
+    phi = NormalizedRBF(10)(torch.tensor([-40.0, 50.0], dtype=F64))
+    assert bool(torch.isfinite(phi).all())
+    torch.testing.assert_close(phi.sum(-1), torch.ones(2, dtype=F64), atol=1e-12, rtol=0)
+    # the nearest edge basis takes all the weight
+    torch.testing.assert_close(phi[:, [0, 9]], torch.eye(2, dtype=F64), atol=1e-12, rtol=0)
+
+
+def test_equality_and_hash():
+    assert NormalizedRBF(10) == NormalizedRBF(10)
+    assert hash(NormalizedRBF(10, margin=0.1)) == hash(NormalizedRBF(10, margin=0.1))
+    assert NormalizedRBF(10) != NormalizedRBF(11)
+    assert NormalizedRBF(10) != NormalizedRBF(10, width=0.5)
+
+
+def test_one_basis_function_is_constant():
+    basis = NormalizedRBF(1)
+    assert math.isfinite(basis.width)
+    torch.testing.assert_close(basis(torch.rand(7, dtype=F64)), torch.ones(7, 1, dtype=F64), atol=0, rtol=0)
