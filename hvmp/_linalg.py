@@ -1,66 +1,74 @@
 """Small dense linear algebra, vectorized over large batches.
 
 Conditioning on a few via points solves one ``n x n`` system per batch element with ``n = n_via * n_dof`` (4 in
-the environment). LAPACK handles a batch of tiny matrices one at a time; unrolling Cholesky over the ``n^2``
-entries instead makes every operation a single elementwise kernel over the whole batch, which is several
-times faster for thousands of 4 x 4 systems, and autograd differentiates it like any other torch code.
-Pivots are clamped to a tiny positive value, so a singular system gives a large but finite answer, never NaN.
+the environment). LAPACK handles a batch of tiny matrices one at a time. Here Cholesky is unrolled over the
+``n^2`` entries of a *batch-last* array ``[n, n, B]``, so every operation is one contiguous, SIMD-friendly kernel
+over the whole batch: several times faster for thousands of 4 x 4 systems, and autograd differentiates it like any
+other torch code. Pivots are clamped to a tiny positive value, so a singular system gives a large but finite
+answer, never NaN.
 """
 
 from __future__ import annotations
 
 import torch
 
-#: unrolled code runs for systems up to this size and batches at least this large; LAPACK otherwise
-UNROLL_MAX_N = 6
-UNROLL_MIN_BATCH = 64
+#: unrolled code runs for systems up to this size; LAPACK above it
+UNROLL_MAX_N = 8
 
 
-def _unroll(s: torch.Tensor) -> bool:
-    n = s.shape[-1]
-    return n <= UNROLL_MAX_N and s[..., 0, 0].numel() >= UNROLL_MIN_BATCH
-
-
-def cholesky(s: torch.Tensor) -> torch.Tensor:
-    """Lower Cholesky factor of symmetric positive (semi-)definite ``s [*B, n, n]``."""
-    if not _unroll(s):
-        from hvmp.similarity import _jittered_cholesky
-
-        return _jittered_cholesky(s)
-    n = s.shape[-1]
+def cholesky_bl(s: torch.Tensor) -> torch.Tensor:
+    """Lower Cholesky factor of a batch-last symmetric positive (semi-)definite ``s [n, n, *B]``."""
+    n = s.shape[0]
     tiny = torch.finfo(s.dtype).tiny ** 0.5
     rows: list[list[torch.Tensor]] = [[] for _ in range(n)]
     for j in range(n):
-        acc = s[..., j, j]
+        acc = s[j, j]
         for k in range(j):
             acc = acc - rows[j][k].square()
         diag = acc.clamp_min(tiny).sqrt()
         rows[j].append(diag)
         inv = diag.reciprocal()
         for i in range(j + 1, n):
-            acc = s[..., i, j]
+            acc = s[i, j]
             for k in range(j):
                 acc = acc - rows[i][k] * rows[j][k]
             rows[i].append(acc * inv)
     zero = torch.zeros_like(rows[0][0])
-    return torch.stack([torch.stack(r + [zero] * (n - len(r)), -1) for r in rows], -2)
+    return torch.stack([torch.stack(r + [zero] * (n - len(r))) for r in rows])
 
 
-def cholesky_solve(b: torch.Tensor, chol: torch.Tensor) -> torch.Tensor:
-    """Solve ``(L L^T) x = b`` for ``b [*B, n, m]`` given the lower factor ``L [*B, n, n]``."""
-    if not _unroll(chol):
-        return torch.cholesky_solve(b, chol)
-    n = chol.shape[-1]
+def cholesky_solve_bl(b: torch.Tensor, chol: torch.Tensor) -> torch.Tensor:
+    """Solve ``(L L^T) x = b`` for batch-last ``b [n, *B]`` given the lower factor ``L [n, n, *B]``."""
+    n = chol.shape[0]
     y: list[torch.Tensor] = []
     for i in range(n):  # forward: L y = b
-        acc = b[..., i, :]
+        acc = b[i]
         for k in range(i):
-            acc = acc - chol[..., i, k, None] * y[k]
-        y.append(acc / chol[..., i, i, None])
-    x: list[torch.Tensor] = [None] * n  # type: ignore[list-item]
+            acc = acc - chol[i, k] * y[k]
+        y.append(acc / chol[i, i])
+    x: list[torch.Tensor] = [b[0]] * n
     for i in reversed(range(n)):  # backward: L^T x = y
         acc = y[i]
         for k in range(i + 1, n):
-            acc = acc - chol[..., k, i, None] * x[k]
-        x[i] = acc / chol[..., i, i, None]
-    return torch.stack(x, -2)
+            acc = acc - chol[k, i] * x[k]
+        x[i] = acc / chol[i, i]
+    return torch.stack(x)
+
+
+def cholesky(s: torch.Tensor) -> torch.Tensor:
+    """Lower Cholesky factor of batch-first ``s [*B, n, n]``."""
+    if s.shape[-1] > UNROLL_MAX_N:
+        from hvmp.similarity import _jittered_cholesky
+
+        return _jittered_cholesky(s)
+    return cholesky_bl(s.movedim((-2, -1), (0, 1))).movedim((0, 1), (-2, -1))
+
+
+def cholesky_solve(b: torch.Tensor, chol: torch.Tensor) -> torch.Tensor:
+    """Solve ``(L L^T) x = b`` for batch-first ``b [*B, n, m]`` and ``L [*B, n, n]``."""
+    if chol.shape[-1] > UNROLL_MAX_N:
+        return torch.cholesky_solve(b, chol)
+    batch = torch.broadcast_shapes(b.shape[:-2], chol.shape[:-2])
+    b = b.expand(*batch, *b.shape[-2:]).movedim(-2, 0)  # [n, *B, m]
+    chol = chol.movedim((-2, -1), (0, 1)).unsqueeze(-1)  # [n, n, *B, 1]
+    return cholesky_solve_bl(b, chol).movedim(0, -2)

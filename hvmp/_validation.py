@@ -79,7 +79,7 @@ def check_phase_range(z: torch.Tensor, name: str) -> None:
 
 
 def check_positive(value: torch.Tensor, name: str) -> None:
-    if _ENABLED and not bool((value > 0).all()) or not bool(torch.isfinite(value).all()):
+    if _ENABLED and not (bool((value > 0).all()) and bool(torch.isfinite(value).all())):
         raise ValueError(f"{name} must be positive and finite, got min {float(value.min())}")
 
 

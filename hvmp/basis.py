@@ -65,7 +65,9 @@ class NormalizedRBF:
         key = (like.dtype, like.device)
         c = self._centers.get(key)
         if c is None:
-            c = torch.linspace(-self.margin, 1.0 + self.margin, self.n_basis, dtype=like.dtype, device=like.device)
+            c = torch.linspace(
+                -self.margin, 1.0 + self.margin, self.n_basis, dtype=like.dtype, device=like.device
+            )
             self._centers[key] = c
         return c
 
@@ -96,10 +98,21 @@ class NormalizedRBF:
         b.square_().mul_(-0.5 / self.width).clamp_min_(-80.0).exp_()
         return b.div_(b.sum(-1, keepdim=True))
 
+    def batch_last(self, z: torch.Tensor) -> torch.Tensor:
+        """Activations with the basis index first and the phases' shape after it: ``z [*S] -> [n_basis, *S]``.
+
+        The layout the conditioning fast path works in: reductions over the basis then add whole contiguous
+        rows. No autograd-specific path is needed; nothing here is in place on a tensor autograd saves.
+        """
+        c = self.centers(z).reshape(-1, *([1] * z.dim()))
+        b = (z.unsqueeze(0) - c).square().mul(-0.5 / self.width).clamp_min(-80.0).exp()
+        return b / b.sum(0, keepdim=True)
+
     def __eq__(self, other) -> bool:
-        return (
-            isinstance(other, NormalizedRBF)
-            and (self.n_basis, self.width, self.margin) == (other.n_basis, other.width, other.margin)
+        return isinstance(other, NormalizedRBF) and (self.n_basis, self.width, self.margin) == (
+            other.n_basis,
+            other.width,
+            other.margin,
         )
 
     def __hash__(self) -> int:

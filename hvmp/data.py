@@ -107,7 +107,9 @@ class Demonstrations:
         grid = np.linspace(0.0, 1.0, n_steps)
         out = np.stack(
             [
-                np.stack([np.interp(grid, np.linspace(0.0, 1.0, len(a)), a[:, j]) for j in range(a.shape[1])], -1)
+                np.stack(
+                    [np.interp(grid, np.linspace(0.0, 1.0, len(a)), a[:, j]) for j in range(a.shape[1])], -1
+                )
                 for a in arrays
             ]
         )

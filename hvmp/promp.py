@@ -36,7 +36,7 @@ def _check_demos(demos) -> torch.Tensor:
     demos = V.as_tensor(demos, "demos")
     if demos.dim() != 3:
         raise ValueError(f"demos must have shape [n_demos, n_steps, n_dof], got {tuple(demos.shape)}")
-    n_demos, n_steps, _ = demos.shape
+    n_demos = demos.shape[0]
     if n_demos < 2:
         raise ValueError(
             "demos holds a single demonstration; the weight covariance needs at least two "
@@ -92,12 +92,16 @@ class ProMP:
         mean_w = V.as_tensor(mean_w, "mean_w")
         cov_w = V.as_tensor(cov_w, "cov_w", like=mean_w)
         if mean_w.dim() < 2 or mean_w.shape[-1] != basis.n_basis:
-            raise ValueError(f"mean_w must have shape [*B, n_dof, {basis.n_basis}], got {tuple(mean_w.shape)}")
+            raise ValueError(
+                f"mean_w must have shape [*B, n_dof, {basis.n_basis}], got {tuple(mean_w.shape)}"
+            )
         n = mean_w.shape[-2] * basis.n_basis
         if cov_w.dim() < 2 or cov_w.shape[-2:] != (n, n):
             raise ValueError(f"cov_w must have shape [*B, {n}, {n}], got {tuple(cov_w.shape)}")
         if obs_cov is None:
-            obs_cov = torch.zeros(mean_w.shape[-2], mean_w.shape[-2], dtype=mean_w.dtype, device=mean_w.device)
+            obs_cov = torch.zeros(
+                mean_w.shape[-2], mean_w.shape[-2], dtype=mean_w.dtype, device=mean_w.device
+            )
         obs_cov = V.as_tensor(obs_cov, "obs_cov", like=mean_w)
         if obs_cov.shape != (mean_w.shape[-2],) * 2:
             raise ValueError(f"obs_cov must have shape [n_dof, n_dof], got {tuple(obs_cov.shape)}")
@@ -121,6 +125,7 @@ class ProMP:
         self._prior_factor = prior_factor
         self._sig_k: torch.Tensor | None = None
         self._fac_k: torch.Tensor | None = None
+        self._fac_d: torch.Tensor | None = None
 
     # -- construction --------------------------------------------------------------------------------
     @classmethod
@@ -262,11 +267,18 @@ class ProMP:
         return self._decode(phi, self.mean_w)
 
     @staticmethod
+    def _decode_t(phi: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+        """Decode with DoFs before phases: phi [*Bz, n_z, K], weights [*B, D, K] -> [*B', D, n_z].
+
+        The layout a shared phase grid produces with one GEMM ([B * D, K] @ [K, n_z]); callers that add more
+        terms (VMP's h) do so in it before the final transpose.
+        """
+        return torch.matmul(weights, phi.transpose(-1, -2))
+
+    @staticmethod
     def _decode(phi: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
-        # phi [*Bz, n_z, K], weights [*B, D, K] -> [*B', n_z, D]; a shared phase grid is one matmul
-        if phi.dim() == 2:
-            return torch.matmul(weights, phi.transpose(-1, -2)).transpose(-1, -2)
-        return torch.matmul(phi, weights.transpose(-1, -2))
+        """phi [*Bz, n_z, K], weights [*B, D, K] -> [*B', n_z, D] (a transposed view of ``_decode_t``)."""
+        return ProMP._decode_t(phi, weights).transpose(-1, -2)
 
     def cov(self, z, observation_noise: bool = True) -> torch.Tensor:
         """Per-phase covariance between DoFs at phases ``z``.
@@ -339,7 +351,7 @@ class ProMP:
         z_via = V.as_tensor(z_via, "z_via", like=self.mean_w)
         y_via = V.as_tensor(y_via, "y_via", like=self.mean_w)
         if z_via.dim() < 1:
-            raise ValueError(f"z_via must have shape [*B, n_via], got a scalar; use z_via.reshape(1)")
+            raise ValueError("z_via must have shape [*B, n_via], got a scalar; use z_via.reshape(1)")
         if y_via.dim() != z_via.dim() + 1 or y_via.shape[-1] != self.n_dof:
             raise ValueError(
                 f"y_via must have shape [*B, n_via, {self.n_dof}] matching z_via {tuple(z_via.shape)}, "
@@ -390,6 +402,8 @@ class ProMP:
         with the cross-covariance ``U = Sigma_w H^T`` (``H`` is the observation matrix of eq. 2.9)."""
         d, k = self.n_dof, self.basis.n_basis
         n_via = z_via.shape[-1]
+        if self._prior_factor is not None and self._downdate is None and self.mean_w.dim() == 2:
+            return _FastGain(self, z_via)
         phi = self.basis(z_via)  # [*B, V, K]
         if self._prior_factor is not None and self._downdate is None:
             # Sigma_w = F F^T + lam I with F [DK, R], R = n_demos: every product goes through rank R
@@ -400,7 +414,7 @@ class ProMP:
             eye_d = torch.eye(d, dtype=phi.dtype, device=phi.device)
             hh = (pp[..., :, None, :, None] * eye_d[:, None, :]).reshape(*pp.shape[:-2], n_via * d, n_via * d)
             s = hf @ hf.transpose(-1, -2) + lam * hh
-            return _Gain(phi, s, hf=hf, factor=factor, lam=lam)
+            return _Gain(phi, s, hf=hf, factor=factor, lam=lam, mean_w=self.mean_w)
         sig = self.prior_cov_w
         if sig.dim() == 2:
             # shared prior: one GEMM over the whole batch instead of a batched einsum with copies
@@ -414,8 +428,12 @@ class ProMP:
             ut = ut - (hw.reshape(*hw.shape[:-3], n_via * d, -1) @ w.transpose(-1, -2))
         # S[n, (u, e)] = sum_l U^T[n, (e, l)] phi[u, l]: a batched matmul with the via and DoF axes folded
         s = ut.reshape(*ut.shape[:-2], n_via * d * d, k) @ phi.transpose(-1, -2)  # [*B, V*D*D, V]
-        s = s.reshape(*s.shape[:-2], n_via * d, d, n_via).transpose(-1, -2).reshape(*s.shape[:-2], n_via * d, -1)
-        return _Gain(phi, 0.5 * (s + s.transpose(-1, -2)), ut=ut)
+        s = (
+            s.reshape(*s.shape[:-2], n_via * d, d, n_via)
+            .transpose(-1, -2)
+            .reshape(*s.shape[:-2], n_via * d, -1)
+        )
+        return _Gain(phi, 0.5 * (s + s.transpose(-1, -2)), ut=ut, mean_w=self.mean_w)
 
     def _sigma_by_basis(self) -> torch.Tensor:
         """The shared prior covariance rearranged to [K, D * DK] so that ``phi @ it`` is ``H Sigma_w``."""
@@ -425,6 +443,14 @@ class ProMP:
             self._sig_k = sig_k.contiguous()
         return self._sig_k
 
+    def _factor_by_dof(self) -> torch.Tensor:
+        """The prior factor F [DK, R] rearranged to [D * R, K] so that ``it @ phi_t`` is ``(H F)`` batch-last."""
+        if self._fac_d is None:
+            d, k = self.n_dof, self.basis.n_basis
+            f = self._prior_factor[0]
+            self._fac_d = f.reshape(d, k, -1).transpose(1, 2).reshape(-1, k).contiguous()
+        return self._fac_d
+
     def _factor_by_basis(self) -> torch.Tensor:
         """The prior factor F [DK, R] rearranged to [K, D * R] so that ``phi @ it`` is ``H F``."""
         if self._fac_k is None:
@@ -433,24 +459,19 @@ class ProMP:
             self._fac_k = f.reshape(d, k, -1).transpose(0, 1).reshape(k, -1).contiguous()
         return self._fac_k
 
-    def _condition(self, z_via, y_via, cov_via, terms: _Gain | None = None) -> ProMP:
+    def _condition(self, z_via, y_via, cov_via, terms: _Gain | _FastGain | None = None) -> ProMP:
         d = self.n_dof
         n_via = z_via.shape[-1]
         gain = self._gain_terms(z_via) if terms is None else terms
-        s = gain.s
-        residual = (y_via - self._decode(gain.phi, self.mean_w)).reshape(*y_via.shape[:-2], n_via * d, 1)
-        eye = torch.eye(n_via * d, dtype=s.dtype, device=s.device)
-        rel = 1e-10 if s.dtype == torch.float64 else 1e-6
-        scale = s.diagonal(dim1=-2, dim2=-1).mean(-1, keepdim=True).unsqueeze(-1).clamp_min(1e-12)
-        s = s + (rel * scale) * eye
-        if cov_via is not None:
-            eye_v = torch.eye(n_via, dtype=s.dtype, device=s.device)
-            r = torch.einsum("...vde,vu->...vdue", cov_via.expand(*cov_via.shape[:-3], n_via, d, d), eye_v)
-            s = s + r.reshape(*r.shape[:-4], n_via * d, n_via * d)
-        chol = _linalg.cholesky(s)
-        # mean += U S^-1 r; the covariance downdate U S^-1 U^T stays factored until someone needs it
-        c = _linalg.cholesky_solve(residual, chol)  # [*B, V*D, 1]
-        mean_w = self.mean_w + gain.delta_mean(c)
+        if isinstance(gain, _FastGain):
+            mean_w, chol = gain.solve(y_via, cov_via)
+        else:
+            s = _regularized(gain.s, cov_via, n_via, d)
+            residual = (y_via - self._decode(gain.phi, self.mean_w)).reshape(*y_via.shape[:-2], n_via * d, 1)
+            chol = _linalg.cholesky(s)
+            # mean += U S^-1 r; the covariance downdate U S^-1 U^T stays factored until someone needs it
+            c = _linalg.cholesky_solve(residual, chol)  # [*B, V*D, 1]
+            mean_w = self.mean_w + gain.delta_mean(c)
         return type(self)(
             self.basis,
             mean_w,
@@ -467,13 +488,132 @@ class ProMP:
         )
 
 
+def _jitter(s: torch.Tensor, diag_mean: torch.Tensor) -> torch.Tensor:
+    """Relative diagonal jitter: keeps exact (cov_via = 0) and coincident via points solvable."""
+    rel = 1e-12 if s.dtype == torch.float64 else 1e-6
+    return rel * diag_mean.clamp_min(1e-12)
+
+
+def _regularized(s: torch.Tensor, cov_via, n_via: int, d: int) -> torch.Tensor:
+    """``S + jitter I + blockdiag(cov_via)``, batch-first [*B, V*D, V*D]."""
+    eye = torch.eye(n_via * d, dtype=s.dtype, device=s.device)
+    s = s + _jitter(s, s.diagonal(dim1=-2, dim2=-1).mean(-1))[..., None, None] * eye
+    if cov_via is not None:
+        eye_v = torch.eye(n_via, dtype=s.dtype, device=s.device)
+        r = torch.einsum("...vde,vu->...vdue", cov_via.expand(*cov_via.shape[:-3], n_via, d, d), eye_v)
+        s = s + r.reshape(*r.shape[:-4], n_via * d, n_via * d)
+    return s
+
+
+class _FastGain:
+    """Conditioning terms for the common case, laid out *batch-last* for speed.
+
+    When the prior is shared (unbatched mean and covariance) and has the structure ``Sigma_w = F F^T + lam I``
+    that :meth:`ProMP.from_demos` produces (``F`` has one column per demonstration), every product with
+    ``Sigma_w`` goes through rank ``R = n_demos`` and a diagonal. Arrays are kept as ``[..., B]`` with the flattened
+    batch last, so the many small per-element operations (the ``V*D x V*D`` Cholesky, the contractions over via
+    points and DoFs) each run as one contiguous kernel over the batch instead of thousands of tiny matrix calls.
+    """
+
+    def __init__(self, promp: ProMP, z_via: torch.Tensor):
+        d, k = promp.n_dof, promp.basis.n_basis
+        factor, lam = promp._prior_factor
+        r = factor.shape[-1]
+        self.promp, self.lam, self.factor = promp, lam, factor
+        self.batch = z_via.shape[:-1]
+        v = self.n_via = z_via.shape[-1]
+        # contiguous, or every op below inherits the transposed strides and runs several times slower
+        zt = z_via.reshape(-1, v).transpose(0, 1).contiguous()  # [V, B]
+        n = zt.shape[-1]
+        self.phi_t = promp.basis.batch_last(zt)  # [K, V, B]
+        flat = self.phi_t.reshape(k, v * n)
+        # H F for every via point: [V*D, R, B]
+        hf = promp._factor_by_dof() @ flat  # [D*R, V*B]
+        self.hf_t = hf.reshape(d, r, v, n).permute(2, 0, 1, 3).reshape(v * d, r, n)
+        # S = H F F^T H^T + lam H H^T, [V*D, V*D, B]
+        s = (self.hf_t.unsqueeze(1) * self.hf_t.unsqueeze(0)).sum(2)
+        pp = (self.phi_t.unsqueeze(2) * self.phi_t.unsqueeze(1)).sum(0)  # [V, V, B]
+        eye = torch.eye(d, dtype=s.dtype, device=s.device)
+        s = s + lam * (pp[:, None, :, None] * eye[None, :, None, :, None]).reshape(v * d, v * d, n)
+        self.s_t = s
+        self.mean_t = (promp.mean_w @ flat).reshape(d, v, n)  # prior mean at the via points [D, V, B]
+
+    # batch-first views for callers that inspect the terms (VMP's inside test, the lazy covariance)
+    @property
+    def phi(self) -> torch.Tensor:
+        return self.phi_t.permute(2, 1, 0).reshape(*self.batch, self.n_via, -1)
+
+    @property
+    def s(self) -> torch.Tensor:
+        m = self.s_t.shape[0]
+        return self.s_t.permute(2, 0, 1).reshape(*self.batch, m, m)
+
+    def via_mean(self) -> torch.Tensor:
+        """Prior mean at the via points, [*B, V, D]."""
+        return self.mean_t.permute(2, 1, 0).reshape(*self.batch, self.n_via, -1)
+
+    def via_cov(self) -> torch.Tensor:
+        """Prior covariance (no observation noise) at each via point, [*B, V, D, D]."""
+        v, m = self.n_via, self.s_t.shape[0]
+        d = m // v
+        blocks = self.s_t.reshape(v, d, v, d, -1).diagonal(dim1=0, dim2=2)  # [D, D, B, V]
+        return blocks.permute(2, 3, 0, 1).reshape(*self.batch, v, d, d)
+
+    def solve(self, y_via: torch.Tensor, cov_via) -> tuple[torch.Tensor, torch.Tensor]:
+        """Posterior weight mean [*B, D, K] and the Cholesky factor of S [*B, V*D, V*D]."""
+        promp, v = self.promp, self.n_via
+        d, k = promp.n_dof, promp.basis.n_basis
+        n = self.s_t.shape[-1]
+        y_t = y_via.expand(*self.batch, v, d).reshape(n, v, d).permute(1, 2, 0)  # [V, D, B]
+        resid = (y_t - self.mean_t.transpose(0, 1)).reshape(v * d, n)
+        s = self.s_t
+        s = s + _jitter(s, s.diagonal(dim1=0, dim2=1).mean(-1)) * torch.eye(
+            v * d, dtype=s.dtype, device=s.device
+        ).unsqueeze(-1)
+        if cov_via is not None:
+            cov_t = cov_via.expand(*self.batch, v, d, d).reshape(n, v, d, d).permute(1, 2, 3, 0)
+            s = s.reshape(v, d, v, d, n).clone()
+            for i in range(v):
+                s[i, :, i] = s[i, :, i] + cov_t[i]
+            s = s.reshape(v * d, v * d, n)
+        chol = _linalg.cholesky_bl(s)
+        c = _linalg.cholesky_solve_bl(resid, chol)  # [V*D, B]
+        # U c = F (HF)^T c + lam H^T c
+        low = self.factor @ (self.hf_t * c.unsqueeze(1)).sum(0)  # [D*K, B]
+        c3 = c.reshape(v, d, 1, n)
+        ht_c = c3[0] * self.phi_t[:, 0]
+        for i in range(1, v):
+            ht_c = ht_c + c3[i] * self.phi_t[:, i]  # [D, K, B]
+        delta = low.reshape(d, k, n) + self.lam * ht_c
+        # one transposing copy back to the batch-first layout that decoding (a single GEMM) wants
+        mean_w = (promp.mean_w.unsqueeze(-1) + delta).permute(2, 0, 1).contiguous().reshape(*self.batch, d, k)
+        return mean_w, chol.permute(2, 0, 1).reshape(*self.batch, v * d, v * d)
+
+    def ut(self) -> torch.Tensor:
+        """``U^T = H Sigma_w``, batch-first [*B, V*D, D*K] (for the lazy covariance only)."""
+        hf = self.hf_t.permute(2, 0, 1).reshape(*self.batch, *self.hf_t.shape[:2])
+        return _Gain(self.phi, self.s, hf=hf, factor=self.factor, lam=self.lam).ut()
+
+
 class _Gain:
     """Conditioning terms at fixed via phases; ``U^T = H Sigma_w`` [*B, V*D, D*K] is built only on demand."""
 
-    __slots__ = ("_ut", "factor", "hf", "lam", "phi", "s")
+    __slots__ = ("_ut", "factor", "hf", "lam", "mean_w", "phi", "s")
 
-    def __init__(self, phi, s, ut=None, hf=None, factor=None, lam=0.0):
+    def __init__(self, phi, s, ut=None, hf=None, factor=None, lam=0.0, mean_w=None):
         self.phi, self.s, self._ut, self.hf, self.factor, self.lam = phi, s, ut, hf, factor, lam
+        self.mean_w = mean_w
+
+    def via_mean(self) -> torch.Tensor:
+        """Prior mean at the via points, [*B, V, D]."""
+        return ProMP._decode(self.phi, self.mean_w)
+
+    def via_cov(self) -> torch.Tensor:
+        """Prior covariance (no observation noise) at each via point, [*B, V, D, D]."""
+        v = self.phi.shape[-2]
+        d = self.s.shape[-1] // v
+        blocks = self.s.reshape(*self.s.shape[:-2], v, d, v, d).diagonal(dim1=-4, dim2=-2)  # [*B, D, D, V]
+        return blocks.movedim(-1, -3)
 
     def h_matrix(self) -> torch.Tensor:
         """The observation matrix ``H`` [*B, V*D, D*K]: ``H[(v, d), (e, k)] = delta_de phi[v, k]``."""

@@ -30,7 +30,9 @@ def _jittered_cholesky(cov: torch.Tensor) -> torch.Tensor:
     raise ValueError("cov is not positive semi-definite (Cholesky failed even with jitter)")
 
 
-def mahalanobis(y: torch.Tensor, mean: torch.Tensor, cov: torch.Tensor, squared: bool = False) -> torch.Tensor:
+def mahalanobis(
+    y: torch.Tensor, mean: torch.Tensor, cov: torch.Tensor, squared: bool = False
+) -> torch.Tensor:
     """Mahalanobis distance of points from Gaussians, batched (eq. 2.33).
 
     Parameters

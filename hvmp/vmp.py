@@ -199,7 +199,8 @@ class VMP:
     def mean(self, z) -> torch.Tensor:
         """Mean trajectory ``h(z) + E[f(z)]``, shape (*B, n_z, n_dof)."""
         z = self.shape._phases(z)
-        return _interp(self.knot_z, self.knot_y, z) + self.shape.mean(z)
+        f = ProMP._decode_t(self.shape.basis(z), self.shape.mean_w)  # [*B, D, n_z]
+        return _interp_t(self.knot_z, self.knot_y, z, base=f).transpose(-1, -2)
 
     def cov(self, z, observation_noise: bool = True) -> torch.Tensor:
         """Covariance at phases ``z`` (all of it from ``f``; ``h`` is deterministic), (*B, n_z, n_dof, n_dof)."""
@@ -234,14 +235,10 @@ class VMP:
             With ``inside`` (*B,) and ``via_d2`` (*B, n_via) set.
         """
         z_via, y_via, cov_via = self.shape._via(z_via, y_via, cov_via)
-        d, n_via = self.n_dof, z_via.shape[-1]
         terms = self.shape._gain_terms(z_via)
-        phi, s = terms.phi, terms.s
-        f_mean = self.shape._decode(phi, self.shape.mean_w)  # [*B, V, D]
+        f_mean = terms.via_mean()  # [*B, V, D]
         h_via = _interp(self.knot_z, self.knot_y, z_via)
-        # the marginal covariance at each via point is a diagonal block of S = H Sigma_w H^T
-        blocks = s.reshape(*s.shape[:-2], n_via, d, n_via, d).diagonal(dim1=-4, dim2=-2)  # [*B, D, D, V]
-        cov = blocks.movedim(-1, -3) + self.shape.obs_cov
+        cov = terms.via_cov() + self.shape.obs_cov  # the nominal marginal at each via point
         if cov_via is not None:
             cov = cov + cov_via
         d2 = mahalanobis(y_via, h_via + f_mean, cov, squared=True)  # [*B, V]
@@ -261,19 +258,35 @@ class VMP:
         )
 
 
-def _interp(knot_z: torch.Tensor, knot_y: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
-    """Piecewise-linear interpolation as a sum of clamped ramps: no gather, batched, differentiable.
+def _interp_t(knot_z: torch.Tensor, knot_y: torch.Tensor, z: torch.Tensor, base=None) -> torch.Tensor:
+    """Piecewise-linear interpolation as a sum of clamped ramps, DoFs before phases: [*B', D, n_z].
 
-    ``h(z) = y_0 + sum_j (y_{j+1} - y_j) * clamp((z - z_j) / (z_{j+1} - z_j), 0, 1)``; a zero-length
-    segment becomes a step at its phase, so duplicated knots need no special case.
+    ``h(z) = y_0 + sum_j (y_{j+1} - y_j) * clamp((z - z_j) / (z_{j+1} - z_j), 0, 1)``. Bounded ramps, not
+    slopes: two knots 1e-6 apart in float32 stay exact at both phases, and a zero-length segment is simply a
+    step, so duplicated knots need no special case. No gather; batched; differentiable. ``base``
+    ([*B', D, n_z], e.g. the decoded f) is added in the same batched matmul.
 
-    knot_z [*B, M], knot_y [*B, M, D], z [*Bz, n_z] -> [*B', n_z, D]
+    knot_z [*B, M], knot_y [*B, M, D], z [*Bz, n_z]
     """
-    z0 = knot_z[..., :-1]
-    span = (knot_z[..., 1:] - z0).clamp_min(torch.finfo(knot_z.dtype).tiny ** 0.5)
-    ramp = ((z.unsqueeze(-1) - z0.unsqueeze(-2)) / span.unsqueeze(-2)).clamp(0.0, 1.0)  # [*, n_z, M-1]
-    steps = knot_y[..., 1:, :] - knot_y[..., :-1, :]  # [*B, M-1, D]
-    return knot_y[..., :1, :] + ramp @ steps
+    z0 = knot_z[..., :-1, None]  # [*B, M-1, 1]
+    inv = (knot_z[..., 1:, None] - z0).clamp_min(torch.finfo(knot_z.dtype).tiny ** 0.5).reciprocal()
+    ramp = (z.unsqueeze(-2) - z0) * inv  # [*B', M-1, n_z]
+    ramp = ramp.clamp(0.0, 1.0) if ramp.requires_grad else ramp.clamp_(0.0, 1.0)
+    steps = (knot_y[..., 1:, :] - knot_y[..., :-1, :]).transpose(-1, -2)  # [*B, D, M-1]
+    start = knot_y[..., 0, :, None]  # [*B, D, 1]
+    base = start if base is None else base + start
+    if base.dim() == 3 and steps.dim() == 3 and ramp.dim() == 3:
+        batch = torch.broadcast_shapes(base.shape[:1], steps.shape[:1], ramp.shape[:1])
+        out_shape = (batch[0], steps.shape[1], ramp.shape[2])
+        return torch.baddbmm(
+            base.expand(out_shape), steps.expand(batch[0], -1, -1), ramp.expand(batch[0], -1, -1)
+        )
+    return base + steps @ ramp
+
+
+def _interp(knot_z: torch.Tensor, knot_y: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
+    """``h`` at phases ``z``: [*B', n_z, D] (see :func:`_interp_t`)."""
+    return _interp_t(knot_z, knot_y, z).transpose(-1, -2)
 
 
 def _merge_knots(knot_z, knot_y, z_via, y_via):
