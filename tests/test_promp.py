@@ -1,0 +1,357 @@
+"""ProMP learning, decoding and Bayesian conditioning on via points (thesis section 2.1.2, eqs. 2.5-2.18)."""
+
+import pytest
+import torch
+
+import hvmp
+from hvmp import ProMP
+
+F64 = torch.float64
+Z = torch.linspace(0.0, 1.0, 41, dtype=F64)
+#: how close a conditioned mean must come to its via points: the solve carries a relative jitter of 1e-10
+#: (float64) / 1e-6 (float32) of the prior variance, times residuals of order one in canonical units
+VIA_TOL = {torch.float32: 1e-4, F64: 1e-8}
+
+
+def observation_matrix(phi, n_dof=2):
+    """``H`` of eq. 2.9 for via phases: ``H[(v, d), (e, k)] = delta_de phi[v, k]``, phi [V, K] -> [V*D, D*K]."""
+    n_via, k = phi.shape
+    eye = torch.eye(n_dof, dtype=phi.dtype)
+    return torch.einsum("vk,de->vdek", phi, eye).reshape(n_via * n_dof, n_dof * k)
+
+
+def dense_condition(promp, z_via, y_via, cov_via):
+    """eqs. 2.16-2.18 written out with dense matrices (the textbook form), for one set of via points."""
+    h = observation_matrix(promp.basis(z_via))
+    sigma, mu = promp.cov_w, promp.mean_w.reshape(-1)
+    gain = sigma @ h.T @ torch.linalg.inv(torch.block_diag(*cov_via) + h @ sigma @ h.T)  # L, eq. 2.18
+    mean = mu + gain @ (y_via.reshape(-1) - h @ mu)  # eq. 2.16
+    cov = sigma - gain @ h @ sigma  # eq. 2.17
+    return mean.reshape(promp.mean_w.shape), cov
+
+
+def separated_vias(batch, generator):
+    """Via phases [*batch, 2], one in (0.05, 0.45) and one in (0.55, 0.95): well apart, so exact via points
+    are reachable and conditioning is well posed."""
+    u = torch.rand(*batch, 2, dtype=F64, generator=generator)
+    return torch.stack([0.05 + 0.4 * u[..., 0], 0.55 + 0.4 * u[..., 1]], -1)
+
+
+def offsets(promp, z_via, scale, generator):
+    """Via positions: the prior mean plus ``scale`` prior standard deviations in random directions."""
+    std = promp.cov(z_via).diagonal(dim1=-2, dim2=-1).sqrt()
+    return promp.mean(z_via) + scale * std * torch.randn(std.shape, dtype=F64, generator=generator)
+
+
+# -- learning and decoding ------------------------------------------------------------------------------
+def test_from_demos_is_ridge_regression_then_sample_moments(demos, promp):
+    k, lam, reg = promp.basis.n_basis, 1e-6, 1e-4  # from_demos defaults
+    phi = promp.basis(demos.phases)  # [T, K]
+    # eq. 2.6 per demo and DoF, written out
+    w = torch.linalg.inv(phi.T @ phi + lam * torch.eye(k, dtype=F64)) @ phi.T @ demos.positions  # [N, K, D]
+    w = w.transpose(1, 2).reshape(demos.n_demos, -1)  # dof-major [N, D*K]
+    cov = torch.cov(w.T) + reg * torch.eye(2 * k, dtype=F64)
+    # the same regression solved two ways: agreement to ~1e-12 of weights of order one
+    torch.testing.assert_close(promp.mean_w, w.mean(0).reshape(2, k), atol=1e-10, rtol=0)
+    torch.testing.assert_close(promp.cov_w, cov, atol=1e-10, rtol=0)
+    resid = demos.positions - torch.einsum("tk,ndk->ntd", phi, w.reshape(-1, 2, k))
+    torch.testing.assert_close(promp.obs_cov, torch.diag(resid.square().mean((0, 1))), atol=1e-12, rtol=0)
+    assert promp.batch_shape == () and promp.dtype == F64 and promp.n_dof == 2
+
+
+def test_mean_reproduces_the_demonstration_mean(demos, promp):
+    # the mean weights decode to the mean of the per-demo fits, so its squared error, averaged over steps,
+    # is at most the average squared fit residual, trace(obs_cov) (Jensen); rounding aside
+    err = promp.mean(demos.phases) - demos.positions.mean(0)
+    assert float(err.square().sum(-1).mean()) <= float(promp.obs_cov.trace()) + 1e-12
+    # and 10 basis functions keep even the l-shape's corner within a tenth of the unit standard deviation
+    assert float(err.abs().max()) < 0.1
+
+
+def test_from_tensor_equals_from_demonstrations(demos, promp):
+    again = ProMP.from_demos(demos.positions, n_basis=promp.basis.n_basis)
+    assert torch.equal(again.mean_w, promp.mean_w) and torch.equal(again.cov_w, promp.cov_w)
+
+
+def test_marginal_is_eq_2_10(promp):
+    phi = promp.basis(Z)
+    for i in (0, 17, 40):
+        h = observation_matrix(phi[i : i + 1])  # [D, D*K]
+        torch.testing.assert_close(promp.mean(Z)[i], h @ promp.mean_w.reshape(-1), atol=1e-14, rtol=0)
+        cov = h @ promp.cov_w @ h.T
+        torch.testing.assert_close(promp.cov(Z, observation_noise=False)[i], cov, atol=1e-14, rtol=0)
+        torch.testing.assert_close(promp.cov(Z)[i], cov + promp.obs_cov, atol=1e-14, rtol=0)
+
+
+def test_sample_moments_match_mean_and_cov(promp):
+    gen = torch.Generator().manual_seed(0)
+    y = promp.sample(20000, Z[::8], generator=gen)  # [n, 6, 2]
+    assert y.shape == (20000, 6, 2) and y.dtype == F64
+    var = promp.cov(Z[::8], observation_noise=False)  # samples are noise-free mean functions
+    std = var.diagonal(dim1=-2, dim2=-1).sqrt()
+    # 20000 samples: the sample mean's standard error is std / 141; allow 5 of them
+    assert bool(((y.mean(0) - promp.mean(Z[::8])).abs() <= 5 * std / 141).all())
+    emp = torch.einsum("nzd,nze->zde", y - y.mean(0), y - y.mean(0)) / (20000 - 1)
+    # a variance estimate's relative standard error is sqrt(2 / n) = 1 %; allow 5 %
+    scale = std[..., :, None] * std[..., None, :]
+    assert bool(((emp - var).abs() <= 0.05 * scale).all())
+
+
+def test_sample_is_reproducible_with_a_generator(promp):
+    a = promp.sample(3, Z, generator=torch.Generator().manual_seed(7))
+    b = promp.sample(3, Z, generator=torch.Generator().manual_seed(7))
+    assert torch.equal(a, b)
+
+
+def test_mahalanobis_method_uses_the_marginal(promp):
+    z = torch.tensor([0.2, 0.6], dtype=F64)
+    y = promp.mean(z) + torch.tensor([[0.1, -0.2], [0.05, 0.3]], dtype=F64)
+    cov = promp.cov(z)
+    expected = torch.stack(
+        [(y - promp.mean(z))[i] @ torch.linalg.inv(cov[i]) @ (y - promp.mean(z))[i] for i in (0, 1)]
+    )
+    torch.testing.assert_close(promp.mahalanobis(z, y), expected, atol=1e-10, rtol=1e-10)
+    extra = 0.01 * torch.eye(2, dtype=F64).expand(2, 2, 2)
+    assert bool((promp.mahalanobis(z, y, cov_extra=extra) < promp.mahalanobis(z, y)).all())
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, F64])
+def test_to_converts_dtype(promp, dtype):
+    moved = promp.to(dtype=dtype)
+    assert moved.dtype == dtype and moved.mean(Z.to(dtype)).dtype == dtype
+    # float32 keeps ~7 digits of the weights
+    tol = 1e-6 if dtype == torch.float32 else 0
+    torch.testing.assert_close(moved.mean(Z.to(dtype)).double(), promp.mean(Z), atol=tol, rtol=tol)
+
+
+# -- conditioning ----------------------------------------------------------------------------------
+@pytest.mark.parametrize("dtype", [torch.float32, F64])
+@pytest.mark.parametrize("batch", [(), (5,), (100,)])  # (100,): large enough for the unrolled solver
+def test_conditioned_mean_passes_through_vias_and_cov_collapses(promp, dtype, batch):
+    gen = torch.Generator().manual_seed(1)
+    z_via = separated_vias(batch, gen)
+    y_via = offsets(promp, z_via, 2.0, gen)
+    model = promp.to(dtype=dtype)
+    cond = model.condition(z_via.to(dtype), y_via.to(dtype))
+    assert cond.batch_shape == batch and cond.dtype == dtype
+    err = (cond.mean(z_via.to(dtype)) - y_via.to(dtype)).abs().max()
+    assert err <= VIA_TOL[dtype]
+    prior = promp.cov(z_via, observation_noise=False).diagonal(dim1=-2, dim2=-1)
+    post = cond.cov(z_via.to(dtype), observation_noise=False).diagonal(dim1=-2, dim2=-1).double()
+    # an exact via point leaves only the jitter's share of the prior variance (1e-10 / 1e-6) plus rounding
+    assert bool((post.abs() <= {torch.float32: 1e-5, F64: 1e-8}[dtype] * prior).all())
+    # with observation noise the marginal there is back to Sigma_y (eq. 2.10)
+    torch.testing.assert_close(
+        cond.cov(z_via.to(dtype))[..., 0, :, :].double(),
+        promp.obs_cov.expand(*batch, 2, 2),
+        atol=1e-5 * float(prior.max()),
+        rtol=0,
+    )
+
+
+def test_condition_matches_dense_equations(promp):
+    z_via = torch.tensor([0.25, 0.7], dtype=F64)
+    y_via = promp.mean(z_via) + torch.tensor([[0.2, -0.1], [-0.15, 0.3]], dtype=F64)
+    cov_via = torch.stack(
+        [0.01 * torch.eye(2, dtype=F64), torch.tensor([[0.02, 0.005], [0.005, 0.01]], dtype=F64)]
+    )
+    cond = promp.condition(z_via, y_via, cov_via)
+    mean_w, cov_w = dense_condition(promp, z_via, y_via, cov_via)
+    # factored vs dense algebra in float64; the 1e-10 relative jitter is negligible next to cov_via = 1e-2
+    torch.testing.assert_close(cond.mean_w, mean_w, atol=1e-9, rtol=0)
+    torch.testing.assert_close(cond.cov_w, cov_w, atol=1e-9, rtol=0)
+    torch.testing.assert_close(cond.cov_w, cond.cov_w.T, atol=0, rtol=0)
+    assert float(torch.linalg.eigvalsh(cond.cov_w).min()) > -1e-12
+
+
+def test_shared_cov_via_broadcasts_over_via_points(promp):
+    z_via = torch.tensor([0.25, 0.7], dtype=F64)
+    y_via = promp.mean(z_via) + 0.1
+    cov = 0.01 * torch.eye(2, dtype=F64)
+    a = promp.condition(z_via, y_via, cov)
+    b = promp.condition(z_via, y_via, cov.expand(2, 2, 2))
+    torch.testing.assert_close(a.mean(Z), b.mean(Z), atol=1e-15, rtol=0)
+
+
+@pytest.mark.parametrize("cov_via_std", [None, 0.05])
+def test_condition_agrees_with_regression_on_prior_samples(promp, cov_via_std):
+    """Monte-Carlo: the empirical conditional Gaussian of 200k prior draws (a linear regression of the
+    trajectory at test phases on the observed via values) equals condition(), whatever the basis."""
+    n = 200_000
+    gen = torch.Generator().manual_seed(0)
+    chol = torch.linalg.cholesky(promp.cov_w)
+    w = promp.mean_w.reshape(-1) + torch.randn(n, promp.n_weights, dtype=F64, generator=gen) @ chol.T
+    z_via, z_test = torch.tensor([0.3, 0.7], dtype=F64), torch.tensor([0.1, 0.5, 0.9], dtype=F64)
+    y = torch.einsum("zk,ndk->nzd", promp.basis(torch.cat([z_via, z_test])), w.reshape(n, 2, -1))
+    obs, target = y[:, :2].reshape(n, 4), y[:, 2:].reshape(n, 6)
+    cov_via = None
+    if cov_via_std is not None:
+        cov_via = cov_via_std**2 * torch.eye(2, dtype=F64).expand(2, 2, 2)
+        obs = obs + cov_via_std * torch.randn(n, 4, dtype=F64, generator=gen)
+    y_via = promp.mean(z_via) + torch.tensor([[0.2, -0.1], [0.1, 0.15]], dtype=F64)
+
+    centered = torch.cat([obs, target], 1) - torch.cat([obs, target], 1).mean(0)
+    c = centered.T @ centered / (n - 1)
+    c_oo, c_to, c_tt = c[:4, :4], c[4:, :4], c[4:, 4:]
+    gain = c_to @ torch.linalg.inv(c_oo)  # least-squares regression coefficients of target on obs
+    residual = y_via.reshape(-1) - obs.mean(0)
+    mc_mean = target.mean(0) + gain @ residual
+    mc_cov = c_tt - gain @ c_to.T
+
+    cond = promp.condition(z_via, y_via, cov_via)
+    mean = cond.mean(z_test).reshape(6)
+    cov = torch.block_diag(*cond.cov(z_test, observation_noise=False))  # the per-phase blocks of mc_cov
+    mask = torch.block_diag(*torch.ones(3, 2, 2, dtype=torch.bool))
+    # standard errors of a regression on n samples: mean sqrt(P_ii (1 + d2) / n) with d2 the via
+    # residual's squared Mahalanobis distance, covariance sqrt((P_ii P_jj + P_ij^2) / n); allow 6 of them
+    d2 = residual @ torch.linalg.solve(c_oo, residual)
+    p = cov.diagonal()
+    assert bool(((mc_mean - mean).abs() <= 6 * (p * (1 + d2) / n).sqrt()).all())
+    se_cov = ((p[:, None] * p[None, :] + cov.square()) / n).sqrt()
+    assert bool(((mc_cov - cov).abs()[mask] <= 6 * se_cov[mask]).all())
+
+
+def test_sequential_conditioning_equals_joint(promp):
+    # Bayes' rule: conditioning on one via point, then the other, is conditioning on both at once
+    z_via = torch.tensor([0.2, 0.65], dtype=F64)
+    y_via = promp.mean(z_via) + torch.tensor([[0.1, 0.2], [-0.2, 0.05]], dtype=F64)
+    cov_via = 1e-3 * torch.eye(2, dtype=F64).expand(2, 2, 2)
+    joint = promp.condition(z_via, y_via, cov_via)
+    seq = promp.condition(z_via[:1], y_via[:1], cov_via[:1]).condition(z_via[1:], y_via[1:], cov_via[1:])
+    # float64; the jitters (1e-10 of the prior vs posterior variance) differ by far less than cov_via
+    torch.testing.assert_close(seq.mean(Z), joint.mean(Z), atol=1e-9, rtol=0)
+    torch.testing.assert_close(seq.cov(Z), joint.cov(Z), atol=1e-9, rtol=0)
+    torch.testing.assert_close(seq.cov_w, joint.cov_w, atol=1e-9, rtol=0)
+
+
+def test_factored_prior_equals_dense_prior(promp):
+    # from_demos keeps Sigma_w = F F^T + lam I factored; a ProMP built from the dense matrix must agree
+    dense = ProMP(promp.basis, promp.mean_w, promp.cov_w, promp.obs_cov)
+    gen = torch.Generator().manual_seed(3)
+    for batch in [(), (70,)]:
+        z_via = separated_vias(batch, gen)
+        y_via = offsets(promp, z_via, 1.5, gen)
+        a, b = promp.condition(z_via, y_via), dense.condition(z_via, y_via)
+        # two exact algebraic routes in float64; the exact via points amplify rounding by 1 / jitter
+        torch.testing.assert_close(a.mean(Z), b.mean(Z), atol=1e-8, rtol=0)
+        torch.testing.assert_close(a.cov(Z), b.cov(Z), atol=1e-8, rtol=0)
+
+
+# -- batching -----------------------------------------------------------------------------------------
+def test_batched_conditioning_equals_separate_calls(promp):
+    gen = torch.Generator().manual_seed(2)
+    b = 80  # >= 64: the batched call takes the unrolled solver, the separate calls LAPACK
+    z_via = separated_vias((b,), gen)
+    y_via = offsets(promp, z_via, 2.0, gen)
+    cov_via = 1e-4 * torch.eye(2, dtype=F64).expand(b, 2, 2, 2)
+    batched = promp.condition(z_via, y_via, cov_via)
+    for i in range(0, b, 7):
+        single = promp.condition(z_via[i], y_via[i], cov_via[i])
+        # same math, different solvers, float64
+        torch.testing.assert_close(batched.mean(Z)[i], single.mean(Z), atol=1e-10, rtol=0)
+        torch.testing.assert_close(batched.cov(Z)[i], single.cov(Z), atol=1e-10, rtol=0)
+        torch.testing.assert_close(batched[i].mean(Z), single.mean(Z), atol=1e-10, rtol=0)
+
+
+def test_leading_batch_dims(promp):
+    gen = torch.Generator().manual_seed(4)
+    z_via = separated_vias((3, 4), gen)
+    y_via = offsets(promp, z_via, 1.0, gen)
+    cond = promp.condition(z_via, y_via)
+    flat = promp.condition(z_via.reshape(12, 2), y_via.reshape(12, 2, 2))
+    assert cond.batch_shape == (3, 4)
+    assert cond.mean(Z).shape == (3, 4, 41, 2) and cond.cov(Z).shape == (3, 4, 41, 2, 2)
+    assert cond.sample(5, Z).shape == (5, 3, 4, 41, 2)
+    torch.testing.assert_close(cond.mean(Z).reshape(12, 41, 2), flat.mean(Z), atol=1e-12, rtol=0)
+    torch.testing.assert_close(cond[2, 1].mean(Z), flat[9].mean(Z), atol=1e-12, rtol=0)
+    # a phase grid per batch element, [*B, n_z]
+    grid = torch.rand(3, 4, 6, dtype=F64, generator=gen)
+    per_element = cond.mean(grid)
+    assert per_element.shape == (3, 4, 6, 2)
+    torch.testing.assert_close(per_element[1, 3], cond[1, 3].mean(grid[1, 3]), atol=1e-12, rtol=0)
+
+
+def test_conditioned_samples_pass_through_exact_vias(promp):
+    z_via = torch.tensor([[0.3, 0.8], [0.2, 0.5]], dtype=F64)
+    y_via = promp.mean(z_via) + 0.2
+    y = promp.condition(z_via, y_via).sample(50, z_via, generator=torch.Generator().manual_seed(0))
+    assert y.shape == (50, 2, 2, 2)
+    # sample spread there is sqrt(jitter) ~ 1e-5 of the prior standard deviation (~0.2)
+    assert float((y - y_via).abs().max()) < 1e-4
+
+
+# -- gradients ------------------------------------------------------------------------------------
+def test_gradcheck_conditioned_mean_wrt_vias(promp):
+    z_test = torch.tensor([0.1, 0.45, 0.9], dtype=F64)
+
+    def mean(z_via, y_via):
+        return promp.condition(z_via, y_via).mean(z_test)
+
+    z_via = torch.tensor([[0.3, 0.7], [0.25, 0.6]], dtype=F64, requires_grad=True)
+    y_via = (promp.mean(z_via.detach()) + 0.3).requires_grad_()
+    assert torch.autograd.gradcheck(mean, (z_via, y_via))
+
+
+def test_unrolled_solver_gradients_equal_lapack_gradients(promp):
+    gen = torch.Generator().manual_seed(5)
+    z_via = separated_vias((64,), gen).requires_grad_()
+    y_via = offsets(promp, z_via.detach(), 1.0, gen).requires_grad_()
+    weights = torch.randn(41, 2, dtype=F64, generator=gen)
+    grads = torch.autograd.grad((promp.condition(z_via, y_via).mean(Z) * weights).sum(), (z_via, y_via))
+    for i in (0, 31, 63):
+        zi, yi = z_via[i].detach().requires_grad_(), y_via[i].detach().requires_grad_()
+        single = torch.autograd.grad((promp.condition(zi, yi).mean(Z) * weights).sum(), (zi, yi))
+        # the two solvers differentiate the same function; float64
+        torch.testing.assert_close(grads[0][i], single[0], atol=1e-8, rtol=1e-8)
+        torch.testing.assert_close(grads[1][i], single[1], atol=1e-8, rtol=1e-8)
+
+
+# -- hard but valid via points (issue section 3) --------------------------------------------------------
+@pytest.mark.parametrize("dtype", [torch.float32, F64])
+@pytest.mark.parametrize("batch", [(), (100,)])
+def test_vias_at_start_and_goal(promp, dtype, batch):
+    # the environment's first step conditions on the start position at z = 0
+    model = promp.to(dtype=dtype)
+    z_via = torch.tensor([0.0, 1.0], dtype=dtype).expand(*batch, 2)
+    y_via = model.mean(z_via) + torch.tensor([[0.3, -0.2], [-0.1, 0.25]], dtype=dtype)
+    cond = model.condition(z_via, y_via)
+    assert bool(torch.isfinite(cond.mean(Z.to(dtype))).all() and torch.isfinite(cond.cov(Z.to(dtype))).all())
+    assert float((cond.mean(z_via) - y_via).abs().max()) <= VIA_TOL[dtype]
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, F64])
+@pytest.mark.parametrize("batch", [(), (100,)])
+def test_two_vias_at_nearly_the_same_phase(promp, dtype, batch):
+    model = promp.to(dtype=dtype)
+    z_via = torch.tensor([0.4, 0.4 + 1e-6], dtype=dtype).expand(*batch, 2)
+    # consistent targets (the same offset from the mean at both phases) are reachable
+    y_via = model.mean(z_via) + torch.tensor([0.2, -0.3], dtype=dtype)
+    cond = model.condition(z_via, y_via)
+    assert bool(torch.isfinite(cond.mean(Z.to(dtype))).all() and torch.isfinite(cond.cov(Z.to(dtype))).all())
+    # the nearly singular pair amplifies rounding by up to 1 / jitter: measured 2e-7 (float64), 5e-6 (float32)
+    assert float((cond.mean(z_via) - y_via).abs().max()) <= {torch.float32: 1e-4, F64: 1e-5}[dtype]
+    # conflicting targets 1e-6 apart cannot both be met exactly; the jitter keeps the solve regular, so the
+    # answer is finite (though large: an exact ProMP needs a huge slope between them)
+    clash = model.condition(z_via, y_via + torch.tensor([[0.0, 0.0], [0.5, 0.5]], dtype=dtype))
+    assert bool(
+        torch.isfinite(clash.mean(Z.to(dtype))).all() and torch.isfinite(clash.cov(Z.to(dtype))).all()
+    )
+
+
+@pytest.mark.parametrize("batch", [(), (100,)])
+def test_far_via_point_float32_is_finite(promp, batch):
+    model = promp.to(dtype=torch.float32)
+    z_via = torch.tensor([0.5], dtype=torch.float32).expand(*batch, 1)
+    std = model.cov(z_via).diagonal(dim1=-2, dim2=-1).sqrt()
+    y_via = model.mean(z_via) + 10.0 * std  # 10 standard deviations away
+    cond = model.condition(z_via, y_via)
+    z = Z.to(torch.float32)
+    assert bool(torch.isfinite(cond.mean(z)).all() and torch.isfinite(cond.cov(z)).all())
+    assert bool(torch.isfinite(cond.sample(4, z, generator=torch.Generator().manual_seed(0))).all())
+    # float32 relative to the via point's magnitude
+    assert float((cond.mean(z_via) - y_via).abs().max()) <= 1e-4 * (1 + float(y_via.abs().max()))
+
+
+def test_repr_names_batch_and_dtype(promp):
+    text = repr(promp.condition(torch.rand(3, 1, dtype=F64), torch.zeros(3, 1, 2, dtype=F64)))
+    assert "batch_shape=(3,)" in text and "float64" in text and isinstance(promp, hvmp.ProMP)
