@@ -555,8 +555,9 @@ def plot_via(
 ) -> Axes:
     """Via points as pink circles; with ``nominal`` and ``z_via``, the nominal confidence ellipse at each.
 
-    The legend then says whether each via point lies inside that ellipse (squared Mahalanobis distance at
-    most the chi-square quantile of ``confidence``), the test a VMP's conditioning branches on.
+    The legend then gives each via point's squared Mahalanobis distance ``d²`` from the nominal marginal and
+    whether it lies inside that ellipse (``d²`` at most the chi-square quantile of ``confidence``, 5.99 for
+    0.95), the test a VMP's conditioning branches on.
 
     Parameters
     ----------
@@ -568,7 +569,8 @@ def plot_via(
     """
     ax = _new_axes(ax)
     y = _numpy(y_via).reshape(-1, 2)
-    inside = [None] * len(y)
+    labels = ["via point"] * len(y)
+    outside = [False] * len(y)
     if nominal is not None:
         if z_via is None:
             raise ValueError("z_via is needed to draw the confidence ellipses of nominal")
@@ -577,8 +579,10 @@ def plot_via(
         mean, cov = _moments(nominal, z)
         with torch.no_grad():
             d2 = _numpy(nominal.mahalanobis(z, y_t))
-        threshold = chi2_quantile(confidence, 2)
-        inside = list(d2 <= threshold)
+        outside = list(d2 > chi2_quantile(confidence, 2))
+        labels = [
+            f"via point (d² = {d:.1f}, {'outside' if out else 'inside'})" for d, out in zip(d2, outside)
+        ]
         for i in range(len(z)):
             confidence_ellipse(
                 mean[i],
@@ -587,18 +591,17 @@ def plot_via(
                 confidence=confidence,
                 label=f"nominal {confidence:.0%} ellipse at via phase",
             )
-    for point, ok in zip(y, inside):
-        where = "" if ok is None else (" (inside)" if ok else " (outside)")
+    for point, label, out in zip(y, labels, outside):
         ax.plot(
             *point,
             ls="none",
             marker="o",
             ms=9,
             color=COLORS["via"],
-            mec=COLORS["via_outside"] if ok is False else "white",
+            mec=COLORS["via_outside"] if out else "white",
             mew=1.5,
             zorder=_Z_MARKER,
-            label=f"via point{where}",
+            label=label,
         )
     _task_axes(ax)
     if show_legend:
@@ -854,6 +857,8 @@ def plot_vmp_parts(conditioned: VMP, demos, axes=None, *, n_std: float = 2.0) ->
     ax_f.plot(*f_via.T, ls="none", marker="o", ms=8, color=COLORS["via"], mec="white", zorder=_Z_MARKER,
               label="f at the via phase")  # fmt: skip
     ax_f.set_title("shape term f = y − h")
+    # f is narrow next to the whole motion: widen its limits, not its box, so both panels keep their size
+    ax_f.set_aspect("equal", adjustable="datalim")
 
     plot_demos(pos, ax_h, mean=False, show_legend=False)
     ax_h.plot(*h_nominal.T, color=COLORS["demo_mean"], lw=2.0, zorder=_Z_MEAN, label="nominal h")

@@ -203,13 +203,13 @@ def test_plot_via_judges_each_point_against_the_nominal_ellipse(promp, via):
     z = torch.tensor([0.5, 0.5])
     ax = hp.plot_via(y, z_via=z, nominal=promp)
     assert len(ax.patches) == 2
-    assert legend_texts(ax) == [
-        "nominal 95% ellipse at via phase",
-        "via point (inside)",
-        "via point (outside)",
-    ]
     d2 = promp.mahalanobis(z, y)
     assert float(d2[0]) < CHI2_95_2D < float(d2[1])
+    assert legend_texts(ax) == [
+        "nominal 95% ellipse at via phase",
+        f"via point (d² = {float(d2[0]):.1f}, inside)",
+        f"via point (d² = {float(d2[1]):.1f}, outside)",
+    ]
     with pytest.raises(ValueError, match="z_via is needed"):
         hp.plot_via(y, nominal=promp)
 
@@ -220,7 +220,7 @@ def test_compare_promp_vmp_far_via_bends_h(demos, promp, vmp, via):
     assert_image(fig, 1000, 460)
     assert [ax.get_title() for ax in axes] == ["ProMP", "VMP: h bent, f keeps its shape"]
     assert axes[0].get_xlim() == axes[1].get_xlim() and axes[0].get_ylim() == axes[1].get_ylim()
-    assert "via point (outside)" in legend_texts(fig)
+    assert any(text.endswith(", outside)") for text in legend_texts(fig))
     # each panel's dashed mean passes through the via point
     for ax in axes:
         dashed = next(line for line in ax.lines if line.get_linestyle() == "--")
@@ -231,7 +231,7 @@ def test_compare_promp_vmp_far_via_bends_h(demos, promp, vmp, via):
 def test_compare_promp_vmp_near_via_conditions_f(demos, via):
     axes = hp.compare_promp_vmp(demos, [0.5], via["near"].tolist())
     assert axes[1].get_title() == "VMP: f conditioned"
-    assert "via point (inside)" in legend_texts(axes[0].figure)
+    assert any(text.endswith(", inside)") for text in legend_texts(axes[0].figure))
 
 
 def test_plot_vmp_parts_shows_bent_h_through_its_knots(demos, vmp, via):
