@@ -341,7 +341,8 @@ def task_band(
     reach = n_std * np.sqrt(np.diagonal(cov, axis1=-2, axis2=-1)) + cell  # half-extent of each ellipse's box
     first = np.floor((mean - reach - lo) / cell).astype(int).clip(0)
     last = np.ceil((mean + reach - lo) / cell).astype(int) + 1
-    d2 = np.full((len(ys), len(xs)), np.inf)
+    # cells outside every ellipse's box keep a finite "outside" value, which contouring handles cleanly
+    d2 = np.full((len(ys), len(xs)), 2.0 * n_std**2)
     # each ellipse only touches the cells of its bounding box: O(ellipse area), not O(grid) per phase
     for m, p, (j0, i0), (j1, i1) in zip(mean, precision, first, last):
         dx, dy = xs[None, j0:j1] - m[0], ys[i0:i1, None] - m[1]
