@@ -633,9 +633,9 @@ def compare_promp_vmp(
     axes : ndarray of Axes, shape (2,)
     """
     pos = torch.as_tensor(_positions(demos), dtype=torch.get_default_dtype())
+    axes = _new_grid(axes, 1, 2, (10.0, 4.6)).reshape(-1)
     promp = ProMP.from_demos(pos) if promp is None else _single(promp)
     vmp = VMP.from_demos(pos) if vmp is None else _single(vmp)
-    axes = _new_grid(axes, 1, 2, (10.0, 4.6)).reshape(-1)
     z, y = _via_arrays(vmp, z_via, y_via)
     for ax, mp in zip(axes, (promp, vmp)):
         cond = mp.condition(z, y)
@@ -698,11 +698,8 @@ def plot_dofs(
     """
     mp = _single(mp)
     d = mp.n_dof
-    names = (
-        list(dof_names)
-        if dof_names is not None
-        else (list("xyz")[:d] if d <= 3 else [f"q{i + 1}" for i in range(d)])
-    )
+    default_names = list("xyz")[:d] if d <= 3 else [f"q{i + 1}" for i in range(d)]
+    names = default_names if dof_names is None else list(dof_names)
     if len(names) != d:
         raise ValueError(f"dof_names must name {d} DoF, got {len(names)}")
     axes = _new_grid(axes, 1, d, (4.2 * d, 3.2)).reshape(-1)
@@ -714,7 +711,7 @@ def plot_dofs(
             raise ValueError(f"demos have {pos.shape[-1]} DoF but mp has {d}")
         steps = _thin(pos.shape[1], 300)
         phase = np.linspace(0.0, 1.0, pos.shape[1])[steps]
-        for ax, dof in zip(axes, range(d)):
+        for dof, ax in enumerate(axes):
             for i, demo in enumerate(pos[:, steps, dof]):
                 ax.plot(
                     phase,
@@ -731,7 +728,7 @@ def plot_dofs(
         mean, cov = _moments(prim, z)
         std = np.sqrt(np.clip(np.diagonal(cov, axis1=-2, axis2=-1), 0.0, None))
         color, band_color, linestyle, name = _ROLES[role]
-        for ax, dof in zip(axes, range(d)):
+        for dof, ax in enumerate(axes):
             line_band(
                 zs,
                 mean[:, dof],
@@ -747,7 +744,7 @@ def plot_dofs(
         if z_via is None:
             raise ValueError("z_via is needed to place y_via on the phase axis")
         zv, yv = (_numpy(a) for a in _via_arrays(mp, z_via, y_via))
-        for ax, dof in zip(axes, range(d)):
+        for dof, ax in enumerate(axes):
             ax.plot(
                 zv,
                 yv[:, dof],
@@ -778,15 +775,21 @@ def compare_dofs(
     while VMP's f stays at the demonstrated shape (only its variance shrinks). The bottom row shows ``f``
     alone, the demonstrations minus the nominal elementary trajectory ``h``, as the thesis does.
 
+    Parameters
+    ----------
+    demos, z_via, y_via, promp, vmp, n_std
+        As for :func:`compare_promp_vmp`.
+    axes : 2 x n_dof Axes, optional
+
     Returns
     -------
     axes : ndarray of Axes, shape (2, n_dof)
     """
     pos = torch.as_tensor(_positions(demos), dtype=torch.get_default_dtype())
+    d = pos.shape[-1]
+    axes = _new_grid(axes, 2, d, (4.2 * d, 6.0))
     promp = ProMP.from_demos(pos) if promp is None else _single(promp)
     vmp = VMP.from_demos(pos) if vmp is None else _single(vmp)
-    d = vmp.n_dof
-    axes = _new_grid(axes, 2, d, (4.2 * d, 6.0))
     z, y = _via_arrays(vmp, z_via, y_via)
     phases = torch.linspace(0.0, 1.0, pos.shape[1], dtype=vmp.dtype, device=vmp.device)
     with torch.no_grad():
