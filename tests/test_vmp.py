@@ -174,6 +174,13 @@ def test_leading_batch_dims(vmp):
     torch.testing.assert_close(cond.mean(Z).reshape(12, 101, 2), flat.mean(Z), atol=1e-12, rtol=0)
     torch.testing.assert_close(cond[1, 2].mean(Z), flat[6].mean(Z), atol=1e-12, rtol=0)
     assert bool(cond.inside[0, 0]) and not bool(cond.inside[2, 3])
+    # a phase grid per batch element, [*B, n_z]
+    grid = torch.rand(3, 4, 6, dtype=F64, generator=torch.Generator().manual_seed(0))
+    assert cond.mean(grid).shape == (3, 4, 6, 2)
+    torch.testing.assert_close(cond.mean(grid)[2, 3], cond[2, 3].mean(grid[2, 3]), atol=1e-12, rtol=0)
+    torch.testing.assert_close(
+        cond.elementary(grid)[0, 1], cond[0, 1].elementary(grid[0, 1]), atol=1e-12, rtol=0
+    )
 
 
 def test_sequential_conditioning_keeps_earlier_via_points(vmp):
