@@ -1,0 +1,13 @@
+"""Environments of HVMP: the via-point semi-MDP (thesis sections 3.1, 3.2, 4.1).
+
+:class:`ViaPointEnv` is a batched TorchRL environment; :func:`make_env` builds it from names;
+:class:`ViaPointGymEnv` is the same task as a single-episode ``gymnasium.Env``, registered as
+``"hvmp/ViaPoint-v0"`` on import. Builds on :mod:`hvmp`; never imports the trainers.
+"""
+
+from envs.gym import ENV_ID, ViaPointGymEnv, register
+from envs.viapoint import OBSERVATION_LAYOUT, ViaPointConfig, ViaPointEnv, make_env
+
+register()
+
+__all__ = ["ENV_ID", "OBSERVATION_LAYOUT", "ViaPointConfig", "ViaPointEnv", "ViaPointGymEnv", "make_env"]

@@ -1,0 +1,103 @@
+"""A gymnasium view of the via-point task: one episode at a time, for stable-baselines3 and similar libraries.
+
+The view owns a :class:`~envs.viapoint.ViaPointEnv` with a batch of one and drives its dynamics directly
+(``_reset_state``, ``_advance``), skipping TensorDict construction: the task is the same code, only the
+calling convention differs. Registered as ``"hvmp/ViaPoint-v0"`` when :mod:`envs` is imported:
+
+>>> import gymnasium, envs
+>>> env = gymnasium.make("hvmp/ViaPoint-v0", dataset="angle", mp="vmp", phase="relu")
+>>> obs, info = env.reset(seed=0)
+>>> obs.shape
+(10,)
+"""
+
+from __future__ import annotations
+
+from typing import ClassVar
+
+import gymnasium
+import numpy as np
+import torch
+from gymnasium import spaces
+
+from envs.viapoint import OBSERVATION_LAYOUT, TERM_KEYS, make_env
+
+__all__ = ["ENV_ID", "ViaPointGymEnv", "register"]
+
+#: the gymnasium id of :class:`ViaPointGymEnv`
+ENV_ID = "hvmp/ViaPoint-v0"
+
+
+class ViaPointGymEnv(gymnasium.Env):
+    """The via-point task as a ``gymnasium.Env`` over a single episode.
+
+    Takes the keywords of :func:`envs.make_env` except ``num_envs`` (always one). Observations are float32
+    ``(10,)`` arrays laid out as :data:`envs.viapoint.OBSERVATION_LAYOUT`, actions float32 ``(4,)`` in [-1, 1].
+    ``info`` holds the unweighted reward terms (``r_sim``, ``r_col``, ``r_goal``, ``r_speed``), ``success``,
+    ``collision``, ``n_via`` and ``dt``, as in the TorchRL environment.
+
+    Parameters
+    ----------
+    dataset, mp, phase, device, seed, n_basis, **overrides
+        As in :func:`envs.make_env`. ``seed`` seeds the first episode; ``reset(seed=...)`` reseeds.
+    """
+
+    metadata: ClassVar[dict] = {"render_modes": []}
+
+    def __init__(
+        self,
+        dataset="angle",
+        mp="vmp",
+        phase="relu",
+        device="cpu",
+        seed: int | None = None,
+        n_basis: int = 20,
+        **overrides,
+    ):
+        if "num_envs" in overrides:
+            raise ValueError(
+                "ViaPointGymEnv runs one episode at a time; use envs.make_env(num_envs=N) for batches"
+            )
+        self.env = make_env(
+            dataset, mp, phase, num_envs=1, device=device, seed=seed, n_basis=n_basis, **overrides
+        )
+        self.render_mode = None
+        self.action_space = spaces.Box(-1.0, 1.0, shape=(4,), dtype=np.float32)
+        # positions can leave the arena by the step that ends the episode, and times are unbounded for slow
+        # speeds, so only the phase has natural bounds
+        low = np.full(len(OBSERVATION_LAYOUT), -np.inf, dtype=np.float32)
+        high = np.full(len(OBSERVATION_LAYOUT), np.inf, dtype=np.float32)
+        low[OBSERVATION_LAYOUT.index("z")], high[OBSERVATION_LAYOUT.index("z")] = 0.0, 1.0
+        self.observation_space = spaces.Box(low, high, dtype=np.float32)
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        if seed is not None:
+            self.env.set_seed(seed)
+        self.env._reset_state(None)
+        return self._observation(), {}
+
+    def step(self, action):
+        action = np.asarray(action, dtype=np.float32)
+        if action.shape != (4,):
+            raise ValueError(f"action must have shape (4,), got {action.shape}")
+        self.env._advance(self.env._check_action(torch.from_numpy(action)[None]))
+        s = self.env._s
+        # one transfer for every scalar; .tolist() gives fresh Python numbers, never views of the state
+        scalars = torch.stack([s[key][0].to(torch.float64) for key in ("reward", *TERM_KEYS, "dt")]).tolist()
+        flags = torch.stack(
+            [s[key][0] for key in ("terminated", "truncated", "success", "collision")]
+        ).tolist()
+        terminated, truncated, success, collision = flags
+        info = dict(zip(TERM_KEYS, scalars[1:5]))
+        info.update(success=success, collision=collision, n_via=int(s["n_via"][0]), dt=scalars[5])
+        return self._observation(), scalars[0], terminated, truncated, info
+
+    def _observation(self) -> np.ndarray:
+        return self.env._observation()[0].cpu().numpy().copy()
+
+
+def register() -> None:
+    """Register :data:`ENV_ID` with gymnasium (idempotent)."""
+    if ENV_ID not in gymnasium.registry:
+        gymnasium.register(ENV_ID, entry_point="envs.gym:ViaPointGymEnv")

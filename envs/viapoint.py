@@ -1,0 +1,675 @@
+"""The upper level of HVMP as a batched TorchRL environment: a semi-MDP whose actions are via points.
+
+Everything happens in canonical space, the demonstrations standardized to zero mean and unit variance
+(thesis section 3.1). A particle starts near the demonstrations' mean start; an elliptic obstacle spawns inside
+a box over the middle of the demonstrations and drifts with a constant velocity; the arena is the
+demonstrations' bounding box plus a margin (Figure 4.2). Each action is one *macro step*: the next via point's
+shift from the nominal mean, the time until it is reached and the phase speed on the way. The lower layer, a
+ProMP or VMP learned from the demonstrations, is conditioned on the particle's position and the via point, and
+the particle follows the conditioned mean through ``n_samples`` points of the segment, each checked for
+collisions against the arena and against the obstacle at that instant.
+
+The lower layer (:class:`hvmp.ProMP` or :class:`hvmp.VMP`) and the phase (:mod:`hvmp.phase`) are injected:
+every MP x phase combination of the thesis is this one class with different parts. :func:`make_env` builds
+them by name. docs/environment.md describes the task, the reward and the calibration of the defaults.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Sequence
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Bounded, Categorical, Composite, Unbounded
+from torchrl.envs import EnvBase
+
+import hvmp
+from hvmp.data import Demonstrations
+from hvmp.phase import Phase
+
+__all__ = ["OBSERVATION_LAYOUT", "ViaPointConfig", "ViaPointEnv", "make_env"]
+
+#: what each column of ``"observation"`` holds (positions in canonical units, times in demo durations)
+OBSERVATION_LAYOUT = (
+    "robot_x",
+    "robot_y",
+    "t",  # time since the episode started
+    "z",  # phase, 0 = start, 1 = goal
+    "t0",  # phase offset: z = psi(alpha (t - t0)), eqs. 3.13-3.18
+    "alpha_ratio",  # current phase speed / alpha_standard (1 for the linear phase)
+    "obstacle_x",  # obstacle centre at time t
+    "obstacle_y",
+    "obstacle_vx",  # its constant velocity
+    "obstacle_vy",
+)
+
+#: phases at which the nominal mean and covariance are tabulated (spacing 2.5e-4)
+NOMINAL_TABLE_SIZE = 4001
+
+#: per-step quantities written next to ``"observation"``, so collectors carry them and trainers can log them
+TERM_KEYS = ("r_sim", "r_col", "r_goal", "r_speed")
+
+
+def _pair(value, name: str) -> tuple[float, float]:
+    try:
+        lo, hi = (float(v) for v in value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a pair of numbers, got {value!r}") from None
+    if not (math.isfinite(lo) and math.isfinite(hi)):
+        raise ValueError(f"{name} must be finite, got {value!r}")
+    return lo, hi
+
+
+@dataclasses.dataclass(frozen=True)
+class ViaPointConfig:
+    """Geometry, action mapping and reward of the via-point task; every length is in canonical units (the
+    demonstrations' standard deviation), every time in demonstration durations.
+
+    The defaults are calibrated so that following the nominal motion (the zero action) collides in most
+    episodes (docs/environment.md reports the rates). Invalid values raise ``ValueError`` naming the field.
+    """
+
+    # -- start and arena ---------------------------------------------------------------------------
+    #: the particle starts uniformly inside a disc of this radius around the demonstrations' mean start
+    start_radius: float = 0.1
+    #: the arena is the demonstrations' bounding box grown by this margin; leaving it is a collision
+    arena_margin: float = 0.5
+
+    # -- obstacle ------------------------------------------------------------------------------------
+    #: semi-axes (x, y) of the axis-aligned elliptic obstacle
+    obstacle_radii: tuple[float, float] = (0.5, 0.4)
+    #: the spawn box is the bounding box of the mean demonstration between these phases ...
+    obstacle_box_phases: tuple[float, float] = (0.45, 0.55)
+    #: ... grown by this margin
+    obstacle_box_margin: float = 0.2
+    #: the obstacle moves in a uniformly random direction with a speed uniform in [0, obstacle_speed_max]
+    obstacle_speed_max: float = 0.3
+
+    # -- action mapping: a in [-1, 1]^4 -> (dp_x, dp_y, dt, alpha) ---------------------------------
+    #: via point = nominal mean at its phase + dp_scale * a[0:2]
+    dp_scale: float = 1.0
+    #: dt = dt_min + (a[2] + 1) / 2 * (dt_max - dt_min); the zero action takes the mid duration
+    dt_min: float = 0.05
+    dt_max: float = 1.0
+    #: alpha = alpha_standard * m with m log-linear in a[3]: lo at -1, 1 at 0, hi at +1 (lo <= 1 <= hi)
+    alpha_range: tuple[float, float] = (0.5, 2.0)
+
+    # -- execution and episode end -----------------------------------------------------------------
+    #: points of each segment the particle visits and that are checked for collisions
+    n_samples: int = 16
+    #: phase at which the motion counts as finished (success, if nothing was hit)
+    goal_phase: float = 0.99
+    #: episodes still running at this time are truncated
+    t_max: float = 3.0
+
+    # -- reward r = k_sim r_sim + k_col r_col + k_goal r_goal + k_speed r_speed (eq. 3.1) ------------
+    k_sim: float = 1.0
+    k_col: float = 10.0
+    k_goal: float = 1.0
+    k_speed: float = 0.1
+    #: a via point is inside the demonstrations when its squared Mahalanobis distance is at most the
+    #: chi-square quantile of this confidence (eq. 3.2; 0.95: 5.99 for two dof)
+    confidence: float = 0.95
+    #: length scale of the outside similarity: r_sim = exp(-e^2 / (2 l^2)) - 1 for a Euclidean distance e
+    sim_length_scale: float = 0.5
+
+    # -- input checks --------------------------------------------------------------------------------
+    #: reject NaN/inf actions (one host-device sync per step on a GPU); shape checks always run
+    check_actions: bool = True
+
+    def __post_init__(self):
+        def positive(name):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+                raise ValueError(f"{name} must be positive and finite, got {value!r}")
+
+        def non_negative(name):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
+                raise ValueError(f"{name} must be non-negative and finite, got {value!r}")
+
+        def finite(name):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value)):
+                raise ValueError(f"{name} must be a finite number, got {value!r}")
+
+        for name in ("start_radius", "arena_margin", "obstacle_box_margin", "obstacle_speed_max", "dp_scale"):
+            non_negative(name)
+        for name in ("dt_min", "dt_max", "t_max", "sim_length_scale"):
+            positive(name)
+        for name in ("k_sim", "k_col", "k_goal", "k_speed"):
+            finite(name)
+        # hydra hands over lists; store tuples so the config stays hashable and immutable
+        radii = _pair(self.obstacle_radii, "obstacle_radii")
+        if min(radii) <= 0:
+            raise ValueError(f"obstacle_radii must be positive, got {self.obstacle_radii!r}")
+        object.__setattr__(self, "obstacle_radii", radii)
+        phases = _pair(self.obstacle_box_phases, "obstacle_box_phases")
+        if not 0.0 <= phases[0] <= phases[1] <= 1.0:
+            raise ValueError(f"obstacle_box_phases must satisfy 0 <= lo <= hi <= 1, got {phases!r}")
+        object.__setattr__(self, "obstacle_box_phases", phases)
+        alpha = _pair(self.alpha_range, "alpha_range")
+        if not 0.0 < alpha[0] <= 1.0 <= alpha[1]:
+            raise ValueError(
+                "alpha_range holds multiples of alpha_standard and must contain it: 0 < lo <= 1 <= hi, "
+                f"got {alpha!r}"
+            )
+        object.__setattr__(self, "alpha_range", alpha)
+        if self.dt_min > self.dt_max:
+            raise ValueError(f"dt_min must not exceed dt_max, got dt_min={self.dt_min}, dt_max={self.dt_max}")
+        if not (
+            isinstance(self.n_samples, int) and not isinstance(self.n_samples, bool) and self.n_samples >= 1
+        ):
+            raise ValueError(f"n_samples must be a positive integer, got {self.n_samples!r}")
+        if not (isinstance(self.goal_phase, (int, float)) and 0.0 < self.goal_phase <= 1.0):
+            raise ValueError(f"goal_phase must lie in (0, 1], got {self.goal_phase!r}")
+        if not (isinstance(self.confidence, (int, float)) and 0.0 < self.confidence < 1.0):
+            raise ValueError(f"confidence must lie in (0, 1), got {self.confidence!r}")
+        if not isinstance(self.check_actions, bool):
+            raise ValueError(f"check_actions must be a bool, got {self.check_actions!r}")
+
+    @classmethod
+    def from_overrides(cls, **overrides) -> ViaPointConfig:
+        """A config with some fields changed; an unknown field raises ``ValueError`` naming it."""
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(overrides) - known)
+        if unknown:
+            raise ValueError(f"unknown ViaPointConfig field(s) {unknown}; valid fields: {sorted(known)}")
+        return cls(**overrides)
+
+
+class ViaPointEnv(EnvBase):
+    """The via-point semi-MDP over a batch of ``N`` independent episodes.
+
+    Parameters
+    ----------
+    mp : hvmp.ProMP or hvmp.VMP
+        The nominal lower layer, learned from ``demos``; the environment conditions it on two via points
+        (the particle and the next via point) every step. Its dtype is the dtype of the dynamics.
+    phase : hvmp.phase.Phase or str
+        Time-to-phase map; ``"linear"`` fixes the speed (z = t) and ignores the action's alpha.
+    demos : hvmp.data.Demonstrations
+        Two-dimensional demonstrations in the space of ``mp`` (usually ``load_dataset(...).standardize()``);
+        they define the start, the arena and the obstacle's spawn box.
+    config : ViaPointConfig, optional
+    batch_size : int or sequence of one int
+        Number of parallel episodes ``N``.
+    device : torch.device or str, optional
+        Where the dynamics run; default: the device of ``mp``.
+    seed : int, optional
+        Seed of the environment's generator (start, obstacle); None draws one. See also :meth:`set_seed`.
+
+    Notes
+    -----
+    TensorDict keys, all with batch dims ``[N]`` (under ``"next"`` after a step):
+
+    ``"observation"`` float32 ``[N, 10]``, columns :data:`OBSERVATION_LAYOUT`; ``"action"`` float32 ``[N, 4]``
+    in [-1, 1], mapped as documented in :class:`ViaPointConfig`; ``"reward"`` float32 ``[N, 1]``;
+    ``"done"``/``"terminated"``/``"truncated"`` bool ``[N, 1]``; the unweighted reward terms ``"r_sim"`` in
+    [-1, 1], ``"r_col"`` in {-1, 0}, ``"r_goal"`` in [-1, 1], ``"r_speed"`` in [-max |alpha - alpha_s|, 0],
+    float32 ``[N, 1]``; ``"success"``/``"collision"`` bool ``[N, 1]``; ``"n_via"`` int64 ``[N, 1]``, macro steps
+    in the current episode so far; ``"dt"`` float32 ``[N, 1]``, the duration of the step just taken (0 after
+    a reset), for a semi-MDP discount gamma^dt (docs/environment.md gives the recipe).
+
+    Termination: a collision (failure) or the phase reaching ``goal_phase`` without one (success); truncation:
+    time reaching ``t_max``. Stepping an episode that is done continues it from its final state; collectors
+    reset it instead (partial resets through ``"_reset"`` leave the other episodes untouched).
+
+    Examples
+    --------
+    >>> from envs import make_env
+    >>> env = make_env("angle", mp="vmp", phase="relu", num_envs=64, seed=0)
+    >>> rollout = env.rollout(10, break_when_any_done=False)
+    >>> rollout["next", "r_sim"].shape
+    torch.Size([64, 10, 1])
+    """
+
+    observation_names = OBSERVATION_LAYOUT
+
+    def __init__(
+        self,
+        mp: hvmp.ProMP | hvmp.VMP,
+        phase: Phase | str,
+        demos: Demonstrations,
+        config: ViaPointConfig | None = None,
+        batch_size: int | Sequence[int] = 1,
+        device: torch.device | str | None = None,
+        seed: int | None = None,
+    ):
+        if not isinstance(mp, (hvmp.ProMP, hvmp.VMP)):
+            raise TypeError(f"mp must be an hvmp.ProMP or hvmp.VMP, got {type(mp).__name__}")
+        if mp.batch_shape != torch.Size():
+            raise ValueError(
+                f"mp must be a nominal (unbatched) primitive, got batch_shape {tuple(mp.batch_shape)}"
+            )
+        if mp.n_dof != 2:
+            raise ValueError(f"the via-point task is planar: mp must have 2 dof, got {mp.n_dof}")
+        if not isinstance(demos, Demonstrations):
+            raise TypeError(f"demos must be an hvmp.data.Demonstrations, got {type(demos).__name__}")
+        if demos.n_dof != 2:
+            raise ValueError(f"the via-point task is planar: demos must have 2 dof, got {demos.n_dof}")
+        config = ViaPointConfig() if config is None else config
+        if not isinstance(config, ViaPointConfig):
+            raise TypeError(f"config must be a ViaPointConfig, got {type(config).__name__}")
+        if isinstance(batch_size, int):
+            batch_size = (batch_size,)
+        batch_size = torch.Size(batch_size)
+        if len(batch_size) != 1 or batch_size[0] < 1:
+            raise ValueError(f"batch_size must be [N] with N >= 1, got {list(batch_size)}")
+        device = mp.device if device is None else torch.device(device)
+        super().__init__(device=device, batch_size=batch_size)
+
+        self.mp = mp.to(device=self.device)
+        self.phase = hvmp.make_phase(phase)
+        self.demos = demos
+        self.config = config
+        self._build_constants()
+        self._build_specs()
+        self._rng = torch.Generator(device=self.device)
+        self._set_seed(seed)
+        # zeros until the first reset(), which draws the first episodes: a seed fixes them wherever it is set
+        self._allocate_state()
+
+    # -- construction --------------------------------------------------------------------------------
+    def _build_constants(self) -> None:
+        cfg, dtype, dev = self.config, self.mp.dtype, self.device
+        pos = self.demos.positions.to(device=dev, dtype=dtype)  # [n_demos, n_steps, 2]
+        flat = pos.reshape(-1, 2)
+        #: arena box [2] (low, high corners); leaving it counts as a collision
+        self.arena_low = flat.amin(0) - cfg.arena_margin
+        self.arena_high = flat.amax(0) + cfg.arena_margin
+        self._arena_centre = (0.5 * (self.arena_low + self.arena_high)).tolist()
+        self._arena_half = (0.5 * (self.arena_high - self.arena_low)).tolist()
+        lo, hi = cfg.obstacle_box_phases
+        grid = torch.linspace(0.0, 1.0, pos.shape[1], dtype=dtype, device=dev)
+        # around the mean demonstration, not all of them: the obstacle should block the nominal motion
+        mean_path = pos.mean(0)  # [n_steps, 2]
+        middle = mean_path[(grid >= lo) & (grid <= hi)]
+        if middle.shape[0] == 0:  # a phase window narrower than the demonstrations' sampling
+            middle = mean_path[(grid - 0.5 * (lo + hi)).abs().argmin()][None]
+        #: spawn box [2] of the obstacle's centre
+        self.obstacle_box_low = middle.amin(0) - cfg.obstacle_box_margin
+        self.obstacle_box_high = middle.amax(0) + cfg.obstacle_box_margin
+        self.obstacle_radii = torch.tensor(cfg.obstacle_radii, dtype=dtype, device=dev)
+        self.start_mean = pos[:, 0].mean(0)
+        #: squared-Mahalanobis threshold T of eq. 3.2
+        self.threshold = hvmp.chi2_quantile(cfg.confidence, 2)
+        # The nominal marginal (mean, covariance) is needed at one arbitrary phase per step: tabulate it and
+        # interpolate linearly (error ~1e-6 in canonical units) instead of decoding the basis every step.
+        # Columns: mean x, mean y, cov xx, cov xy, cov yy; a convex mix of covariances stays positive definite.
+        table_z = torch.linspace(0.0, 1.0, NOMINAL_TABLE_SIZE, dtype=dtype, device=dev)
+        with hvmp.validation(False):
+            mean, cov = self.mp.mean(table_z), self.mp.cov(table_z)
+        self._nominal_table = torch.cat([mean, cov[:, 0], cov[:, 1, 1:]], -1)  # [G, 5]
+        k = cfg.n_samples
+        #: fractions k / K, k = 1..K, of a segment's duration at which the particle is sampled
+        self._fractions = torch.arange(1, k + 1, dtype=dtype, device=dev) / k
+        alpha_s = self.phase.alpha_standard
+        self._log_alpha_range = (math.log(cfg.alpha_range[0]), math.log(cfg.alpha_range[1]))
+        self._speed_bound = alpha_s * max(1.0 - cfg.alpha_range[0], cfg.alpha_range[1] - 1.0)
+
+    def _build_specs(self) -> None:
+        n, dev, cfg = self.batch_size[0], self.device, self.config
+
+        def scalar(low, high, dtype=torch.float32):
+            return Bounded(low=low, high=high, shape=(n, 1), dtype=dtype, device=dev)
+
+        def flag():
+            return Categorical(2, shape=(n, 1), dtype=torch.bool, device=dev)
+
+        speed_low = -self._speed_bound if self.phase.uses_alpha else 0.0
+        self.observation_spec = Composite(
+            observation=Unbounded(shape=(n, len(OBSERVATION_LAYOUT)), dtype=torch.float32, device=dev),
+            r_sim=scalar(-1.0, 1.0),
+            r_col=scalar(-1.0, 0.0),
+            r_goal=scalar(-1.0, 1.0),
+            r_speed=scalar(speed_low, 0.0),
+            success=flag(),
+            collision=flag(),
+            n_via=Unbounded(shape=(n, 1), dtype=torch.int64, device=dev),
+            dt=scalar(0.0, cfg.dt_max),
+            shape=(n,),
+            device=dev,
+        )
+        self.action_spec = Bounded(low=-1.0, high=1.0, shape=(n, 4), dtype=torch.float32, device=dev)
+        self.reward_spec = Unbounded(shape=(n, 1), dtype=torch.float32, device=dev)
+        self.done_spec = Composite(done=flag(), terminated=flag(), truncated=flag(), shape=(n,), device=dev)
+
+    def _allocate_state(self) -> None:
+        n, k = self.batch_size[0], self.config.n_samples
+        dtype, dev = self.mp.dtype, self.device
+
+        def zeros(*shape, dtype=dtype):
+            return torch.zeros(n, *shape, dtype=dtype, device=dev)
+
+        # Everything a step reads or a renderer redraws, one row per episode.
+        self._s = {
+            "position": zeros(2),
+            "t": zeros(),
+            "t0": zeros(),
+            "z": zeros(),
+            "alpha": zeros(),
+            "obstacle_start": zeros(2),  # obstacle centre at t = 0
+            "obstacle_velocity": zeros(2),
+            "n_via": zeros(dtype=torch.int64),
+            "via_z": zeros(2),  # the last segment's via points: (start, target)
+            "via_y": zeros(2, 2),
+            "segment": zeros(k, 2),  # the sample points the particle visited in the last segment
+            "segment_t": zeros(k),
+            "dt": zeros(),
+            **{key: zeros() for key in TERM_KEYS},
+            "reward": zeros(),
+            "success": zeros(dtype=torch.bool),
+            "collision": zeros(dtype=torch.bool),
+            "terminated": zeros(dtype=torch.bool),
+            "truncated": zeros(dtype=torch.bool),
+        }
+
+    # -- dynamics (shared with the gymnasium view) ---------------------------------------------------
+    def _reset_state(self, mask: torch.Tensor | None) -> None:
+        """Start new episodes where ``mask [N]`` is True (everywhere if None); other rows stay as they are."""
+        s, cfg, n = self._s, self.config, self.batch_size[0]
+        dtype, dev, rng = self.mp.dtype, self.device, self._rng
+
+        def uniform(*shape):
+            return torch.rand(n, *shape, dtype=dtype, device=dev, generator=rng)
+
+        # Draw for every row, keep the masked ones: no host sync, and the stream does not depend on the mask.
+        angle, radius = 2.0 * math.pi * uniform(), cfg.start_radius * uniform().sqrt()  # uniform in a disc
+        start = self.start_mean + radius[:, None] * torch.stack([angle.cos(), angle.sin()], -1)
+        box_low, box_high = self.obstacle_box_low, self.obstacle_box_high
+        obstacle = box_low + (box_high - box_low) * uniform(2)
+        heading, speed = 2.0 * math.pi * uniform(), cfg.obstacle_speed_max * uniform()
+        velocity = speed[:, None] * torch.stack([heading.cos(), heading.sin()], -1)
+        fresh = {
+            "position": start,
+            "obstacle_start": obstacle,
+            "obstacle_velocity": velocity,
+            "alpha": torch.full((n,), self.phase.alpha_standard, dtype=dtype, device=dev),
+            "via_z": torch.zeros(n, 2, dtype=dtype, device=dev),
+            "via_y": start[:, None].expand(n, 2, 2),
+            "segment": start[:, None].expand(n, cfg.n_samples, 2),
+        }
+        # State tensors are replaced, never written in place: tensordicts returned earlier may alias them.
+        for key, value in s.items():
+            new = fresh.get(key)
+            if new is None:
+                new = torch.zeros_like(value)
+            if mask is None:
+                s[key] = new.expand_as(value).clone()
+            else:
+                s[key] = torch.where(mask.reshape(n, *([1] * (value.dim() - 1))), new, value)
+
+    def _action_to_controls(self, action: torch.Tensor):
+        """Map ``action [N, 4]`` in [-1, 1] to the via shift dp [N, 2], duration dt [N] and speed alpha [N]."""
+        cfg = self.config
+        dp = cfg.dp_scale * action[:, :2]
+        dt = (cfg.dt_min + 0.5 * (action[:, 2] + 1.0) * (cfg.dt_max - cfg.dt_min)).clamp(
+            cfg.dt_min, cfg.dt_max
+        )
+        alpha_s = self.phase.alpha_standard
+        if self.phase.uses_alpha:
+            u = action[:, 3]
+            # log-linear on each side of 0, so the zero action is the standard speed even for lo * hi != 1
+            log_lo, log_hi = self._log_alpha_range
+            alpha = alpha_s * torch.exp(u.clamp_min(0.0) * log_hi - u.clamp_max(0.0) * log_lo)
+        else:
+            alpha = torch.full_like(dt, alpha_s)
+        return dp, dt, alpha
+
+    def _nominal(self, z: torch.Tensor) -> torch.Tensor:
+        """The nominal marginal at phases ``z [N]``: ``[N, 5]``, columns mean x, mean y, cov xx, xy, yy."""
+        x = z * (NOMINAL_TABLE_SIZE - 1)
+        i = x.detach().floor().clamp(0, NOMINAL_TABLE_SIZE - 2).long()
+        w = (x - i)[:, None]
+        low, high = self._nominal_table.index_select(0, i), self._nominal_table.index_select(0, i + 1)
+        return low + w * (high - low)
+
+    def _similarity(self, diff: torch.Tensor, cov: torch.Tensor) -> torch.Tensor:
+        """r_sim of eq. 3.2 for offsets ``diff [N, 2]`` from a nominal mean with covariance entries ``cov [N, 3]``
+        (xx, xy, yy).
+
+        Inside (d^2 <= T): ``exp(-d^2 / 2)`` in (0, 1], the Gaussian kernel of the Mahalanobis form (eqs. 3.3,
+        3.5); outside: ``exp(-e^2 / (2 l^2)) - 1`` in (-1, 0), the Euclidean form (eqs. 3.4, 3.6).
+        """
+        a, b, c = cov.unbind(-1)
+        x, y = diff.unbind(-1)
+        # closed-form 2 x 2 inverse: cheaper than a batched Cholesky, and no host sync for its failure check
+        d2 = ((c * x * x - 2.0 * b * x * y + a * y * y) / (a * c - b * b)).clamp_min(0.0)
+        e2 = x * x + y * y
+        inside = d2 <= self.threshold
+        outside = torch.expm1(-0.5 * e2 / self.config.sim_length_scale**2)
+        return torch.where(inside, torch.exp(-0.5 * d2), outside)
+
+    def _advance(self, action: torch.Tensor) -> None:
+        """One macro step for every episode, from an already validated ``action [N, 4]`` in the MP's dtype."""
+        s, cfg, phase, mp = self._s, self.config, self.phase, self.mp
+        n, k = self.batch_size[0], cfg.n_samples
+        action = action.clamp(-1.0, 1.0)
+        dp, dt, alpha = self._action_to_controls(action)
+        t, z, position = s["t"], s["z"], s["position"]
+        times = t[:, None] + dt[:, None] * self._fractions  # [N, K]
+        with hvmp.validation(False):
+            # New speed from now on, same phase now (eqs. 3.14, 3.16, 3.18): the trajectory stays continuous.
+            t0 = phase.offset(z, t, alpha)
+            phases = phase.phase(times, t0[:, None], alpha[:, None])  # [N, K]
+            z_next = phases[:, -1]  # [N]
+            nominal = self._nominal(z_next)  # [N, 5]
+            y_next = nominal[:, :2] + dp  # [N, 2]
+            via_z = torch.stack([z, z_next], -1)  # [N, 2]
+            via_y = torch.stack([position, y_next], -2)  # [N, 2, 2]
+            segment = mp.condition(via_z, via_y).mean(phases)  # [N, K, 2]
+        # the via point's offset from the nominal mean is dp itself
+        r_sim = self._similarity(dp, nominal[:, 2:])
+
+        # collisions at every sample point: the arena, and the obstacle where it is at that instant
+        # (per coordinate on [N, K] tensors with Python-float constants: broadcasting against a trailing
+        # dimension of 2 is several times slower in torch)
+        hit = torch.zeros_like(times, dtype=torch.bool)  # [N, K]
+        distance = torch.zeros_like(times)  # squared elliptic distance to the obstacle's centre
+        for d in range(2):
+            coordinate = segment[..., d]
+            centre = s["obstacle_start"][:, d : d + 1] + s["obstacle_velocity"][:, d : d + 1] * times
+            distance += ((coordinate - centre) * (1.0 / self.config.obstacle_radii[d])).square()
+            hit |= (coordinate - self._arena_centre[d]).abs() > self._arena_half[d]
+        hit |= distance <= 1.0
+        collision = hit.any(-1)
+        # the particle stops at the first hit; argmax returns the first maximal index
+        stop = torch.where(collision, hit.to(torch.uint8).argmax(-1), k - 1)[:, None]  # [N, 1]
+        position_new = segment.gather(1, stop[..., None].expand(n, 1, 2))[:, 0]
+        t_new = times.gather(1, stop)[:, 0]
+        z_new = phases.gather(1, stop)[:, 0]
+
+        success = ~collision & (z_next >= cfg.goal_phase)
+        goal = self._nominal_table[-1]  # the nominal marginal at z = 1
+        r_goal_value = self._similarity(position_new - goal[:2], goal[2:].expand(n, 3))
+        r_goal = torch.where(success, r_goal_value, torch.zeros_like(r_goal_value))
+        r_col = -collision.to(r_sim.dtype)
+        # eq. 3.9; the clamp only absorbs float rounding of the log-linear map at |a| = 1
+        r_speed = (alpha - phase.alpha_standard).abs().neg().clamp_min(-self._speed_bound)
+        reward = cfg.k_sim * r_sim + cfg.k_col * r_col + cfg.k_goal * r_goal + cfg.k_speed * r_speed
+        terminated = collision | success
+
+        s["position"], s["t"], s["t0"], s["z"], s["alpha"] = position_new, t_new, t0, z_new, alpha
+        s["n_via"] = s["n_via"] + 1
+        s["via_z"], s["via_y"], s["segment"], s["segment_t"], s["dt"] = via_z, via_y, segment, times, dt
+        s["r_sim"], s["r_col"], s["r_goal"], s["r_speed"], s["reward"] = r_sim, r_col, r_goal, r_speed, reward
+        s["success"], s["collision"], s["terminated"] = success, collision, terminated
+        s["truncated"] = ~terminated & (t_new >= cfg.t_max)
+
+    def _observation(self) -> torch.Tensor:
+        """The observation ``[N, 10]`` (float32) of the current state, columns :data:`OBSERVATION_LAYOUT`."""
+        s = self._s
+        obstacle = s["obstacle_start"] + s["obstacle_velocity"] * s["t"][:, None]
+        scalars = torch.stack([s["t"], s["z"], s["t0"], s["alpha"] / self.phase.alpha_standard], -1)
+        obs = torch.cat([s["position"], scalars, obstacle, s["obstacle_velocity"]], -1)
+        return obs.to(torch.float32)
+
+    def _check_action(self, action) -> torch.Tensor:
+        """The action as a ``[N, 4]`` tensor in the MP's dtype, or a ``ValueError`` saying what is wrong."""
+        expected = (*self.batch_size, 4)
+        if not isinstance(action, torch.Tensor):
+            raise TypeError(
+                f"action must be a torch.Tensor of shape {list(expected)}, got {type(action).__name__}"
+            )
+        if tuple(action.shape) != expected:
+            raise ValueError(f"action must have shape {list(expected)}, got {list(action.shape)}")
+        if not action.is_floating_point():
+            raise ValueError(f"action must be a floating-point tensor, got dtype {action.dtype}")
+        if self.config.check_actions and not bool(torch.isfinite(action).all()):
+            raise ValueError(
+                "action contains NaN or inf (values outside [-1, 1] are clipped, non-finite ones are rejected)"
+            )
+        return action.to(device=self.device, dtype=self.mp.dtype)
+
+    # -- TorchRL interface ----------------------------------------------------------------------------
+    def _outputs(self) -> TensorDict:
+        s = self._s
+        out = {
+            "observation": self._observation(),
+            **{key: s[key].to(torch.float32)[:, None] for key in (*TERM_KEYS, "dt")},
+            "success": s["success"][:, None],
+            "collision": s["collision"][:, None],
+            "n_via": s["n_via"][:, None],
+            "terminated": s["terminated"][:, None],
+            "truncated": s["truncated"][:, None],
+            "done": (s["terminated"] | s["truncated"])[:, None],
+        }
+        return TensorDict(out, batch_size=self.batch_size, device=self.device)
+
+    def _reset(self, tensordict: TensorDictBase | None, **kwargs) -> TensorDictBase:
+        mask = None if tensordict is None else tensordict.get("_reset", None)
+        self._reset_state(None if mask is None else mask.reshape(self.batch_size[0]).to(self.device))
+        return self._outputs()
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        self._advance(self._check_action(tensordict.get("action")))
+        out = self._outputs()
+        out.set("reward", self._s["reward"].to(torch.float32)[:, None])
+        return out
+
+    def _set_seed(self, seed: int | None) -> None:
+        if seed is None:
+            self._rng.seed()
+        else:
+            self._rng.manual_seed(int(seed))
+
+    def to(self, device) -> ViaPointEnv:
+        """Move the environment, its state and its primitive; the random stream continues from a drawn seed."""
+        device = torch.device(device)
+        if device == self.device:
+            return self
+        seed = int(torch.randint(2**62, (), generator=self._rng, device=self.device))
+        super().to(device)
+        self.mp = self.mp.to(device=self.device)
+        for name in ("arena_low", "arena_high", "obstacle_box_low", "obstacle_box_high", "obstacle_radii"):
+            setattr(self, name, getattr(self, name).to(self.device))
+        self.start_mean, self._fractions = self.start_mean.to(self.device), self._fractions.to(self.device)
+        self._nominal_table = self._nominal_table.to(self.device)
+        self._s = {key: value.to(self.device) for key, value in self._s.items()}
+        self._rng = torch.Generator(device=self.device)
+        self._rng.manual_seed(seed)
+        return self
+
+    # -- scripted scenarios -------------------------------------------------------------------------------
+    def set_obstacle(self, position, velocity=None) -> None:
+        """Place the obstacle by hand, for scripted scenarios, figures and tests.
+
+        Parameters
+        ----------
+        position : tensor, shape (N, 2) or (2,)
+            Obstacle centre at each episode's current time.
+        velocity : tensor, shape (N, 2) or (2,), optional
+            Its constant velocity; default: at rest.
+        """
+        s, n = self._s, self.batch_size[0]
+        like = s["obstacle_start"]
+        position = torch.as_tensor(position, dtype=like.dtype, device=like.device)
+        velocity = torch.zeros_like(position) if velocity is None else velocity
+        velocity = torch.as_tensor(velocity, dtype=like.dtype, device=like.device)
+        for name, value in (("position", position), ("velocity", velocity)):
+            if value.shape not in ((2,), (n, 2)) or not bool(torch.isfinite(value).all()):
+                raise ValueError(
+                    f"{name} must be a finite tensor of shape [2] or [{n}, 2], got {tuple(value.shape)}"
+                )
+        s["obstacle_velocity"] = velocity.expand(n, 2).clone()
+        s["obstacle_start"] = position - s["obstacle_velocity"] * s["t"][:, None]
+
+    # -- inspection -------------------------------------------------------------------------------------
+    def snapshot(self, i: int = 0) -> dict[str, torch.Tensor]:
+        """What a renderer needs to redraw the last step of episode ``i`` (copies, on the env's device).
+
+        Returns
+        -------
+        dict of tensors
+            ``position [2]``, ``t``, ``t0``, ``z``, ``alpha`` (scalars), ``via_z [2]`` and ``via_y [2, 2]`` (the
+            last segment's start and target via points; ``self.mp.condition(via_z[None], via_y[None])`` rebuilds
+            its conditioned distribution), ``segment [K, 2]`` and ``segment_t [K]`` (the visited sample points
+            and their times), ``obstacle_position [2]`` (at time ``t``), ``obstacle_velocity [2]``,
+            ``obstacle_radii [2]``, ``arena_low [2]``, ``arena_high [2]``, ``n_via``, ``success``,
+            ``collision``. Before the first step the via points and the segment sit at the start.
+        """
+        n = self.batch_size[0]
+        if not -n <= i < n:
+            raise IndexError(f"episode index {i} out of range for {n} environments")
+        s = self._s
+        keys = ("position", "t", "t0", "z", "alpha", "via_z", "via_y", "segment", "segment_t", "n_via")
+        out = {key: s[key][i].clone() for key in (*keys, "success", "collision", "obstacle_velocity")}
+        out["obstacle_position"] = s["obstacle_start"][i] + s["obstacle_velocity"][i] * s["t"][i]
+        out["obstacle_radii"] = self.obstacle_radii.clone()
+        out["arena_low"], out["arena_high"] = self.arena_low.clone(), self.arena_high.clone()
+        return out
+
+    def __repr__(self) -> str:
+        return (
+            f"{type(self).__name__}(demos={self.demos.name!r}, mp={type(self.mp).__name__}, "
+            f"phase={self.phase.name!r}, batch_size={list(self.batch_size)}, device={self.device})"
+        )
+
+
+#: lower layers by config name
+MPS = {"promp": hvmp.ProMP, "vmp": hvmp.VMP}
+
+
+def make_env(
+    dataset: str | Demonstrations = "angle",
+    mp: str | hvmp.ProMP | hvmp.VMP = "vmp",
+    phase: str | Phase = "relu",
+    num_envs: int = 1,
+    device: torch.device | str = "cpu",
+    seed: int | None = None,
+    n_basis: int = 20,
+    **overrides,
+) -> ViaPointEnv:
+    """The via-point environment by name.
+
+    Parameters
+    ----------
+    dataset : str or Demonstrations
+        ``"lshape"``, ``"angle"``, ``"sine"``, ``"bendedline"`` or any LASA shape name (loaded and standardized to
+        canonical space); or your own demonstrations, used as given.
+    mp : {"promp", "vmp"} or hvmp.ProMP or hvmp.VMP
+        The lower layer, learned from ``dataset`` with ``n_basis`` basis functions per dof, or your own
+        primitive (then it must live in the space of ``dataset``).
+    phase : {"linear", "relu", "sigmoid", "exp"} or Phase
+    num_envs : int
+        Parallel episodes (the batch size N).
+    device : torch.device or str
+    seed : int, optional
+        Seeds the environment's generator: the same seed gives the same episodes.
+    **overrides
+        Fields of :class:`ViaPointConfig`; an unknown field raises ``ValueError``.
+    """
+    config = ViaPointConfig.from_overrides(**overrides)
+    if isinstance(dataset, Demonstrations):
+        demos = dataset
+    else:
+        demos = hvmp.data.load_dataset(dataset).standardize()
+    if isinstance(mp, str):
+        if mp.lower() not in MPS:
+            raise ValueError(f"unknown mp {mp!r}; choose one of {sorted(MPS)}")
+        kwargs = {"confidence": config.confidence} if mp.lower() == "vmp" else {}
+        mp = MPS[mp.lower()].from_demos(demos, n_basis=n_basis, **kwargs)
+    return ViaPointEnv(mp, phase, demos, config=config, batch_size=num_envs, device=device, seed=seed)
