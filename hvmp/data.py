@@ -271,12 +271,15 @@ def load_dataset(name: str, **kwargs) -> Demonstrations:
     """A dataset by config name: ``"lshape"`` (:func:`make_lshape`, keywords passed on) or any LASA shape.
 
     LASA shapes are matched case-insensitively and ignoring ``-``/``_``, so ``"angle"``, ``"Angle"`` and
-    ``"bended_line"`` all work.
+    ``"bended_line"`` all work. ``"lshape"`` is the thesis's hand-made set; LASA's own L shape, whose name
+    collides with it, is ``"lasa/LShape"`` (the prefix works for every LASA shape).
     """
     key = str(name).lower().replace("-", "").replace("_", "")
-    if key in ("lshape", "l"):
-        return make_lshape(**kwargs)
     lasa = {n.lower(): n for n in lasa_names()}
+    if key.startswith("lasa/") and key[5:] in lasa:
+        return load_lasa(lasa[key[5:]], **kwargs)
+    if key == "lshape":
+        return make_lshape(**kwargs)
     if key in lasa:
         return load_lasa(lasa[key], **kwargs)
     raise ValueError(f"unknown dataset {name!r}; choose 'lshape' or a LASA shape: {', '.join(lasa_names())}")

@@ -79,9 +79,12 @@ class Phase:
     # -- public API ----------------------------------------------------------------------------------
     def _args(self, a_name: str, a, b_name: str, b, alpha) -> list[torch.Tensor]:
         """Promote two arguments and alpha to tensors of one dtype/device; check alpha > 0."""
-        if not self.uses_alpha or alpha is None:
+        if alpha is None:
             x, y = promote((a_name, a), (b_name, b))
             return [x, y, torch.full((), self.alpha_standard, dtype=x.dtype, device=x.device)]
+        if not self.uses_alpha:  # ignore the value, keep the broadcasting of the other phases
+            x, y, alpha = promote((a_name, a), (b_name, b), ("alpha", alpha))
+            return [x, y, torch.full_like(alpha, self.alpha_standard)]
         x, y, alpha = promote((a_name, a), (b_name, b), ("alpha", alpha))
         check_positive(alpha, "alpha")
         return [x, y, alpha]

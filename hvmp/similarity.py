@@ -10,23 +10,30 @@ import functools
 
 import torch
 
+from hvmp import _linalg, _validation
+
 __all__ = ["chi2_quantile", "mahalanobis"]
 
 
 def _jittered_cholesky(cov: torch.Tensor) -> torch.Tensor:
-    """Cholesky factor of a (nearly) positive-definite batch, adding diagonal jitter only where needed."""
+    """Cholesky factor of a (nearly) positive-definite batch, adding diagonal jitter only where needed.
+
+    The jitter grows to at most 1e-6 (float64) / 1e-3 (float32) of the mean diagonal: enough for round-off in
+    a semi-definite matrix, too little to make an indefinite one factor. Reads the LAPACK status, so it
+    synchronizes a GPU; hot loops use the unrolled factorization in ``hvmp._linalg`` instead.
+    """
     chol, info = torch.linalg.cholesky_ex(cov)
     if bool((info == 0).all()):
         return chol
     n = cov.shape[-1]
     eye = torch.eye(n, dtype=cov.dtype, device=cov.device)
     scale = cov.diagonal(dim1=-2, dim2=-1).abs().mean(-1, keepdim=True).unsqueeze(-1).clamp_min(1e-30)
-    eps = 1e-12 if cov.dtype == torch.float64 else 1e-6
-    for _ in range(8):
+    eps, eps_max = (1e-12, 1e-6) if cov.dtype == torch.float64 else (1e-7, 1e-3)
+    while eps <= eps_max:
         chol, info = torch.linalg.cholesky_ex(cov + eps * scale * eye)
         if bool((info == 0).all()):
             return chol
-        eps *= 100.0
+        eps *= 10.0
     raise ValueError("cov is not positive semi-definite (Cholesky failed even with jitter)")
 
 
@@ -64,7 +71,8 @@ def mahalanobis(
         )
     diff = (y - mean).unsqueeze(-1)
     batch = torch.broadcast_shapes(diff.shape[:-2], cov.shape[:-2])
-    chol = _jittered_cholesky(cov)
+    # checked LAPACK factorization when validating; the unrolled, sync-free one inside hot loops
+    chol = _jittered_cholesky(cov) if _validation.enabled() else _linalg.cholesky(cov)
     sol = torch.linalg.solve_triangular(chol.expand(*batch, d, d), diff.expand(*batch, d, 1), upper=False)
     d2 = sol.squeeze(-1).square().sum(-1)
     return d2 if squared else d2.clamp_min(0).sqrt()
