@@ -239,24 +239,28 @@ def agreement(problem: Problem, batch: int) -> dict[str, float]:
 
 
 # -- timing -------------------------------------------------------------------------------------------------
-def median_call(fn: Callable[[], object], min_time: float) -> tuple[float, int]:
-    """Median seconds per call and the number of timed calls.
+def median_calls(fns: list[Callable[[], object]], min_time: float) -> tuple[list[float], int]:
+    """Median seconds per call of each function, and the number of timed calls of each.
 
-    Warm-up (at least one call, ``min_time / 5`` seconds) fills caches and starts the thread pool; then the
-    call repeats until ``min_time`` has passed, at least three times. The median ignores the odd call another
-    process on the machine interrupted.
+    Warm-up (at least one round, ``min_time / 5`` seconds per function) fills caches and starts the thread
+    pool; then rounds of one call each repeat until ``min_time`` per function has passed, at least three
+    times. Alternating the calls exposes every function to the same load from other processes, so their
+    ratio holds on a busy machine; the median ignores the odd call another process interrupted.
     """
-    deadline = time.perf_counter() + min_time / 5
-    fn()
-    while time.perf_counter() < deadline:
-        fn()
-    times: list[float] = []
-    deadline = time.perf_counter() + min_time
-    while len(times) < 3 or time.perf_counter() < deadline:
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return statistics.median(times), len(times)
+    deadline = time.perf_counter() + len(fns) * min_time / 5
+    while True:
+        for fn in fns:
+            fn()
+        if time.perf_counter() >= deadline:
+            break
+    times: list[list[float]] = [[] for _ in fns]
+    deadline = time.perf_counter() + len(fns) * min_time
+    while len(times[0]) < 3 or time.perf_counter() < deadline:
+        for fn, record in zip(fns, times):
+            start = time.perf_counter()
+            fn()
+            record.append(time.perf_counter() - start)
+    return [statistics.median(t) for t in times], len(times[0])
 
 
 @dataclasses.dataclass
@@ -273,11 +277,15 @@ class Cell:
         return self.batch / self.seconds_per_call
 
 
-def time_cell(problem: Problem, method: Method, batch: int, args, validation: bool = False) -> Cell:
+def time_cells(problem: Problem, method: Method, batch: int, args, validations=(False,)) -> list[Cell]:
+    """One cell per entry of ``validations`` (value checks off / on), timed together."""
     subset = {LOOP: args.loop_subset, DECODE_BATCHED: args.decode_subset}.get(method)
-    fn, timed = make_work(problem, method, batch, subset, validation)
-    seconds, calls = median_call(fn, args.min_time)
-    return Cell(method.name, batch, seconds * batch / timed, calls, timed, validation)
+    work = [make_work(problem, method, batch, subset, validate) for validate in validations]
+    seconds, calls = median_calls([fn for fn, _ in work], args.min_time)
+    timed = work[0][1]
+    return [
+        Cell(method.name, batch, t * batch / timed, calls, timed, v) for t, v in zip(seconds, validations)
+    ]
 
 
 # -- memory --------------------------------------------------------------------------------------------------
@@ -364,11 +372,28 @@ def _cpu_model() -> str:
     return platform.processor() or platform.machine()
 
 
+def _hvmp_revision() -> str:
+    """The git commit the measured hvmp comes from, ``+`` if hvmp/ has uncommitted changes; "" outside git."""
+    root = os.path.dirname(os.path.dirname(os.path.abspath(hvmp.__file__)))
+
+    def git(*cmd):
+        return subprocess.run(
+            ["git", "-C", root, *cmd], capture_output=True, text=True, check=True
+        ).stdout.strip()
+
+    try:
+        return git("rev-parse", "--short", "HEAD") + (
+            "+" if git("status", "--porcelain", "--", "hvmp") else ""
+        )
+    except (OSError, subprocess.CalledProcessError):
+        return ""
+
+
 def header(args) -> dict:
     version = importlib.metadata.version
     return {
         "torch": torch.__version__,
-        "hvmp": hvmp.__version__,
+        "hvmp": f"{hvmp.__version__} (git {_hvmp_revision() or 'n/a'})",
         "movement-primitives": version("movement-primitives"),
         "mp-pytorch": version("mp-pytorch"),
         "numpy": np.__version__,
@@ -387,6 +412,7 @@ def header(args) -> dict:
 
 def table(cells: list[Cell], memory: dict) -> str:
     rate = {(c.method, c.batch): c.rate for c in cells if not c.validation}
+    seconds = {(c.method, c.batch): c.seconds_per_call for c in cells if not c.validation}
     rows = [
         "| B | implementation | work | time / call | trajectories / s | hvmp ÷ movement-primitives "
         "| hvmp ÷ mp-pytorch, same layout | peak memory | bytes / trajectory |",
@@ -395,6 +421,8 @@ def table(cells: list[Cell], memory: dict) -> str:
     for c in cells:
         method = METHODS[c.method]
         work = method.work + (f" ({c.timed} of {c.batch} timed)" if c.timed < c.batch else "")
+        if c.validation:
+            work += f", {c.seconds_per_call / seconds[c.method, c.batch]:.2f}× the time without"
         ratios = ["", ""]
         if method.library == "hvmp":
             ratios = [_ratio(c.rate / rate[p.name, c.batch]) for p in (LOOP, decode_peer(method))]
@@ -533,16 +561,22 @@ def main(argv=None) -> int:
     validated_batch = TARGET_BATCH if TARGET_BATCH in args.batches else max(args.batches)
     cells: list[Cell] = []
     for batch in args.batches:
-        cells += [time_cell(problem, m, batch, args) for m in (*HVMP, LOOP, *DECODE)]
-        if batch == validated_batch:
-            cells += [time_cell(problem, m, batch, args, validation=True) for m in HVMP[:2]]
+        validated = []
+        for method in (*HVMP, LOOP, *DECODE):
+            if batch == validated_batch and method in HVMP[:2]:
+                off, on = time_cells(problem, method, batch, args, validations=(False, True))
+                cells.append(off)
+                validated.append(on)
+            else:
+                cells += time_cells(problem, method, batch, args)
+        cells += validated
 
     memory = {} if args.no_memory else {(m.name, b): peak_memory(m, b, args) for m, b in memory_cells(args)}
 
     print(f"\n{table(cells, memory)}\n")
     goals = targets(cells, memory, args.batches)
     if goals:
-        print(f"Targets at B={TARGET_BATCH}, {args.threads} threads:")
+        print(f"Targets at B={TARGET_BATCH} ({args.threads} torch threads):")
         print("\n".join(f"- {'met   ' if g['ok'] else 'MISSED'} {g['target']}: {g['value']}" for g in goals))
 
     if args.json:
