@@ -1,0 +1,2 @@
+# LASA Bended Line (Figure 4.1d, Table 4.2).
+name: bendedline

@@ -1,0 +1,22 @@
+# @package _global_
+# Thesis Table 4.3 (LASA Angle): ProMP/VMP x linear/relu phase, 3 seeds, 500k steps each (12 runs):
+#   python -m trainers.train -m experiment=table4_3_angle
+# One cell:   python -m trainers.train experiment=table4_3_angle mp=vmp phase=relu seed=0
+# Its table:  python -m trainers.evaluate sweep=runs/sweeps/<time>
+defaults:
+  - override /dataset: angle
+  - override /phase: relu
+
+collector:
+  total_frames: 500_000  # Table A.1
+checkpoint:
+  interval: 50_000
+eval:
+  interval: 10_000
+
+hydra:
+  sweeper:
+    params:
+      mp: promp,vmp
+      phase: linear,relu
+      seed: 0,1,2

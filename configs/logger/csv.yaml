@@ -1,0 +1,2 @@
+# TorchRL's CSVLogger: one `step,value` file per metric under <run dir>/logs/scalars/. Needs nothing.
+backend: csv

@@ -1,0 +1,2 @@
+# Log nothing (the progress bar and the final test table are still written).
+backend: none

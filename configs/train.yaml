@@ -1,0 +1,86 @@
+# SAC on the hvmp via-point environment: `python -m trainers.train [overrides]`.
+#
+# Values reproduce the thesis's Table A.1, except the budget: collector.total_frames is short so that
+# `make train` finishes in a few minutes on a laptop CPU. The thesis's 500k-step runs are in
+# configs/experiment/; the tuned fast settings are `preset=fast`. docs/training.md explains every section.
+defaults:
+  - _self_
+  - mp: vmp
+  - phase: relu
+  - dataset: angle
+  - logger: csv
+  - preset: null      # preset=fast: the settings tuned for wall-clock speed (configs/preset/fast.yaml)
+  - experiment: null  # experiment=table4_3_angle: a thesis table's cells as one sweep (configs/experiment/)
+
+seed: 0          # seeds torch, numpy, python and the training envs: same seed, same run
+device: cpu      # networks and replay buffer: cpu | cuda | cuda:N | auto (cuda when available)
+threads: 1       # torch intra-op threads; MLPs this small gain nothing from more, and idle ones spin. null: torch's default
+resume: null     # a run directory: continue that run in place from its last checkpoint
+
+env:
+  num_envs: 1    # batched training environments; the thesis trains on one
+  device: cpu    # where the batched MP conditioning runs
+  overrides: {}  # fields of envs.ViaPointConfig, e.g. `+env.overrides.k_speed=0.5`; unknown fields fail at start
+
+network:
+  hidden_sizes: [256, 256]  # actor and each Q network (stable-baselines3's SAC default, used by the thesis)
+  activation: relu          # relu | tanh | elu
+  scale_lb: 1.0e-4          # lower bound of the policy's std before tanh, keeps log-probabilities finite
+
+optim:
+  lr: 3.0e-4       # Adam, for actor, critics and entropy coefficient (Table A.1)
+  batch_size: 256  # transitions per gradient step (Table A.1)
+  utd_ratio: 1.0   # gradient steps per collected transition (Table A.1: train freq 1, gradient steps 1)
+
+loss:
+  gamma: 0.99            # discount per macro step (Table A.1)
+  tau: 0.005             # target networks <- (1 - tau) target + tau online, after every gradient step (Table A.1)
+  alpha_init: 1.0        # initial entropy coefficient, tuned automatically from there (Table A.1)
+  target_entropy: 0.25   # 1 / dim(action) (Table A.1); "auto" is TorchRL's -dim(action)
+  loss_function: l2      # Q regression loss: l2 | l1 | smooth_l1
+  num_qvalue_nets: 2     # clipped double-Q
+
+collector:
+  total_frames: 20_000                # budget in env (macro) steps; the thesis trains 500_000 (Table A.1)
+  frames_per_batch: ${env.num_envs}   # env steps per collector iteration, a multiple of env.num_envs
+  init_random_frames: 100             # learning starts: uniform random actions, no updates (Table A.1)
+
+replay_buffer:
+  size: 1_000_000   # transitions kept (Table A.1)
+  storage: tensor   # tensor: LazyTensorStorage in memory | memmap: LazyMemmapStorage under <run dir>/replay_buffer
+
+logger:
+  interval: 1_000     # env steps between train/* rows (every row averages the episodes since the last one)
+  progress_bar: true  # tqdm bar: steps, rate, ETA and the latest success rate
+
+checkpoint:
+  interval: 5_000      # env steps between checkpoints, a multiple of logger.interval; the last step is always saved
+  replay_buffer: true  # include the replay buffer so a resumed run continues where it stopped (larger files)
+
+eval:
+  interval: 5_000       # env steps between deterministic evaluations (a multiple of logger.interval); 0 = never
+  episodes: 100         # episodes per evaluation, run in parallel from the same seeded start states every time
+  seed: 12_345          # seed of the evaluation and test episodes, independent of the training seed
+  max_episode_steps: 50 # macro steps after which an unfinished evaluation episode is cut off
+  test_steps: 1_000     # macro steps of the final test (thesis 4.1: 1000 steps with a fixed seed)
+  test_envs: 10         # parallel envs of the final test; each runs test_steps / test_envs macro steps
+  test_at_end: true     # run the final test when training ends and write test.csv / test.md
+
+compile:
+  enabled: false  # torch.compile the gradient step (pays a one-off compilation of tens of seconds)
+  mode: null      # torch.compile mode: null (default) | reduce-overhead | max-autotune
+
+# A single run writes to runs/<dataset>/<mp>-<phase>/seed=<seed>/<time>/; each cell of a sweep (-m) to a
+# sub-directory named after its overrides, e.g. runs/sweeps/<time>/dataset=angle,mp=vmp,phase=relu,seed=1/.
+hydra:
+  run:
+    dir: "${hvmp_resumed:${resume},${resume},'runs/${dataset.name}/${mp.name}-${phase.name}/seed=${seed}/${now:%Y-%m-%d_%H-%M-%S}'}"
+  sweep:
+    dir: runs/sweeps/${now:%Y-%m-%d_%H-%M-%S}
+    subdir: ${hydra.job.override_dirname}
+  # `resume=<run dir>` continues in that directory; keep hydra's record of the original launch there.
+  output_subdir: ${hvmp_resumed:${resume},.hydra/resumed,.hydra}
+  job:
+    config:
+      override_dirname:
+        exclude_keys: [resume, logger, logger.progress_bar, hydra/launcher]

@@ -1,0 +1,160 @@
+"""The composed training configuration: checks before any work starts, devices, and a run's saved config.
+
+Hydra composes ``configs/train.yaml``; :func:`validate_config` then rejects anything that would otherwise fail
+minutes into a run (an unknown dataset, a negative budget, a batch larger than the buffer, ...) with a
+``ValueError`` that names the offending field, e.g. ``optim.batch_size (512) must be <= replay_buffer.size``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+from omegaconf import DictConfig, OmegaConf
+
+import hvmp
+
+__all__ = ["CONFIG_DIR", "CONFIG_NAME", "RUN_CONFIG", "load_run_config", "resolve_device", "validate_config"]
+
+#: the hydra config directory, found from this file so the console scripts work from any directory
+CONFIG_DIR = str(Path(__file__).resolve().parent.parent / "configs")
+CONFIG_NAME = "train"
+#: every run directory holds its fully resolved training config under this name (resume and evaluate read it)
+RUN_CONFIG = "config.yaml"
+
+MPS = ("promp", "vmp")
+STORAGES = ("tensor", "memmap")
+LOGGERS = ("csv", "wandb", "none")
+ACTIVATIONS = ("relu", "tanh", "elu")
+LOSS_FUNCTIONS = ("l2", "l1", "smooth_l1")
+
+# `${hvmp_resumed:${resume},A,B}`: A when resuming, else B. configs/train.yaml uses it to send a resumed run
+# back into its own directory without overwriting hydra's record of the original launch.
+OmegaConf.register_new_resolver(
+    "hvmp_resumed", lambda resume, resumed, fresh: fresh if resume is None else resumed, replace=True
+)
+
+
+def _fail(field: str, value, requirement: str) -> None:
+    raise ValueError(f"{field} ({value!r}) must be {requirement}")
+
+
+def _check_int(cfg: DictConfig, field: str, minimum: int) -> int:
+    value = OmegaConf.select(cfg, field)
+    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
+        _fail(field, value, f"an integer >= {minimum}")
+    return value
+
+
+def _check_choice(cfg: DictConfig, field: str, choices: tuple[str, ...]) -> None:
+    value = OmegaConf.select(cfg, field)
+    if value not in choices:
+        _fail(field, value, f"one of {', '.join(choices)}")
+
+
+def _check_multiple(cfg: DictConfig, field: str, of: str) -> None:
+    value, base = OmegaConf.select(cfg, field), OmegaConf.select(cfg, of)
+    if value % base:
+        _fail(field, value, f"a multiple of {of} ({base})")
+
+
+def validate_config(cfg: DictConfig) -> None:
+    """Check a composed training config; raise ``ValueError`` naming the first bad field.
+
+    Every value is resolved here, so a missing mandatory value (``dataset=lasa`` without ``dataset.name``)
+    also fails now, with OmegaConf's message naming the key.
+    """
+    OmegaConf.to_container(cfg, resolve=True, throw_on_missing=True)
+    _check_choice(cfg, "mp.name", MPS)
+    _check_int(cfg, "mp.n_basis", 2)
+    for field, check in (("phase.name", hvmp.make_phase), ("dataset.name", hvmp.data.load_dataset)):
+        try:
+            check(OmegaConf.select(cfg, field))
+        except ValueError as err:
+            raise ValueError(f"{field}: {err}") from None
+    _check_int(cfg, "seed", 0)
+    resolve_device(cfg.device)
+    if cfg.threads is not None:
+        _check_int(cfg, "threads", 1)
+
+    _check_int(cfg, "env.num_envs", 1)
+    resolve_device(cfg.env.device)
+    if not cfg.network.hidden_sizes or any(
+        isinstance(n, bool) or not isinstance(n, int) or n < 1 for n in cfg.network.hidden_sizes
+    ):
+        _fail("network.hidden_sizes", list(cfg.network.hidden_sizes), "a non-empty list of positive integers")
+    _check_choice(cfg, "network.activation", ACTIVATIONS)
+    if not cfg.network.scale_lb > 0:
+        _fail("network.scale_lb", cfg.network.scale_lb, "> 0")
+
+    if not cfg.optim.lr > 0:
+        _fail("optim.lr", cfg.optim.lr, "> 0")
+    _check_int(cfg, "optim.batch_size", 1)
+    if not cfg.optim.utd_ratio > 0:
+        _fail("optim.utd_ratio", cfg.optim.utd_ratio, "> 0")
+
+    if not 0 <= cfg.loss.gamma <= 1:
+        _fail("loss.gamma", cfg.loss.gamma, "in [0, 1]")
+    if not 0 < cfg.loss.tau <= 1:
+        _fail("loss.tau", cfg.loss.tau, "in (0, 1]")
+    if not cfg.loss.alpha_init > 0:
+        _fail("loss.alpha_init", cfg.loss.alpha_init, "> 0")
+    if cfg.loss.target_entropy != "auto" and not isinstance(cfg.loss.target_entropy, (int, float)):
+        _fail("loss.target_entropy", cfg.loss.target_entropy, 'a number or "auto"')
+    _check_choice(cfg, "loss.loss_function", LOSS_FUNCTIONS)
+    _check_int(cfg, "loss.num_qvalue_nets", 1)
+
+    _check_int(cfg, "collector.total_frames", 1)
+    _check_int(cfg, "collector.frames_per_batch", 1)
+    _check_int(cfg, "collector.init_random_frames", 0)
+    _check_multiple(cfg, "collector.frames_per_batch", "env.num_envs")
+    _check_multiple(cfg, "collector.total_frames", "collector.frames_per_batch")
+
+    _check_int(cfg, "replay_buffer.size", 1)
+    _check_choice(cfg, "replay_buffer.storage", STORAGES)
+    if cfg.optim.batch_size > cfg.replay_buffer.size:
+        _fail("optim.batch_size", cfg.optim.batch_size, f"<= replay_buffer.size ({cfg.replay_buffer.size})")
+
+    _check_choice(cfg, "logger.backend", LOGGERS)
+    _check_int(cfg, "logger.interval", 1)
+    # Rows, checkpoints and evaluations share step boundaries: a checkpoint then always follows the row of
+    # its step, which is what makes resumed logs exactly-once.
+    if cfg.collector.frames_per_batch > cfg.logger.interval:
+        _fail(
+            "collector.frames_per_batch",
+            cfg.collector.frames_per_batch,
+            f"<= logger.interval ({cfg.logger.interval})",
+        )
+    _check_int(cfg, "checkpoint.interval", 1)
+    _check_multiple(cfg, "checkpoint.interval", "logger.interval")
+    _check_int(cfg, "eval.interval", 0)
+    if cfg.eval.interval:
+        _check_multiple(cfg, "eval.interval", "logger.interval")
+    _check_int(cfg, "eval.episodes", 1)
+    _check_int(cfg, "eval.seed", 0)
+    _check_int(cfg, "eval.max_episode_steps", 1)
+    _check_int(cfg, "eval.test_envs", 1)
+    _check_int(cfg, "eval.test_steps", cfg.eval.test_envs)
+    if cfg.compile.mode is not None and not cfg.compile.enabled:
+        _fail("compile.mode", cfg.compile.mode, "null unless compile.enabled is true")
+
+
+def resolve_device(name: str) -> torch.device:
+    """``"auto"`` -> cuda when available, else cpu; anything else as torch spells it."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    try:
+        device = torch.device(name)
+    except (RuntimeError, TypeError):
+        raise ValueError(f"device ({name!r}) must be cpu, cuda, cuda:N or auto") from None
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"device ({name!r}) asks for cuda, but torch sees no CUDA device")
+    return device
+
+
+def load_run_config(run_dir: str | Path) -> DictConfig:
+    """The resolved training config a run saved in its directory (``<run_dir>/config.yaml``)."""
+    path = Path(run_dir) / RUN_CONFIG
+    if not path.is_file():
+        raise FileNotFoundError(f"{path} not found: {run_dir} is not a training run directory")
+    return OmegaConf.load(path)

@@ -1,0 +1,197 @@
+"""Small builders for the parts of the SAC trainer, one per TorchRL component.
+
+Laid out like TorchRL's ``sota-implementations/sac/utils.py`` so that the training loop, the evaluation CLI
+and the benchmark assemble the same parts from the same config: the batched via-point environment, a
+``ProbabilisticActor`` with a ``TanhNormal`` head, twin Q networks inside ``SACLoss`` (automatic entropy
+coefficient), ``SoftUpdate`` targets, a ``TensorDictReplayBuffer`` and a ``Collector``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+from omegaconf import DictConfig, OmegaConf
+from tensordict.nn import InteractionType, NormalParamExtractor, TensorDictModule
+from torch import nn
+from torchrl.collectors import Collector
+from torchrl.data import LazyMemmapStorage, LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.envs import EnvBase
+from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
+from torchrl.objectives import SACLoss, SoftUpdate, group_optimizers
+from torchrl.record.loggers import CSVLogger, Logger, WandbLogger
+
+import envs
+
+__all__ = [
+    "make_actor",
+    "make_collector",
+    "make_critic",
+    "make_env",
+    "make_logger",
+    "make_loss",
+    "make_optimizer",
+    "make_replay_buffer",
+    "make_sac_agent",
+]
+
+ACTIVATIONS = {"relu": nn.ReLU, "tanh": nn.Tanh, "elu": nn.ELU}
+
+
+def make_env(cfg: DictConfig, *, num_envs: int, seed: int) -> EnvBase:
+    """The batched via-point environment of the configured dataset x MP x phase cell, ``batch_size=[num_envs]``."""
+    return envs.make_env(
+        dataset=cfg.dataset.name,
+        mp=cfg.mp.name,
+        phase=cfg.phase.name,
+        num_envs=num_envs,
+        device=cfg.env.device,
+        seed=seed,
+        n_basis=cfg.mp.n_basis,
+        **OmegaConf.to_container(cfg.env.overrides, resolve=True),
+    )
+
+
+def _mlp(cfg: DictConfig, in_features: int, out_features: int, device: torch.device) -> MLP:
+    return MLP(
+        in_features=in_features,
+        out_features=out_features,
+        num_cells=list(cfg.network.hidden_sizes),
+        activation_class=ACTIVATIONS[cfg.network.activation],
+        device=device,
+    )
+
+
+def make_actor(cfg: DictConfig, env: EnvBase, device: torch.device) -> ProbabilisticActor:
+    """The squashed-Gaussian policy: observation ``[*B, obs_dim]`` -> action ``[*B, act_dim]`` in the spec's box.
+
+    The MLP emits a location and a softplus-mapped scale per action dimension; ``TanhNormal`` squashes the
+    sample into the action bounds. Under ``ExplorationType.DETERMINISTIC`` the actor returns the squashed mode,
+    which is what the evaluation protocol runs.
+    """
+    action_spec = env.action_spec_unbatched.to(device)
+    obs_dim = env.observation_spec["observation"].shape[-1]
+    act_dim = action_spec.shape[-1]
+    net = nn.Sequential(
+        _mlp(cfg, obs_dim, 2 * act_dim, device),
+        NormalParamExtractor(scale_mapping="biased_softplus_1.0", scale_lb=cfg.network.scale_lb),
+    )
+    return ProbabilisticActor(
+        TensorDictModule(net, in_keys=["observation"], out_keys=["loc", "scale"]),
+        in_keys=["loc", "scale"],
+        spec=action_spec,
+        distribution_class=TanhNormal,
+        distribution_kwargs={"low": action_spec.space.low, "high": action_spec.space.high, "tanh_loc": False},
+        default_interaction_type=InteractionType.RANDOM,
+        return_log_prob=False,
+    )
+
+
+def make_critic(cfg: DictConfig, env: EnvBase, device: torch.device) -> ValueOperator:
+    """One Q network: (observation, action) -> ``"state_action_value"`` ``[*B, 1]``; SACLoss clones it per Q."""
+    obs_dim = env.observation_spec["observation"].shape[-1]
+    act_dim = env.action_spec_unbatched.shape[-1]
+    return ValueOperator(_mlp(cfg, obs_dim + act_dim, 1, device), in_keys=["observation", "action"])
+
+
+def make_sac_agent(
+    cfg: DictConfig, env: EnvBase, device: torch.device
+) -> tuple[ProbabilisticActor, ValueOperator]:
+    """Actor and Q network for ``env``'s observation and action specs."""
+    return make_actor(cfg, env, device), make_critic(cfg, env, device)
+
+
+def make_loss(
+    cfg: DictConfig, actor: ProbabilisticActor, critic: ValueOperator
+) -> tuple[SACLoss, SoftUpdate]:
+    """``SACLoss`` (twin Q, automatic entropy coefficient) and its soft target-network updater.
+
+    The loss reads the actor's parameters in place (the actor keeps acting with the trained weights) and
+    owns ``num_qvalue_nets`` independent copies of ``critic``'s parameters plus their delayed targets.
+    """
+    target_entropy = cfg.loss.target_entropy
+    loss = SACLoss(
+        actor_network=actor,
+        qvalue_network=critic,
+        num_qvalue_nets=cfg.loss.num_qvalue_nets,
+        loss_function=cfg.loss.loss_function,
+        alpha_init=cfg.loss.alpha_init,
+        target_entropy=target_entropy if target_entropy == "auto" else float(target_entropy),
+        delay_actor=False,
+        delay_qvalue=True,
+    )
+    loss.make_value_estimator(gamma=cfg.loss.gamma)
+    return loss, SoftUpdate(loss, tau=cfg.loss.tau)
+
+
+def make_optimizer(cfg: DictConfig, loss: SACLoss) -> torch.optim.Optimizer:
+    """One Adam over actor, critics and log-alpha, all at ``optim.lr`` (as stable-baselines3 does)."""
+    lr = cfg.optim.lr
+    return group_optimizers(
+        torch.optim.Adam(loss.actor_network_params.flatten_keys().values(), lr=lr),
+        torch.optim.Adam(loss.qvalue_network_params.flatten_keys().values(), lr=lr),
+        torch.optim.Adam([loss.log_alpha], lr=lr),
+    )
+
+
+def make_replay_buffer(cfg: DictConfig, device: torch.device, run_dir: Path) -> TensorDictReplayBuffer:
+    """Uniform replay of ``replay_buffer.size`` transitions, sampled in batches of ``optim.batch_size``.
+
+    ``storage: tensor`` keeps the buffer in memory on ``device`` (allocated on the first write);
+    ``storage: memmap`` keeps it in files under ``<run_dir>/replay_buffer`` and moves samples to ``device``.
+    """
+    size = cfg.replay_buffer.size
+    if cfg.replay_buffer.storage == "memmap":
+        storage = LazyMemmapStorage(size, scratch_dir=run_dir / "replay_buffer", device="cpu")
+    else:
+        storage = LazyTensorStorage(size, device=device)
+    buffer = TensorDictReplayBuffer(storage=storage, batch_size=cfg.optim.batch_size)
+    if cfg.replay_buffer.storage == "memmap" and device.type != "cpu":
+        buffer.append_transform(lambda batch: batch.to(device, non_blocking=True))
+    return buffer
+
+
+def make_collector(
+    cfg: DictConfig, env: EnvBase, actor: ProbabilisticActor, device: torch.device
+) -> Collector:
+    """Steps ``env`` with the exploring actor, ``collector.frames_per_batch`` transitions per iteration.
+
+    The first ``collector.init_random_frames`` transitions use uniform random actions (learning starts).
+    Batches come out ``[num_envs, frames_per_batch / num_envs]``, time last.
+    """
+    return Collector(
+        env,
+        actor,
+        frames_per_batch=cfg.collector.frames_per_batch,
+        total_frames=cfg.collector.total_frames,
+        init_random_frames=cfg.collector.init_random_frames,
+        policy_device=device,
+        env_device=cfg.env.device,
+        storing_device=device,
+        # the policy reads the observation only; nothing to append to the env
+        auto_register_policy_transforms=False,
+    )
+
+
+def make_logger(cfg: DictConfig, run_dir: Path, state: dict | None = None) -> Logger | None:
+    """The configured TorchRL logger writing under ``run_dir``, or None for ``logger=none``.
+
+    ``state`` is what a checkpoint recorded about the logger; passing it resumes the same wandb run. CSV files
+    are simply appended to (the trainer first drops rows past the checkpoint, see ``checkpoint.truncate_csv``).
+    """
+    backend = cfg.logger.backend
+    if backend == "none":
+        return None
+    if backend == "csv":
+        return CSVLogger(exp_name="logs", log_dir=str(run_dir))
+    return WandbLogger(
+        exp_name=run_dir.name,
+        save_dir=str(run_dir),
+        id=None if state is None else state.get("id"),
+        project=cfg.logger.project,
+        entity=cfg.logger.entity,
+        group=cfg.logger.group,
+        mode=cfg.logger.mode,
+        config=OmegaConf.to_container(cfg, resolve=True),
+        log_env_packages=False,
+    )

@@ -1,0 +1,264 @@
+"""Train the via-point policy with SAC: ``python -m trainers.train [hydra overrides]`` (or ``hvmp-train``).
+
+Examples
+--------
+::
+
+    python -m trainers.train                                         # defaults: VMP, ReLU phase, LASA Angle
+    python -m trainers.train mp=promp phase=sigmoid dataset=bendedline seed=1
+    python -m trainers.train -m mp=promp,vmp phase=linear,relu dataset=angle seed=0,1,2   # an ablation
+    python -m trainers.train resume=runs/angle/vmp-relu/seed=0/<time>                  # continue a run
+
+The loop is TorchRL's SAC reference loop: collect a batch, add it to the replay buffer, take
+``optim.utd_ratio`` gradient steps per collected transition, soft-update the targets; every
+``logger.interval`` env steps log a row, every ``eval.interval`` evaluate deterministically, every
+``checkpoint.interval`` save a checkpoint. docs/training.md lists every logged metric.
+"""
+
+from __future__ import annotations
+
+import math
+import random
+import time
+from pathlib import Path
+
+import hydra
+import numpy as np
+import torch
+import tqdm
+from hydra.core.hydra_config import HydraConfig
+from omegaconf import DictConfig, ListConfig, OmegaConf
+
+from trainers import checkpoint as ckpt
+from trainers.config import (
+    CONFIG_DIR,
+    CONFIG_NAME,
+    RUN_CONFIG,
+    load_run_config,
+    resolve_device,
+    validate_config,
+)
+from trainers.episodes import EpisodeTracker, episode_metrics, run_episodes
+from trainers.evaluate import TEST_MD, test_run
+from trainers.factory import (
+    make_collector,
+    make_env,
+    make_logger,
+    make_loss,
+    make_optimizer,
+    make_replay_buffer,
+    make_sac_agent,
+)
+
+__all__ = ["main", "train"]
+
+LOSS_KEYS = ("loss_actor", "loss_qvalue", "loss_alpha", "alpha", "entropy")
+
+
+class _Window:
+    """What happened since the last logged row: finished episodes, losses, steps, updates and wall time."""
+
+    def __init__(self):
+        self.episodes: list[dict[str, torch.Tensor]] = []
+        self.losses: list[torch.Tensor] = []  # [len(LOSS_KEYS)] per gradient step
+        self.frames = self.updates = 0
+        self.start = time.perf_counter()
+
+    def row(self) -> dict[str, float]:
+        elapsed = max(time.perf_counter() - self.start, 1e-9)
+        metrics = {}
+        if self.episodes:
+            episodes = {key: torch.cat([e[key] for e in self.episodes]) for key in self.episodes[0]}
+            metrics.update(episode_metrics("train", episodes))
+        if self.losses:
+            means = torch.stack(self.losses).mean(0).tolist()
+            metrics.update({f"train/{key}": value for key, value in zip(LOSS_KEYS, means)})
+        metrics["train/env_steps_per_s"] = self.frames / elapsed
+        metrics["train/updates_per_s"] = self.updates / elapsed
+        return metrics
+
+
+def _crossed(before: int, after: int, interval: int) -> bool:
+    """Whether a multiple of ``interval`` lies in ``(before, after]``."""
+    return interval > 0 and after // interval > before // interval
+
+
+def train(cfg: DictConfig, run_dir: Path) -> dict[str, torch.Tensor] | None:
+    """Train (or continue training) the run in ``run_dir`` to ``collector.total_frames`` env steps.
+
+    A checkpoint already in ``run_dir`` is continued from; its replayed rows are first dropped from the CSV
+    logs, so every step is logged exactly once however often the run was killed.
+
+    Returns
+    -------
+    dict or None
+        The final test's episodes (see :func:`trainers.episodes.run_episodes`) when this call ran the test
+        (``eval.test_at_end``), else None.
+    """
+    run_dir.mkdir(parents=True, exist_ok=True)
+    checkpoint_path = run_dir / ckpt.CHECKPOINT
+    state = ckpt.load_checkpoint(checkpoint_path) if checkpoint_path.exists() else None
+    OmegaConf.save(cfg, run_dir / RUN_CONFIG, resolve=True)
+
+    torch.manual_seed(cfg.seed)
+    np.random.seed(cfg.seed)  # noqa: NPY002  (the legacy global RNG, for libraries that draw from it)
+    random.seed(cfg.seed)
+    if cfg.threads is not None:
+        torch.set_num_threads(cfg.threads)
+    device = resolve_device(cfg.device)
+
+    train_env = make_env(cfg, num_envs=cfg.env.num_envs, seed=cfg.seed)
+    eval_env = make_env(cfg, num_envs=cfg.eval.episodes, seed=cfg.eval.seed) if cfg.eval.interval else None
+    actor, critic = make_sac_agent(cfg, train_env, device)
+    loss, target_updater = make_loss(cfg, actor, critic)
+    optimizer = make_optimizer(cfg, loss)
+    replay_buffer = make_replay_buffer(cfg, device, run_dir)
+    collector = make_collector(cfg, train_env, actor, device)
+    frames = updates = 0
+    tested = False
+    test_episodes = None
+    if state is not None:
+        try:
+            loss.load_state_dict(state["loss"])
+            optimizer.load_state_dict(state["optimizer"])
+            collector.load_state_dict(state["collector"])
+        except (RuntimeError, KeyError, ValueError) as err:
+            raise ckpt.CheckpointError(
+                f"{checkpoint_path}: does not match this run's config ({err})"
+            ) from err
+        if "replay_buffer" in state:
+            ckpt.load_buffer(replay_buffer, state["replay_buffer"])
+        frames, updates, tested = state["frames"], state["updates"], state["tested"]
+        # Environment states do not survive a restart: start fresh episodes, seeded by the step so that a
+        # resumed run is reproducible too.
+        train_env.set_seed(cfg.seed + frames)
+        collector.reset()
+        ckpt.set_rng_state(state["rng"])
+        if cfg.logger.backend == "csv":
+            ckpt.truncate_csv(run_dir / "logs", frames)
+    logger = make_logger(cfg, run_dir, None if state is None else state.get("logger"))
+    print(
+        f"hvmp-train: {cfg.dataset.name} / {cfg.mp.name} / {cfg.phase.name} phase, seed {cfg.seed}: "
+        f"{'resuming at' if state else 'starting'} step {frames} of {cfg.collector.total_frames} -> {run_dir}"
+    )
+
+    def update(batch):
+        losses = loss(batch)
+        (losses["loss_actor"] + losses["loss_qvalue"] + losses["loss_alpha"]).backward()
+        optimizer.step()
+        optimizer.zero_grad(set_to_none=True)
+        target_updater.step()
+        return torch.stack([losses[key].detach() for key in LOSS_KEYS])
+
+    if cfg.compile.enabled:
+        update = torch.compile(update, mode=cfg.compile.mode)
+
+    def log(metrics: dict[str, float]) -> None:
+        if logger is not None and metrics:
+            logger.log_metrics(metrics, step=frames)
+
+    def save() -> None:
+        payload = {
+            "frames": frames,
+            "updates": updates,
+            "tested": tested,
+            "config": OmegaConf.to_container(cfg, resolve=True),
+            "actor": actor.state_dict(),
+            "loss": loss.state_dict(),
+            "optimizer": optimizer.state_dict(),
+            "collector": collector.state_dict(),
+            "rng": ckpt.get_rng_state(),
+        }
+        if cfg.checkpoint.replay_buffer:
+            payload["replay_buffer"] = ckpt.state_of_buffer(replay_buffer)
+        if logger is not None and cfg.logger.backend == "wandb":
+            payload["logger"] = {"id": logger.experiment.id}
+        ckpt.save_checkpoint(payload, checkpoint_path)
+
+    total = cfg.collector.total_frames
+    tracker = EpisodeTracker(cfg.env.num_envs)
+    window = _Window()
+    progress = tqdm.tqdm(
+        total=total, initial=frames, unit="step", disable=not cfg.logger.progress_bar, dynamic_ncols=True
+    )
+    for batch in collector:
+        before, frames = frames, frames + batch.numel()
+        for t in range(batch.shape[-1]):
+            window.episodes.append(tracker.update(batch[..., t]))
+        replay_buffer.extend(batch.reshape(-1))
+
+        due = math.floor(max(frames - cfg.collector.init_random_frames, 0) * cfg.optim.utd_ratio) - updates
+        for _ in range(due):
+            window.losses.append(update(replay_buffer.sample().to(device)))
+        updates += due
+        window.frames += frames - before
+        window.updates += due
+
+        if _crossed(before, frames, cfg.logger.interval) or frames == total:
+            row = window.row()
+            log(row)
+            if "train/success_rate" in row:
+                progress.set_postfix(success=f"{row['train/success_rate']:.2f}", refresh=False)
+            window = _Window()
+        if eval_env is not None and (_crossed(before, frames, cfg.eval.interval) or frames == total):
+            log(_evaluate(cfg, eval_env, actor))
+        if frames == total and cfg.eval.test_at_end and not tested:
+            test_episodes = test_run(cfg, actor, run_dir)
+            log(episode_metrics("test", test_episodes))
+            tested = True
+        if _crossed(before, frames, cfg.checkpoint.interval) or frames == total:
+            save()
+        progress.update(frames - before)
+    progress.close()
+    collector.shutdown()
+    if logger is not None:
+        logger.close()
+    if state is not None and state["frames"] == total:
+        print(f"hvmp-train: {run_dir} had already finished at step {total}")
+    return test_episodes
+
+
+def _evaluate(cfg: DictConfig, eval_env, actor) -> dict[str, float]:
+    """``eval.episodes`` deterministic episodes from the same seeded start states, as ``eval/*`` metrics."""
+    episodes = run_episodes(
+        eval_env, actor, seed=cfg.eval.seed, max_steps=cfg.eval.max_episode_steps, first_episode_only=True
+    )
+    return episode_metrics("eval", episodes)
+
+
+def _resume_config(cfg: DictConfig, run_dir: Path) -> DictConfig:
+    """The config saved in ``run_dir``, with the plain-value overrides of this command applied.
+
+    A resumed run keeps its cell (dataset, MP, phase, seed, networks, ...); only leaf values such as
+    ``collector.total_frames`` may change, config groups may not.
+    """
+    saved = load_run_config(run_dir)
+    absent = object()
+    for item in HydraConfig.get().overrides.task:
+        key = item.split("=", 1)[0]
+        if key == "resume":
+            continue
+        current = OmegaConf.select(saved, key, default=absent)
+        if current is absent or isinstance(current, (DictConfig, ListConfig)):
+            raise ValueError(
+                f"{key}: a resumed run keeps its saved config (its dataset, MP, phase, networks, ...); only "
+                f"plain values such as collector.total_frames can be overridden, got {item!r}"
+            )
+        saved = OmegaConf.merge(saved, OmegaConf.from_dotlist([item]))
+    saved.resume = str(run_dir)
+    return saved
+
+
+@hydra.main(version_base=None, config_path=CONFIG_DIR, config_name=CONFIG_NAME)
+def main(cfg: DictConfig) -> None:
+    """The hydra entry point of ``python -m trainers.train`` and ``hvmp-train``."""
+    run_dir = Path(HydraConfig.get().runtime.output_dir)
+    if cfg.resume is not None:
+        cfg = _resume_config(cfg, run_dir)
+    validate_config(cfg)
+    if train(cfg, run_dir) is not None:
+        print((run_dir / TEST_MD).read_text())
+
+
+if __name__ == "__main__":
+    main()
