@@ -66,7 +66,7 @@ TARGET_VS_DECODE = 10.0
 #: bytes per trajectory may grow this much from TARGET_BATCH to the largest batch and still count as linear
 LINEAR_MEMORY_SLACK = 1.25
 #: largest deviation between the libraries' trajectories (canonical units, std 1) still called "the same";
-#: float32 conditioning on two via points rounds to about 1e-3 against movement-primitives's float64
+#: float32 conditioning on two via points deviates about 6e-4 from movement-primitives's float64
 AGREEMENT_TOL = {torch.float32: 5e-3, torch.float64: 1e-6}
 
 
@@ -373,7 +373,7 @@ def _cpu_model() -> str:
 
 
 def _hvmp_revision() -> str:
-    """The git commit the measured hvmp comes from, ``+`` if hvmp/ has uncommitted changes; "" outside git."""
+    """The last git commit that changed hvmp/, ``+`` if it has uncommitted changes since; "" outside git."""
     root = os.path.dirname(os.path.dirname(os.path.abspath(hvmp.__file__)))
 
     def git(*cmd):
@@ -382,9 +382,8 @@ def _hvmp_revision() -> str:
         ).stdout.strip()
 
     try:
-        return git("rev-parse", "--short", "HEAD") + (
-            "+" if git("status", "--porcelain", "--", "hvmp") else ""
-        )
+        commit = git("log", "-1", "--format=%h", "--", "hvmp")
+        return commit + ("+" if git("status", "--porcelain", "--", "hvmp") else "")
     except (OSError, subprocess.CalledProcessError):
         return ""
 
