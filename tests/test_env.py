@@ -451,3 +451,5 @@ def test_runs_on_cuda(lshape, nominal):
     td = env.rollout(5, break_when_any_done=False)
     assert td.device.type == "cuda" and td["next", "observation"].isfinite().all()
     check_env_specs(env)
+    moved = build(lshape, nominal, n=8).to("cuda")
+    assert moved.mp.device.type == "cuda" and moved.rollout(3)["next", "reward"].device.type == "cuda"
