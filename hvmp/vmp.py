@@ -270,18 +270,28 @@ def _interp_t(knot_z: torch.Tensor, knot_y: torch.Tensor, z: torch.Tensor, base=
     """
     z0 = knot_z[..., :-1, None]  # [*B, M-1, 1]
     inv = (knot_z[..., 1:, None] - z0).clamp_min(torch.finfo(knot_z.dtype).tiny ** 0.5).reciprocal()
-    ramp = (z.unsqueeze(-2) - z0) * inv  # [*B', M-1, n_z]
-    ramp = ramp.clamp(0.0, 1.0) if ramp.requires_grad else ramp.clamp_(0.0, 1.0)
     steps = (knot_y[..., 1:, :] - knot_y[..., :-1, :]).transpose(-1, -2)  # [*B, D, M-1]
     start = knot_y[..., 0, :, None]  # [*B, D, 1]
-    base = start if base is None else base + start
-    if base.dim() == 3 and steps.dim() == 3 and ramp.dim() == 3:
-        batch = torch.broadcast_shapes(base.shape[:1], steps.shape[:1], ramp.shape[:1])
-        out_shape = (batch[0], steps.shape[1], ramp.shape[2])
-        return torch.baddbmm(
-            base.expand(out_shape), steps.expand(batch[0], -1, -1), ramp.expand(batch[0], -1, -1)
-        )
-    return base + steps @ ramp
+    ramp = z.unsqueeze(-2) - z0  # [*B', M-1, n_z]
+    grad = torch.is_grad_enabled() and any(
+        x.requires_grad for x in (knot_z, knot_y, z, base) if x is not None
+    )
+    if grad:
+        ramp = (ramp * inv).clamp(0.0, 1.0)
+        base = start if base is None else base + start
+        return base + steps @ ramp
+    # Without autograd, work in place: at thousands of trajectories every fresh [B, D, n_z] buffer is
+    # megabytes of new pages the kernel has to fault in, which costs more than the arithmetic.
+    ramp.mul_(inv).clamp_(0.0, 1.0)
+    if (
+        base is None
+        or not base.dim() == steps.dim() == ramp.dim() == 3
+        or base.shape[0] < max(steps.shape[0], ramp.shape[0])
+    ):
+        base = start if base is None else base + start
+        return base + steps @ ramp
+    n = base.shape[0]
+    return base.add_(start).baddbmm_(steps.expand(n, -1, -1), ramp.expand(n, -1, -1))
 
 
 def _interp(knot_z: torch.Tensor, knot_y: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
