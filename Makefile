@@ -33,9 +33,14 @@ format: install
 	$(BIN)/ruff check --fix .
 	$(BIN)/ruff format .
 
+# PASSIVE: idle OpenMP threads sleep instead of spinning (spinning threads steal a shared 2-core machine);
+# the malloc thresholds keep freed buffers in the heap, so large batches don't fault in fresh pages every call.
+# Both apply to every library measured in the same run.
+BENCH_ENV := OMP_WAIT_POLICY=PASSIVE MALLOC_MMAP_THRESHOLD_=4294967296 MALLOC_TRIM_THRESHOLD_=4294967296
+
 bench: install
-	$(BIN)/python benchmarks/bench_primitives.py
-	$(BIN)/python benchmarks/bench_env.py
+	$(BENCH_ENV) $(BIN)/python benchmarks/bench_primitives.py
+	$(BENCH_ENV) $(BIN)/python benchmarks/bench_env.py
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache
