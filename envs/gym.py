@@ -2,7 +2,8 @@
 
 The view owns a :class:`~envs.viapoint.ViaPointEnv` with a batch of one and drives its dynamics directly
 (``_reset_state``, ``_advance``), skipping TensorDict construction: the task is the same code, only the
-calling convention differs. Registered as ``"hvmp/ViaPoint-v0"`` when :mod:`envs` is imported:
+calling convention differs. Registered as ``"hvmp/ViaPoint-v0"`` when :mod:`envs` is imported
+(``gymnasium.make("envs:hvmp/ViaPoint-v0")`` imports it first):
 
 >>> import gymnasium, envs
 >>> env = gymnasium.make("hvmp/ViaPoint-v0", dataset="angle", mp="vmp", phase="relu")

@@ -306,6 +306,7 @@ class ViaPointEnv(EnvBase):
         k = cfg.n_samples
         #: fractions k / K, k = 1..K, of a segment's duration at which the particle is sampled
         self._fractions = torch.arange(1, k + 1, dtype=dtype, device=dev) / k
+        self._sample_index = torch.arange(k, device=dev)
         alpha_s = self.phase.alpha_standard
         self._log_alpha_range = (math.log(cfg.alpha_range[0]), math.log(cfg.alpha_range[1]))
         self._speed_bound = alpha_s * max(1.0 - cfg.alpha_range[0], cfg.alpha_range[1] - 1.0)
@@ -356,7 +357,7 @@ class ViaPointEnv(EnvBase):
             "n_via": zeros(dtype=torch.int64),
             "via_z": zeros(2),  # the last segment's via points: (start, target)
             "via_y": zeros(2, 2),
-            "segment": zeros(k, 2),  # the sample points the particle visited in the last segment
+            "segment": zeros(k, 2),  # the last segment's sample points (visited up to the first hit)
             "segment_t": zeros(k),
             "dt": zeros(),
             **{key: zeros() for key in TERM_KEYS},
@@ -476,8 +477,8 @@ class ViaPointEnv(EnvBase):
             hit |= (coordinate - self._arena_centre[d]).abs() > self._arena_half[d]
         hit |= distance <= 1.0
         collision = hit.any(-1)
-        # the particle stops at the first hit; argmax returns the first maximal index
-        stop = torch.where(collision, hit.to(torch.uint8).argmax(-1), k - 1)[:, None]  # [N, 1]
+        # the particle stops at the first hit, or at the last sample point when nothing was hit
+        stop = torch.where(hit, self._sample_index, k).amin(-1).clamp_max(k - 1)[:, None]  # [N, 1]
         position_new = segment.gather(1, stop[..., None].expand(n, 1, 2))[:, 0]
         t_new = times.gather(1, stop)[:, 0]
         z_new = phases.gather(1, stop)[:, 0]
@@ -567,6 +568,7 @@ class ViaPointEnv(EnvBase):
         for name in ("arena_low", "arena_high", "obstacle_box_low", "obstacle_box_high", "obstacle_radii"):
             setattr(self, name, getattr(self, name).to(self.device))
         self.start_mean, self._fractions = self.start_mean.to(self.device), self._fractions.to(self.device)
+        self._sample_index = self._sample_index.to(self.device)
         self._nominal_table = self._nominal_table.to(self.device)
         self._s = {key: value.to(self.device) for key, value in self._s.items()}
         self._rng = torch.Generator(device=self.device)
@@ -606,8 +608,9 @@ class ViaPointEnv(EnvBase):
         dict of tensors
             ``position [2]``, ``t``, ``t0``, ``z``, ``alpha`` (scalars), ``via_z [2]`` and ``via_y [2, 2]`` (the
             last segment's start and target via points; ``self.mp.condition(via_z[None], via_y[None])`` rebuilds
-            its conditioned distribution), ``segment [K, 2]`` and ``segment_t [K]`` (the visited sample points
-            and their times), ``obstacle_position [2]`` (at time ``t``), ``obstacle_velocity [2]``,
+            its conditioned distribution), ``segment [K, 2]`` and ``segment_t [K]`` (the segment's sample points
+            and their times; after a collision the particle stopped at the first that hit, ``position``),
+            ``obstacle_position [2]`` (at time ``t``), ``obstacle_velocity [2]``,
             ``obstacle_radii [2]``, ``arena_low [2]``, ``arena_high [2]``, ``n_via``, ``success``,
             ``collision``. Before the first step the via points and the segment sit at the start.
         """
