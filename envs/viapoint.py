@@ -45,6 +45,9 @@ OBSERVATION_LAYOUT = (
     "obstacle_vy",
 )
 
+#: state that describes the last macro step; meaningless before an episode's first step (n_via == 0)
+LAST_SEGMENT_KEYS = ("via_z", "via_y", "segment", "segment_t")
+
 #: phases at which the nominal mean and covariance are tabulated (spacing 2.5e-4)
 NOMINAL_TABLE_SIZE = 4001
 
@@ -389,12 +392,11 @@ class ViaPointEnv(EnvBase):
             "obstacle_start": obstacle,
             "obstacle_velocity": velocity,
             "alpha": torch.full((n,), self.phase.alpha_standard, dtype=dtype, device=dev),
-            "via_z": torch.zeros(n, 2, dtype=dtype, device=dev),
-            "via_y": start[:, None].expand(n, 2, 2),
-            "segment": start[:, None].expand(n, cfg.n_samples, 2),
         }
         # State tensors are replaced, never written in place: tensordicts returned earlier may alias them.
         for key, value in s.items():
+            if key in LAST_SEGMENT_KEYS:
+                continue  # rewritten by the episode's first step; the largest tensors, so not touched here
             new = fresh.get(key)
             if new is None:
                 new = torch.zeros_like(value)
@@ -612,7 +614,8 @@ class ViaPointEnv(EnvBase):
             and their times; after a collision the particle stopped at the first that hit, ``position``),
             ``obstacle_position [2]`` (at time ``t``), ``obstacle_velocity [2]``,
             ``obstacle_radii [2]``, ``arena_low [2]``, ``arena_high [2]``, ``n_via``, ``success``,
-            ``collision``. Before the first step the via points and the segment sit at the start.
+            ``collision``. Before an episode's first step (``n_via == 0``) the via points and the segment
+            are those of the previous episode on that row (zeros on a fresh environment).
         """
         n = self.batch_size[0]
         if not -n <= i < n:
