@@ -1,0 +1,562 @@
+"""Pictures of the via-point task in the thesis's figure language: one state, an episode grid, an animation.
+
+Import it explicitly (``import envs.render``): the environment itself stays free of matplotlib. The colours
+and building blocks come from :mod:`hvmp.plot`, so a state looks like the primitives' figures (thesis section
+4.2): the arena in red with the obstacle's start box dashed, the obstacle a red ellipse, the demonstrations'
+mean dark green over their light green band, the start a hollow circle and the goal a red star, the two via
+points of the step pink, the conditioned primitive blue and dashed where the particle executed it and purple
+where it is only planned, the particle deep red, and the nominal 95 % ellipse at the target via point light
+blue. A collision is marked with a black cross where the particle stopped.
+
+=========================  ===============================================================  ==============
+function                   does                                                             thesis
+=========================  ===============================================================  ==============
+:func:`render_state`       one state: the last macro step, or an instant inside it          Fig. 4.4 panel
+:func:`run_episode`        runs one episode of a policy and records every macro step        --
+:func:`plot_episode`       an episode at four chosen times as a 2 x 2 grid                  Figs. 4.4-4.19
+:func:`save_gif`           an episode as an animated GIF (matplotlib's PillowWriter)        --
+=========================  ===============================================================  ==============
+
+>>> import matplotlib
+>>> matplotlib.use("Agg")
+>>> import torch
+>>> from envs import make_env
+>>> from envs.render import plot_episode, run_episode
+>>> env = make_env("angle", mp="vmp", phase="relu", seed=0)
+>>> episode = run_episode(env, lambda obs: torch.zeros(1, 4))  # follow the nominal motion
+>>> episode.n_steps, bool(episode.collision)
+(1, True)
+>>> axes = plot_episode(env, episode)
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+import matplotlib.pyplot as plt
+import numpy as np
+import torch
+from matplotlib.animation import FuncAnimation, PillowWriter
+from matplotlib.axes import Axes
+from matplotlib.patches import Ellipse, Rectangle
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+import hvmp
+import hvmp.plot as hp
+from envs.viapoint import OBSERVATION_LAYOUT, TERM_KEYS, ViaPointEnv
+
+__all__ = ["Episode", "episode_times", "plot_episode", "render_state", "run_episode", "save_gif"]
+
+C = hp.COLORS
+# draw order, back to front (the values hvmp.plot uses): bands, lines, ellipses, markers
+_Z_BAND, _Z_LINE, _Z_ELLIPSE, _Z_MARKER = 1.0, 3.0, 4.0, 5.0
+_STATE_FIGSIZE = (9.0, 5.2)
+_GRID_FIGSIZE = (10.0, 10.6)
+#: phases drawn per unit of phase for the conditioned mean and band
+_Z_PER_UNIT = 200
+
+
+# ---------------------------------------------------------------------------------------------------------
+# one state
+# ---------------------------------------------------------------------------------------------------------
+def _numpy(x) -> np.ndarray:
+    return x.detach().to("cpu", torch.float64).numpy() if isinstance(x, torch.Tensor) else np.asarray(x)
+
+
+def _phases(z_from: float, z_to: float, mp) -> torch.Tensor:
+    n = max(2, int(np.ceil((z_to - z_from) * _Z_PER_UNIT)) + 1)
+    return torch.linspace(z_from, z_to, n, dtype=mp.dtype, device=mp.device)
+
+
+def _recondition(env: ViaPointEnv, snapshot: dict[str, torch.Tensor]):
+    """The conditioned primitive of the snapshot's last macro step, or None before the first step."""
+    if int(snapshot["n_via"]) == 0:
+        return None
+    with torch.no_grad():
+        return env.mp.condition(snapshot["via_z"].to(env.mp.dtype), snapshot["via_y"].to(env.mp.dtype))
+
+
+def _status(env: ViaPointEnv, snapshot: dict[str, torch.Tensor], at_end: bool, cond) -> str:
+    """The panel title's second line: how the step's target via point relates to the demonstrations."""
+    if cond is None:
+        return "before the first via point"
+    z_next, y_next = snapshot["via_z"][1:].to(env.mp.dtype), snapshot["via_y"][1:].to(env.mp.dtype)
+    with torch.no_grad():
+        d2 = float(env.mp.mahalanobis(z_next, y_next)[0])
+    where = "inside" if d2 <= env.threshold else "outside"
+    text = f"target d² = {d2:.1f} ({where})"
+    if isinstance(cond, hvmp.VMP):
+        text += ", f conditioned" if bool(cond.inside) else ", h bent"
+    if at_end and bool(snapshot["collision"]):
+        position = _numpy(snapshot["position"])
+        left = (position < _numpy(snapshot["arena_low"])).any() or (
+            position > _numpy(snapshot["arena_high"])
+        ).any()
+        text += " · COLLISION: " + ("left the arena" if left else "hit the obstacle")
+    elif at_end and bool(snapshot["success"]):
+        text += " · goal reached"
+    return text
+
+
+def _draw_background(env: ViaPointEnv, snapshot: dict[str, torch.Tensor], ax: Axes, n_std: float) -> None:
+    """What stays put during an episode: arena, obstacle start box, demonstrations, start and goal."""
+    low, high = _numpy(snapshot["arena_low"]), _numpy(snapshot["arena_high"])
+    ax.add_patch(Rectangle(tuple(low), *(high - low), fill=False, ec=C["arena"], lw=2.0, label="arena"))
+    box_low, box_high = _numpy(env.obstacle_box_low), _numpy(env.obstacle_box_high)
+    ax.add_patch(
+        Rectangle(tuple(box_low), *(box_high - box_low), fill=False, ec=C["arena"], lw=1.2, ls="--",
+                  label="obstacle start box")
+    )  # fmt: skip
+    # a fixed view, the arena plus a rim, so every panel and frame of an episode lines up
+    rim = 0.06 * (high - low).max()
+    ax.set_xlim(low[0] - rim, high[0] + rim)
+    ax.set_ylim(low[1] - rim, high[1] + rim)
+    hp.plot_demos(env.demos, ax, lines=False, band=True, n_std=n_std, show_legend=False)
+
+
+def _instant(
+    env: ViaPointEnv, snapshot: dict[str, torch.Tensor], t: float | None, cond
+) -> tuple[float, float]:
+    """Time and phase of an instant of the snapshot's last step (its end for None), checked against it.
+
+    ``cond`` is the step's conditioned primitive (:func:`_recondition`), None before the first step.
+    """
+    mp, t_end = env.mp, float(snapshot["t"])
+    z_from, z_end = float(snapshot["via_z"][0]), float(snapshot["z"])
+    if t is None or abs(float(t) - t_end) <= 1e-9 * max(1.0, t_end):
+        return t_end, z_end
+    t = float(t)
+    if cond is None:
+        raise ValueError(f"t must be the snapshot's time {t_end:g} before the first step, got {t!r}")
+    phase, t0, alpha = env.phase, snapshot["t0"].to(mp.dtype), snapshot["alpha"].to(mp.dtype)
+    with torch.no_grad():
+        # the step started when the phase, running at this step's speed from t0, was at z_from
+        t_from = float(phase.time_at(torch.tensor(z_from, dtype=mp.dtype), t0, alpha))
+        z = float(phase.phase(torch.tensor(t, dtype=mp.dtype), t0, alpha))
+    if not t_from - 1e-6 <= t <= t_end:
+        raise ValueError(
+            f"t ({t!r}) lies outside the last macro step, which ran from time {t_from:g} to {t_end:g}"
+        )
+    return t, min(max(z, z_from), z_end)
+
+
+def _draw_instant(env, snapshot, ax: Axes, t: float, z: float, cond, trail, n_std: float) -> None:
+    """What moves: obstacle, particle, the step's via points and conditioned primitive, the title."""
+    mp, t_end = env.mp, float(snapshot["t"])
+    at_end = t == t_end
+    # the obstacle where it is at time t: it moves with a constant velocity
+    velocity = _numpy(snapshot["obstacle_velocity"])
+    centre = _numpy(snapshot["obstacle_position"]) + velocity * (t - t_end)
+    radii = _numpy(snapshot["obstacle_radii"])
+    ax.add_patch(
+        Ellipse(tuple(centre), *(2.0 * radii), fc=C["obstacle"], ec=C["obstacle"], alpha=0.35, lw=1.5,
+                zorder=_Z_LINE, label="obstacle")
+    )  # fmt: skip
+    if np.hypot(*velocity) > 0:
+        # where it will be half a demonstration duration later, so its drift reads from a still picture
+        ax.annotate("", xy=tuple(centre + 0.5 * velocity), xytext=tuple(centre), zorder=_Z_MARKER,
+                    arrowprops={"arrowstyle": "-|>", "color": C["obstacle"], "lw": 1.4})  # fmt: skip
+        ax.plot([], [], color=C["obstacle"], lw=1.4, label="obstacle motion in the next 0.5")
+    if trail is not None:
+        ax.plot(*_numpy(trail).reshape(-1, 2).T, color=C["particle"], lw=1.3, zorder=_Z_LINE,
+                label="path so far")  # fmt: skip
+
+    if cond is None:
+        position = _numpy(snapshot["position"])
+    else:
+        z_from = float(snapshot["via_z"][0])
+        if z > z_from:
+            hp.plot_mp(cond, ax, z=_phases(z_from, z, mp), n_std=n_std, role="conditioned",
+                       label=f"conditioned MP, executed: mean ± {n_std:g}σ", show_legend=False)  # fmt: skip
+        if z < 1.0:
+            hp.plot_mp(cond, ax, z=_phases(z, 1.0, mp), n_std=n_std, role="imagined",
+                       label=f"conditioned MP, planned rest: mean ± {n_std:g}σ", show_legend=False)  # fmt: skip
+        z_next = snapshot["via_z"][1:].to(mp.dtype)
+        with torch.no_grad():
+            position = _numpy(cond.mean(torch.tensor([z], dtype=mp.dtype, device=mp.device))[0])
+            nominal_mean, nominal_cov = mp.mean(z_next)[0], mp.cov(z_next)[0]
+        confidence = env.config.confidence
+        hp.confidence_ellipse(nominal_mean, nominal_cov, ax, confidence=confidence,
+                              label=f"nominal {confidence:.0%} ellipse at the target's phase")  # fmt: skip
+        ax.plot(*_numpy(snapshot["via_y"]).T, ls="none", marker="o", ms=8, color=C["via"], mec="white",
+                mew=1.2, zorder=_Z_MARKER, label="via points: step start, target")  # fmt: skip
+    ax.plot(*position, ls="none", marker="o", ms=7, color=C["particle"], mec="white", mew=0.8,
+            zorder=_Z_MARKER + 0.1, label="particle")  # fmt: skip
+    if at_end and bool(snapshot["collision"]):
+        ax.plot(*position, ls="none", marker="X", ms=15, color="black", mec="white", mew=1.2,
+                zorder=_Z_MARKER + 0.2, label="collision")  # fmt: skip
+    ax.set_title(f"t = {t:.3f}, z = {z:.2f}, via point {int(snapshot['n_via'])}\n"
+                 f"{_status(env, snapshot, at_end, cond)}", fontsize="medium")  # fmt: skip
+
+
+def render_state(
+    env: ViaPointEnv,
+    snapshot: dict[str, torch.Tensor] | None = None,
+    ax: Axes | None = None,
+    *,
+    t: float | None = None,
+    trail=None,
+    n_std: float = 2.0,
+    show_legend: bool = True,
+) -> Axes:
+    """Draw one state of the via-point task in the legend of thesis section 4.2.
+
+    The last macro step's primitive is conditioned again on the snapshot's two via points (the particle's
+    position at the step's start and the target), exactly as the environment did, and split at the drawn
+    instant: blue up to it (executed), purple after it (the planned rest).
+
+    Parameters
+    ----------
+    env : ViaPointEnv
+        Supplies the demonstrations, the nominal primitive, the phase and the obstacle's start box.
+    snapshot : dict of tensors, optional
+        What :meth:`ViaPointEnv.snapshot` returns; default: ``env.snapshot(0)``, the current state.
+    ax : Axes, optional
+    t : float, optional
+        An instant inside the last macro step, in demonstration durations: the particle is drawn on the
+        conditioned mean at that instant's phase and the obstacle where it was then. Default: the snapshot's
+        time, the end of the step (where a collision, if any, is marked).
+    trail : array-like, shape (n, 2), optional
+        The particle's path before this step, drawn as a thin line (:meth:`Episode.trail` gives it).
+    n_std : float
+        Band radius of the demonstrations and of the conditioned primitive, in standard deviations.
+    show_legend : bool
+        Draw the legend right of the axes (off when a figure draws one legend for several panels).
+
+    Returns
+    -------
+    ax : Axes
+        Its title gives the time, the phase and the via point's number; the second line whether the target
+        lies inside the nominal 95 % ellipse (and, for a VMP, whether f was conditioned or h bent), and a
+        collision or success at the end of the step. The collision marker is the line labelled
+        ``"collision"``.
+    """
+    if not isinstance(env, ViaPointEnv):
+        raise TypeError(f"env must be a ViaPointEnv, got {type(env).__name__}")
+    snapshot = env.snapshot(0) if snapshot is None else snapshot
+    cond = _recondition(env, snapshot)
+    t, z = _instant(env, snapshot, t, cond)
+    if ax is None:
+        _, ax = plt.subplots(figsize=_STATE_FIGSIZE, layout="constrained")
+    _draw_background(env, snapshot, ax, n_std)
+    _draw_instant(env, snapshot, ax, t, z, cond, trail, n_std)
+    if show_legend:
+        hp.legend(ax, loc="upper left", bbox_to_anchor=(1.02, 1.0), borderaxespad=0.0)
+    return ax
+
+
+# ---------------------------------------------------------------------------------------------------------
+# episodes
+# ---------------------------------------------------------------------------------------------------------
+@dataclasses.dataclass(frozen=True)
+class Episode:
+    """One recorded episode of a single environment.
+
+    Attributes
+    ----------
+    snapshots : tuple of dict
+        ``n_steps + 1`` :meth:`ViaPointEnv.snapshot` s: after the reset, then after every macro step.
+    actions : tensor, shape (n_steps, 4)
+        The actions taken, in [-1, 1] as the environment clipped them.
+    rewards : dict of str to tensor
+        ``"reward"`` (the weighted sum of eq. 3.1) and the unweighted terms ``"r_sim"``, ``"r_col"``,
+        ``"r_goal"``, ``"r_speed"``, each ``[n_steps]``.
+    """
+
+    snapshots: tuple[dict[str, torch.Tensor], ...]
+    actions: torch.Tensor
+    rewards: dict[str, torch.Tensor]
+
+    @property
+    def n_steps(self) -> int:
+        """Macro steps, one via point each."""
+        return len(self.snapshots) - 1
+
+    @property
+    def duration(self) -> float:
+        """Time at the end, in demonstration durations."""
+        return float(self.snapshots[-1]["t"])
+
+    @property
+    def success(self) -> bool:
+        return bool(self.snapshots[-1]["success"])
+
+    @property
+    def collision(self) -> bool:
+        return bool(self.snapshots[-1]["collision"])
+
+    @property
+    def episode_return(self) -> float:
+        return float(self.rewards["reward"].sum())
+
+    def trail(self, step: int) -> np.ndarray:
+        """The particle's path before macro step ``step`` (1-based): ``[n, 2]``, the sample points it visited."""
+        points = [_numpy(self.snapshots[0]["position"])[None]]
+        for snap in self.snapshots[1:step]:
+            visited = snap["segment_t"] <= snap["t"]  # a collision stops the particle at its first hit
+            points.append(_numpy(snap["segment"][visited]))
+        return np.concatenate(points)
+
+    def locate(self, t: float) -> int:
+        """The snapshot to draw at time ``t``: 0 at the start, else the first step ending at or after ``t``."""
+        if not 0.0 <= t <= self.duration + 1e-9:
+            raise ValueError(f"t ({t!r}) must lie in [0, {self.duration:g}], the episode's duration")
+        if t <= 0.0:
+            return 0
+        ends = np.array([float(snap["t"]) for snap in self.snapshots[1:]])
+        return 1 + int(np.searchsorted(ends, t - 1e-9))
+
+
+def _as_action_fn(policy) -> Callable[[TensorDictBase], torch.Tensor]:
+    """A TorchRL actor (run deterministically) or a plain ``obs [1, 10] -> action`` callable, as one."""
+    if isinstance(policy, TensorDictModuleBase):
+        parameter = next(policy.parameters(), None)
+
+        def act(td: TensorDictBase) -> torch.Tensor:
+            device = td.device if parameter is None else parameter.device
+            with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
+                return policy(td.clone().to(device)).get("action")
+
+        return act
+    if not callable(policy):
+        raise TypeError(
+            f"policy must be callable (obs -> action) or a TorchRL actor, got {type(policy).__name__}"
+        )
+    return lambda td: policy(td["observation"])
+
+
+def _with_obstacle(td: TensorDictBase, snapshot: dict[str, torch.Tensor]) -> TensorDictBase:
+    """``td`` with its observation showing the obstacle that ``set_obstacle`` placed after the reset."""
+    observation = td["observation"].clone()
+    for column, value in (
+        ("obstacle_x", snapshot["obstacle_position"]),
+        ("obstacle_vx", snapshot["obstacle_velocity"]),
+    ):
+        first = OBSERVATION_LAYOUT.index(column)  # x, then y
+        observation[:, first : first + 2] = value.to(observation)
+    return td.set("observation", observation)
+
+
+def run_episode(
+    env: ViaPointEnv,
+    policy,
+    *,
+    max_steps: int = 50,
+    seed: int | None = None,
+    obstacle: tuple | None = None,
+) -> Episode:
+    """Reset ``env`` and run ``policy`` until the episode ends or ``max_steps`` macro steps have passed.
+
+    Parameters
+    ----------
+    env : ViaPointEnv
+        A single environment, ``batch_size=[1]`` (``make_env(..., num_envs=1)``).
+    policy : callable or TensorDictModule
+        ``obs [1, 10] -> action [1, 4]`` in [-1, 1] (e.g. ``lambda obs: torch.zeros(1, 4)``, the nominal
+        motion), or a TorchRL actor such as the trainer's, which is run in deterministic mode.
+    max_steps : int
+        Macro steps at most; the environment truncates at its ``t_max`` anyway.
+    seed : int, optional
+        Reseeds ``env`` before the reset, so the same seed gives the same start and obstacle.
+    obstacle : (position, velocity), optional
+        Places the obstacle by hand after the reset (see :meth:`ViaPointEnv.set_obstacle`); velocity may be
+        None for a resting obstacle.
+
+    Returns
+    -------
+    Episode
+    """
+    if not isinstance(env, ViaPointEnv):
+        raise TypeError(f"env must be a ViaPointEnv, got {type(env).__name__}")
+    if env.batch_size != torch.Size([1]):
+        raise ValueError(
+            f"run_episode records one episode: env must have batch_size [1] (make_env(..., num_envs=1)), "
+            f"got {list(env.batch_size)}"
+        )
+    if isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 1:
+        raise ValueError(f"max_steps must be a positive integer, got {max_steps!r}")
+    act = _as_action_fn(policy)
+    if seed is not None:
+        env.set_seed(seed)
+    td = env.reset()
+    if obstacle is not None:
+        env.set_obstacle(*obstacle)
+        td = _with_obstacle(td, env.snapshot(0))
+    snapshots, actions, rewards = [env.snapshot(0)], [], []
+    for _ in range(max_steps):
+        action = torch.as_tensor(act(td))
+        if action.numel() != 4:
+            raise ValueError(f"policy must return 4 action values, got shape {tuple(action.shape)}")
+        td = env.step(td.set("action", action.reshape(1, 4).to(torch.float32)))
+        snapshots.append(env.snapshot(0))
+        actions.append(td["action"][0].clamp(-1.0, 1.0))
+        nxt = td["next"]
+        rewards.append(torch.stack([nxt[key][0, 0] for key in ("reward", *TERM_KEYS)]))
+        if bool(nxt["done"].any()):
+            break
+        td = env.step_mdp(td)
+    table = torch.stack(rewards)  # [n_steps, 1 + len(TERM_KEYS)]
+    return Episode(
+        snapshots=tuple(snapshots),
+        actions=torch.stack(actions),
+        rewards={key: table[:, i] for i, key in enumerate(("reward", *TERM_KEYS))},
+    )
+
+
+def _check_episode(env, episode) -> None:
+    if not isinstance(env, ViaPointEnv):
+        raise TypeError(f"env must be a ViaPointEnv, got {type(env).__name__}")
+    if not isinstance(episode, Episode):
+        raise TypeError(
+            f"episode must be an envs.render.Episode (from run_episode), got {type(episode).__name__}"
+        )
+
+
+def _moment(episode: Episode, t: float):
+    """The step (its snapshot's index), trail and instant to draw for time ``t`` of ``episode``."""
+    step = episode.locate(t)
+    return step, (episode.trail(step) if step > 0 else None), (t if step > 0 else None)
+
+
+def _outcome(episode: Episode) -> str:
+    end = "success" if episode.success else "collision" if episode.collision else "no end"
+    vias = f"{episode.n_steps} via point{'s' * (episode.n_steps != 1)}"
+    return f"{end} after {vias}, return {episode.episode_return:.2f}"
+
+
+def plot_episode(
+    env: ViaPointEnv,
+    episode: Episode,
+    times: Sequence[float] | None = None,
+    axes=None,
+    *,
+    n_std: float = 2.0,
+    title: str | None = None,
+) -> np.ndarray:
+    """An episode at four instants as a 2 x 2 grid (thesis Figures 4.4-4.19).
+
+    Parameters
+    ----------
+    env : ViaPointEnv
+        The environment the episode ran in.
+    episode : Episode
+        From :func:`run_episode`.
+    times : four floats, optional
+        Instants in demonstration durations, within ``[0, episode.duration]``; default: a quarter, half and
+        three quarters of the episode, and its end.
+    axes : 2 x 2 Axes, optional
+    title : str, optional
+        Figure title; default: the primitive, the phase, the demonstrations and the episode's outcome.
+
+    Returns
+    -------
+    axes : ndarray of Axes, shape (2, 2)
+    """
+    _check_episode(env, episode)
+    times = [episode.duration * f for f in (0.25, 0.5, 0.75, 1.0)] if times is None else list(times)
+    if len(times) != 4:
+        raise ValueError(f"times must hold 4 instants for the 2 x 2 grid, got {len(times)}")
+    if axes is None:
+        _, axes = plt.subplots(2, 2, figsize=_GRID_FIGSIZE, layout="constrained")
+    axes = np.asarray(axes, dtype=object).reshape(2, 2)
+    for t, ax in zip(times, axes.flat):
+        step, trail, instant = _moment(episode, float(t))
+        render_state(env, episode.snapshots[step], ax, t=instant, trail=trail, n_std=n_std, show_legend=False)
+    for ax in axes[0]:  # the panels share their axes: label the outer ones only
+        ax.set_xlabel("")
+    for ax in axes[:, 1]:
+        ax.set_ylabel("")
+    fig = axes[0, 0].figure
+    if title is None:
+        title = f"{type(env.mp).__name__}, {env.phase.name} phase, {env.demos.name}: {_outcome(episode)}"
+    fig.suptitle(title)
+    hp.legend(fig, list(axes.flat), loc="outside lower center", ncols=3)
+    return axes
+
+
+def episode_times(episode: Episode, frames_per_step: int) -> list[float]:
+    """The instants a GIF shows: the start, then ``frames_per_step`` evenly spaced ones per macro step, the
+    last at the step's end."""
+    if isinstance(frames_per_step, bool) or not isinstance(frames_per_step, int) or frames_per_step < 1:
+        raise ValueError(f"frames_per_step must be a positive integer, got {frames_per_step!r}")
+    times = [0.0]
+    for before, after in zip(episode.snapshots[:-1], episode.snapshots[1:]):
+        t0, t1 = float(before["t"]), float(after["t"])
+        times += [t0 + (t1 - t0) * (f + 1) / frames_per_step for f in range(frames_per_step - 1)] + [t1]
+    return times
+
+
+def save_gif(
+    env: ViaPointEnv,
+    episode: Episode,
+    path: str | Path,
+    *,
+    frames_per_step: int = 6,
+    fps: float = 6.0,
+    pause: float = 1.5,
+    dpi: float = 80.0,
+    n_std: float = 2.0,
+) -> Path:
+    """Animate an episode and write it as a GIF (matplotlib's ``FuncAnimation`` with ``PillowWriter``).
+
+    Parameters
+    ----------
+    env, episode
+        As for :func:`plot_episode`.
+    path : str or Path
+        Where the GIF goes.
+    frames_per_step : int
+        Instants per macro step (:func:`episode_times`); with the start, the GIF holds
+        ``1 + frames_per_step * episode.n_steps`` frames.
+    fps : float
+        Frames per second.
+    pause : float
+        Seconds the last frame is held before the GIF loops (Pillow stores it as one longer frame).
+    dpi : float
+        Resolution: a frame is ``9 x 5.2`` inches, 720 x 416 pixels at 80 dpi.
+
+    Returns
+    -------
+    Path
+        ``path``.
+    """
+    _check_episode(env, episode)
+    if not (fps > 0 and pause >= 0):
+        raise ValueError(f"fps must be positive and pause non-negative, got fps={fps!r}, pause={pause!r}")
+    path = Path(path)
+    times = episode_times(episode, frames_per_step)
+    fig, ax = plt.subplots(figsize=_STATE_FIGSIZE, dpi=dpi, layout="constrained")
+    _draw_background(env, episode.snapshots[0], ax, n_std)
+    background = set(ax.get_children())
+    conditioned = [_recondition(env, snapshot) for snapshot in episode.snapshots]
+
+    def add(t: float) -> None:
+        step, trail, instant = _moment(episode, t)
+        snapshot, cond = episode.snapshots[step], conditioned[step]
+        _draw_instant(env, snapshot, ax, *_instant(env, snapshot, instant, cond), cond, trail, n_std)
+
+    def draw(t: float) -> list:
+        for artist in ax.get_children():
+            if artist not in background:
+                artist.remove()
+        add(t)
+        return []
+
+    # One legend for the whole animation, made from the instants that between them show every kind of
+    # artist (the last step's planned rest can vanish at its end, a collision shows only there); then the
+    # layout is fixed, so the axes keep still while titles and legend entries come and go.
+    for t in sorted({times[1], times[-frames_per_step], times[-1]}):
+        add(t)
+    background.add(hp.legend(ax, loc="upper left", bbox_to_anchor=(1.02, 1.0), borderaxespad=0.0))
+    fig.canvas.draw()
+    fig.set_layout_engine("none")
+    # repeats of the last frame hold it: Pillow merges identical frames and adds up their durations
+    frames = times + [times[-1]] * round(pause * fps)
+    animation = FuncAnimation(fig, draw, frames=frames, repeat=False, cache_frame_data=False)
+    animation.save(path, writer=PillowWriter(fps=fps), dpi=dpi)
+    plt.close(fig)
+    return path
