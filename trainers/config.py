@@ -12,6 +12,7 @@ from pathlib import Path
 import torch
 from omegaconf import DictConfig, OmegaConf
 
+import envs
 import hvmp
 
 __all__ = ["CONFIG_DIR", "CONFIG_NAME", "RUN_CONFIG", "load_run_config", "resolve_device", "validate_config"]
@@ -79,6 +80,10 @@ def validate_config(cfg: DictConfig) -> None:
 
     _check_int(cfg, "env.num_envs", 1)
     resolve_device(cfg.env.device)
+    try:
+        envs.ViaPointConfig.from_overrides(**OmegaConf.to_container(cfg.env.overrides, resolve=True))
+    except (ValueError, TypeError) as err:
+        raise ValueError(f"env.overrides: {err}") from None
     if not cfg.network.hidden_sizes or any(
         isinstance(n, bool) or not isinstance(n, int) or n < 1 for n in cfg.network.hidden_sizes
     ):

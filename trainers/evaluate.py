@@ -26,6 +26,7 @@ from pathlib import Path
 
 import torch
 from omegaconf import DictConfig, OmegaConf
+from omegaconf.errors import ConfigKeyError, ValidationError
 
 from trainers import checkpoint as ckpt
 from trainers.config import RUN_CONFIG, load_run_config, resolve_device
@@ -175,11 +176,14 @@ class EvaluateArgs:
 
 def main(argv: list[str] | None = None) -> None:
     """Entry point of ``python -m trainers.evaluate`` and ``hvmp-evaluate``."""
-    args = OmegaConf.merge(OmegaConf.structured(EvaluateArgs), OmegaConf.from_cli(argv or sys.argv[1:]))
+    usage = "usage: python -m trainers.evaluate run=<run dir> | sweep=<sweep dir> [steps=N] [seed=S] [retest=true]"
+    try:
+        given = OmegaConf.from_cli(sys.argv[1:] if argv is None else argv)
+        args = OmegaConf.merge(OmegaConf.structured(EvaluateArgs), given)
+    except (ConfigKeyError, ValidationError) as err:
+        raise SystemExit(f"{err.msg}\n{usage}") from None
     if (args.run is None) == (args.sweep is None):
-        raise SystemExit(
-            "usage: python -m trainers.evaluate run=<run dir> | sweep=<sweep dir> [steps=N] [seed=S]"
-        )
+        raise SystemExit(usage)
     if args.steps is not None and args.steps < 1:
         raise SystemExit(f"steps ({args.steps}) must be a positive integer")
     torch.set_grad_enabled(False)

@@ -98,7 +98,6 @@ def train(cfg: DictConfig, run_dir: Path) -> dict[str, torch.Tensor] | None:
     run_dir.mkdir(parents=True, exist_ok=True)
     checkpoint_path = run_dir / ckpt.CHECKPOINT
     state = ckpt.load_checkpoint(checkpoint_path) if checkpoint_path.exists() else None
-    OmegaConf.save(cfg, run_dir / RUN_CONFIG, resolve=True)
 
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed)  # noqa: NPY002  (the legacy global RNG, for libraries that draw from it)
@@ -136,6 +135,8 @@ def train(cfg: DictConfig, run_dir: Path) -> dict[str, torch.Tensor] | None:
         ckpt.set_rng_state(state["rng"])
         if cfg.logger.backend == "csv":
             ckpt.truncate_csv(run_dir / "logs", frames)
+    # written once the checkpoint is known to fit: resume and evaluate read the config from here
+    OmegaConf.save(cfg, run_dir / RUN_CONFIG, resolve=True)
     logger = make_logger(cfg, run_dir, None if state is None else state.get("logger"))
     print(
         f"hvmp-train: {cfg.dataset.name} / {cfg.mp.name} / {cfg.phase.name} phase, seed {cfg.seed}: "

@@ -1,0 +1,152 @@
+"""Every hydra config group composes and validates; bad values fail before training, naming the field.
+
+Composition only (hydra's compose API): nothing is trained here, each test takes a fraction of a second.
+"""
+
+from pathlib import Path
+
+import pytest
+from hydra import compose, initialize_config_dir
+from omegaconf import OmegaConf
+
+from trainers.config import CONFIG_DIR, validate_config
+
+GROUPS = {
+    "mp": ["promp", "vmp"],
+    "phase": ["linear", "relu", "sigmoid", "exp"],
+    "dataset": ["lshape", "angle", "sine", "bendedline"],
+    "logger": ["csv", "wandb", "none"],
+    "preset": ["fast"],
+    "experiment": ["table4_1_lshape", "table4_2_bendedline", "table4_3_angle", "table4_4_sine"],
+}
+#: thesis tables: dataset and the phase function compared against the linear phase
+TABLES = {
+    "table4_1_lshape": ("lshape", "relu"),
+    "table4_2_bendedline": ("bendedline", "sigmoid"),
+    "table4_3_angle": ("angle", "relu"),
+    "table4_4_sine": ("sine", "exp"),
+}
+
+
+def _compose(*overrides, hydra=False):
+    with initialize_config_dir(config_dir=CONFIG_DIR, version_base=None):
+        return compose("train", overrides=list(overrides), return_hydra_config=hydra)
+
+
+def test_config_groups_hold_exactly_the_documented_options():
+    for group, options in GROUPS.items():
+        found = sorted(p.stem for p in (Path(CONFIG_DIR) / group).glob("*.yaml"))
+        extra = ["lasa"] if group == "dataset" else []
+        assert found == sorted(options + extra), group
+
+
+@pytest.mark.parametrize(("group", "option"), [(g, o) for g, opts in GROUPS.items() for o in opts])
+def test_every_group_option_composes_and_validates(group, option):
+    cfg = _compose(f"{group}={option}")
+    validate_config(cfg)
+    if group in ("mp", "phase", "dataset"):
+        assert cfg[group].name == option
+    if group == "logger":
+        assert cfg.logger.backend == option
+
+
+def test_defaults_reproduce_table_a1():
+    cfg = _compose()
+    assert (cfg.mp.name, cfg.phase.name, cfg.dataset.name, cfg.logger.backend) == (
+        "vmp",
+        "relu",
+        "angle",
+        "csv",
+    )
+    assert cfg.optim.lr == 3e-4
+    assert cfg.replay_buffer.size == 1_000_000
+    assert cfg.collector.init_random_frames == 100
+    assert cfg.optim.batch_size == 256
+    assert cfg.loss.alpha_init == 1.0
+    assert (cfg.loss.gamma, cfg.loss.tau, cfg.loss.target_entropy) == (0.99, 0.005, 0.25)
+    assert cfg.optim.utd_ratio == 1.0
+    assert cfg.loss.loss_function == "l2"
+    assert cfg.loss.num_qvalue_nets == 2
+    # the default budget is short (make train); the thesis's 500k steps live in the experiments
+    assert cfg.collector.total_frames < 500_000
+
+
+@pytest.mark.parametrize("name", sorted(TABLES))
+def test_experiments_sweep_their_thesis_table(name):
+    cfg = _compose(f"experiment={name}", hydra=True)
+    dataset, phase = TABLES[name]
+    assert cfg.dataset.name == dataset
+    assert cfg.collector.total_frames == 500_000
+    params = cfg.hydra.sweeper.params
+    assert params.mp == "promp,vmp"
+    assert params.phase == f"linear,{phase}"
+    assert params.seed == "0,1,2"
+    # each file starts by telling how to run it
+    text = (Path(CONFIG_DIR) / "experiment" / f"{name}.yaml").read_text()
+    assert f"python -m trainers.train -m experiment={name}" in "\n".join(text.splitlines()[:4])
+
+
+def test_any_lasa_shape_is_reachable_by_name_and_the_name_is_mandatory():
+    validate_config(_compose("dataset=lasa", "dataset.name=Snake"))
+    with pytest.raises(Exception, match=r"dataset\.name"):
+        validate_config(_compose("dataset=lasa"))
+
+
+def test_cluster_launcher_composes_as_submitit_slurm():
+    cfg = _compose("hydra/launcher=cluster", "experiment=table4_3_angle", hydra=True)
+    launcher = cfg.hydra.launcher
+    assert launcher._target_.endswith("submitit_launcher.SlurmLauncher")
+    assert launcher.timeout_min > 0 and launcher.cpus_per_task >= 1
+
+
+def test_run_directories_are_named_after_the_cell_and_resume_reuses_its_own():
+    cfg = _compose("mp=promp", "phase=exp", "dataset=sine", "seed=3", hydra=True)
+    assert OmegaConf.select(cfg, "hydra.run.dir").startswith("runs/sine/promp-exp/seed=3/")
+    assert cfg.hydra.sweep.subdir == "dataset=sine,mp=promp,phase=exp,seed=3"  # a sweep cell's directory
+    assert cfg.hydra.output_subdir == ".hydra"
+    resumed = _compose("resume=runs/some/run", hydra=True)
+    assert resumed.hydra.run.dir == "runs/some/run"
+    assert resumed.hydra.output_subdir == ".hydra/resumed"  # hydra's record of the first launch survives
+
+
+@pytest.mark.parametrize(
+    ("overrides", "field"),
+    [
+        (["mp.name=dmp"], r"mp\.name"),
+        (["phase.name=cubic"], r"phase\.name"),
+        (["dataset.name=NoSuchShape"], r"dataset\.name"),
+        (["collector.total_frames=-5"], r"collector\.total_frames"),
+        (["collector.init_random_frames=-1"], r"collector\.init_random_frames"),
+        (
+            ["optim.batch_size=512", "replay_buffer.size=100"],
+            r"optim\.batch_size \(512\) must be <= replay_buffer",
+        ),
+        (["optim.lr=0"], r"optim\.lr"),
+        (["optim.utd_ratio=-1"], r"optim\.utd_ratio"),
+        (["env.num_envs=0"], r"env\.num_envs"),
+        (
+            ["env.num_envs=3", "collector.frames_per_batch=4"],
+            r"collector\.frames_per_batch .* multiple of env\.num_envs",
+        ),
+        (["collector.total_frames=1001", "env.num_envs=2"], r"collector\.total_frames .* multiple"),
+        (["checkpoint.interval=1500"], r"checkpoint\.interval .* multiple of logger\.interval"),
+        (["eval.interval=-1"], r"eval\.interval"),
+        (["loss.gamma=1.5"], r"loss\.gamma"),
+        (["loss.target_entropy=high"], r"loss\.target_entropy"),
+        (["network.hidden_sizes=[]"], r"network\.hidden_sizes"),
+        (["replay_buffer.storage=disk"], r"replay_buffer\.storage"),
+        (["device=tpu"], r"device"),
+        (["seed=-1"], r"seed"),
+        (["+env.overrides.k_nope=1"], r"env\.overrides: unknown ViaPointConfig field\(s\) \['k_nope'\]"),
+        (["+env.overrides.k_col=-inf"], r"env\.overrides: k_col must be a finite number"),
+    ],
+)
+def test_bad_values_fail_naming_the_field(overrides, field):
+    with pytest.raises(ValueError, match=field):
+        validate_config(_compose(*overrides))
+
+
+def test_unknown_group_options_are_refused_naming_the_group():
+    for group in ("mp", "phase", "dataset"):
+        with pytest.raises(Exception, match=f"Could not find '{group}/nope'"):
+            _compose(f"{group}=nope")

@@ -1,0 +1,261 @@
+"""The trainer end to end: the real CLI on every MP x phase cell, logged metric names, exactly-once logging
+across SIGKILL and resume, reproducibility, checkpoints, and bad overrides that fail before training.
+
+Runs are tiny (tens of steps, 16-unit networks, the generated l-shape demonstrations) so the whole file takes
+about a minute on two cores; what they check is behaviour, not learning.
+"""
+
+import os
+import random
+import re
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+from omegaconf import OmegaConf
+
+from trainers import checkpoint as ckpt
+from trainers.config import CONFIG_DIR
+from trainers.evaluate import TEST_ROWS
+from trainers.train import train
+
+ROOT = Path(__file__).resolve().parent.parent
+#: a tiny cell: every part of the loop runs (random steps, updates, rows, eval, checkpoints, the test)
+TINY = {
+    "dataset": "lshape",
+    "env.num_envs": 2,
+    "network.hidden_sizes": "[16,16]",
+    "optim.batch_size": 16,
+    "collector.total_frames": 60,
+    "collector.init_random_frames": 20,
+    "replay_buffer.size": 1000,
+    "logger.interval": 20,
+    "logger.progress_bar": "false",
+    "checkpoint.interval": 20,
+    "eval.interval": 60,
+    "eval.episodes": 4,
+    "eval.max_episode_steps": 10,
+    "eval.test_steps": 20,
+    "eval.test_envs": 4,
+}
+
+
+def overrides(**changes) -> list[str]:
+    return [f"{key}={value}" for key, value in {**TINY, **changes}.items()]
+
+
+@pytest.fixture(scope="module")
+def tiny_preset(tmp_path_factory) -> str:
+    """A config directory holding ``preset=tiny`` (TINY as a file), for the CLI's ``hydra.searchpath``.
+
+    A preset keeps the sweep's directory names short: ``mp=vmp,phase=relu,preset=tiny``.
+    """
+    root = tmp_path_factory.mktemp("configs")
+    (root / "preset").mkdir()
+    settings = OmegaConf.to_yaml(
+        OmegaConf.from_dotlist([o for o in overrides() if not o.startswith("dataset=")])
+    )
+    defaults = f"defaults:\n  - override /dataset: {TINY['dataset']}\n"
+    (root / "preset" / "tiny.yaml").write_text(f"# @package _global_\n{defaults}{settings}")
+    return f"hydra.searchpath=[file://{root}]"
+
+
+def documented_metrics() -> dict[str, list[str]]:
+    """prefix -> metric names, from the metric table of docs/training.md."""
+    table = {}
+    for name, prefixes in re.findall(
+        r"^\| `(\w+)` \| ([a-z, ]+) \|", (ROOT / "docs/training.md").read_text(), re.M
+    ):
+        for prefix in prefixes.split(", "):
+            table.setdefault(prefix, []).append(name)
+    return table
+
+
+def read_csv(path: Path) -> list[tuple[int, float]]:
+    return [(int(s), float(v)) for s, v in (line.split(",") for line in path.read_text().splitlines())]
+
+
+def cli(*args, timeout=240, **kwargs) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "trainers.train", *args],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        **kwargs,
+    )
+
+
+def compose_tiny(**changes):
+    with initialize_config_dir(config_dir=CONFIG_DIR, version_base=None):
+        return compose("train", overrides=overrides(**changes))
+
+
+# -- the CLI -----------------------------------------------------------------------------------------------
+def test_documentation_lists_the_logged_metrics():
+    table = documented_metrics()
+    assert set(table) == {"train", "eval", "test"}
+    assert {"episode_return", "r_sim", "r_speed", "r_goal", "r_col", "success_rate"} <= set(table["eval"])
+    assert {"loss_actor", "loss_qvalue", "loss_alpha", "alpha", "entropy", "env_steps_per_s"} <= set(
+        table["train"]
+    )
+
+
+def test_cli_sweep_trains_every_mp_phase_cell_and_logs_the_documented_metrics(tmp_path, tiny_preset):
+    sweep = tmp_path / "sweep"
+    result = cli(
+        "-m",
+        "mp=promp,vmp",
+        "phase=linear,relu,sigmoid,exp",
+        "preset=tiny",
+        tiny_preset,
+        f"hydra.sweep.dir={sweep}",
+    )
+    assert result.returncode == 0, result.stderr[-3000:]
+    metrics = documented_metrics()
+    for mp in ("promp", "vmp"):
+        for phase in ("linear", "relu", "sigmoid", "exp"):
+            run = sweep / f"mp={mp},phase={phase},preset=tiny"  # named after the cell's overrides
+            state = ckpt.load_checkpoint(run / ckpt.CHECKPOINT)
+            assert (
+                state["frames"] == 60 and state["updates"] == 40
+            )  # one update per step after 20 random ones
+            assert state["config"]["mp"]["name"] == mp and state["config"]["phase"]["name"] == phase
+            scalars = run / "logs" / "scalars"
+            for prefix, names in metrics.items():
+                for name in names:
+                    rows = read_csv(scalars / prefix / f"{name}.csv")
+                    assert rows, f"{run.name}: {prefix}/{name} is empty"
+                    assert all(torch.isfinite(torch.tensor(v)) for _, v in rows), f"{prefix}/{name}"
+            assert [s for s, _ in read_csv(scalars / "train" / "updates_per_s.csv")] == [20, 40, 60]
+            if phase == "linear":  # the linear phase ignores the speed action: no speed penalty, ever
+                assert all(v == 0.0 for _, v in read_csv(scalars / "eval" / "r_speed.csv"))
+            table = (run / "test.csv").read_text().splitlines()
+            assert [row.split(",")[0] for row in table[1:]] == list(TEST_ROWS)
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["collector.total_frames=-5"], "collector.total_frames (-5) must be an integer >= 1"),
+        (["mp=dmp"], "Could not find 'mp/dmp'"),
+    ],
+)
+def test_bad_overrides_fail_before_training_naming_the_field(tmp_path, args, message):
+    # one of ours, one of hydra's; tests/test_configs.py covers every field in-process
+    result = cli(*args, f"hydra.run.dir={tmp_path / 'run'}", "logger.progress_bar=false", timeout=120)
+    assert result.returncode != 0
+    assert message in result.stderr
+    assert not (tmp_path / "run" / ckpt.CHECKPOINT).exists()
+    assert not (tmp_path / "run" / "logs").exists()
+
+
+# -- resume after SIGKILL ------------------------------------------------------------------------------------
+def test_resume_after_sigkill_logs_every_step_exactly_once_and_ends_at_the_budget(tmp_path, tiny_preset):
+    run, budget = tmp_path / "run", 600
+    args = [
+        "preset=tiny",
+        tiny_preset,
+        f"collector.total_frames={budget}",
+        "checkpoint.interval=200",
+        "eval.interval=200",
+    ]
+    first = subprocess.Popen(
+        [sys.executable, "-m", "trainers.train", *args, f"hydra.run.dir={run}"],
+        cwd=ROOT,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    # Kill between checkpoints: the first one (step 200) is written and rows have been logged past it.
+    rows = run / "logs" / "scalars" / "train" / "updates_per_s.csv"
+    deadline = time.monotonic() + 180
+    while time.monotonic() < deadline and first.poll() is None:
+        if (run / ckpt.CHECKPOINT).exists() and rows.exists() and len(rows.read_text().splitlines()) >= 11:
+            break
+        time.sleep(0.02)
+    assert first.poll() is None, f"the run ended before it could be killed: {first.stderr.read()[-2000:]}"
+    os.kill(first.pid, signal.SIGKILL)
+    first.wait()
+    assert first.returncode == -signal.SIGKILL
+    killed_at = ckpt.load_checkpoint(run / ckpt.CHECKPOINT)["frames"]
+    assert killed_at == 200
+    assert read_csv(rows)[-1][0] > killed_at  # rows the resumed run must not repeat
+
+    second = cli(f"resume={run}")
+    assert second.returncode == 0, second.stderr[-3000:]
+    assert f"resuming at step {killed_at} of {budget}" in second.stdout
+
+    for path in (run / "logs" / "scalars").rglob("*.csv"):
+        steps = [s for s, _ in read_csv(path)]
+        assert steps == sorted(set(steps)), f"{path.name}: a step was logged twice or out of order"
+    assert [s for s, _ in read_csv(rows)] == list(range(20, budget + 1, 20))
+    assert [s for s, _ in read_csv(run / "logs/scalars/eval/success_rate.csv")] == [200, 400, 600]
+    assert [s for s, _ in read_csv(run / "logs/scalars/test/success_rate.csv")] == [budget]
+    state = ckpt.load_checkpoint(run / ckpt.CHECKPOINT)
+    assert state["frames"] == budget and state["updates"] == budget - 20 and state["tested"]
+    assert state["replay_buffer"]["size"] == budget  # the transitions collected before the kill were kept
+    assert (run / ".hydra" / "overrides.yaml").exists() and (run / ".hydra" / "resumed").is_dir()
+
+
+# -- reproducibility and checkpoints -------------------------------------------------------------------------
+LOSSES = ("loss_actor", "loss_qvalue", "loss_alpha", "alpha", "entropy")
+
+
+def first_losses(run: Path) -> list[float]:
+    return [read_csv(run / "logs" / "scalars" / "train" / f"{name}.csv")[0][1] for name in LOSSES]
+
+
+def test_same_seed_gives_the_same_first_losses_and_another_seed_does_not(tmp_path):
+    quick = {"collector.total_frames": 40, "eval.interval": 0, "eval.test_at_end": "false"}
+    for name, seed in (("a", 0), ("b", 0), ("c", 1)):
+        train(compose_tiny(seed=seed, **quick), tmp_path / name)
+    assert first_losses(tmp_path / "a") == first_losses(tmp_path / "b")
+    assert first_losses(tmp_path / "a") != first_losses(tmp_path / "c")
+
+
+def test_corrupt_or_mismatched_checkpoints_fail_naming_the_file(tmp_path):
+    quick = {"collector.total_frames": 20, "eval.interval": 0, "eval.test_at_end": "false"}
+    run = tmp_path / "run"
+    train(compose_tiny(**quick), run)
+    path = run / ckpt.CHECKPOINT
+    # a resumed run with other networks: the saved weights do not fit
+    with pytest.raises(ckpt.CheckpointError, match=re.escape(str(path)) + ": does not match"):
+        train(compose_tiny(**quick, **{"network.hidden_sizes": "[8]"}), run)
+    path.write_bytes(path.read_bytes()[:1000])  # torn
+    with pytest.raises(ckpt.CheckpointError, match=re.escape(str(path)) + ": not a readable checkpoint"):
+        ckpt.load_checkpoint(path)
+    with pytest.raises(ckpt.CheckpointError, match="no checkpoint there"):
+        ckpt.load_checkpoint(tmp_path / "missing.pt")
+
+
+def test_checkpoint_files_load_with_weights_only_and_restore_rng_states(tmp_path):
+    path = tmp_path / "state.pt"
+    rng = ckpt.get_rng_state()
+    expected = torch.rand(3), np.random.rand(2), random.random()  # noqa: NPY002
+    ckpt.save_checkpoint({"rng": rng, "weights": torch.arange(4.0)}, path)
+    assert not list(tmp_path.glob(".*.tmp"))  # the temporary file was renamed
+    state = ckpt.load_checkpoint(path)  # weights_only=True inside
+    ckpt.set_rng_state(state["rng"])
+    again = torch.rand(3), np.random.rand(2), random.random()  # noqa: NPY002
+    assert torch.equal(expected[0], again[0]) and (expected[1] == again[1]).all() and expected[2] == again[2]
+    assert torch.equal(state["weights"], torch.arange(4.0))
+    path.write_bytes(b"not a checkpoint")
+    with pytest.raises(ckpt.CheckpointError, match=re.escape(str(path))):
+        ckpt.load_checkpoint(path)
+
+
+def test_truncate_csv_drops_rows_after_the_checkpoint_and_torn_lines(tmp_path):
+    log = tmp_path / "scalars" / "train"
+    log.mkdir(parents=True)
+    (log / "a.csv").write_text("20,1.0\n40,2.0\n60,3.0\n80,4")  # killed mid-write
+    (log / "b.csv").write_text("20,1.0\n40,2.0\n")
+    assert ckpt.truncate_csv(tmp_path, 40) == 2
+    assert (log / "a.csv").read_text() == "20,1.0\n40,2.0\n"
+    assert (log / "b.csv").read_text() == "20,1.0\n40,2.0\n"
