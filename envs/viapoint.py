@@ -51,7 +51,7 @@ LAST_SEGMENT_KEYS = ("via_z", "via_y", "segment", "segment_t")
 #: phases at which the nominal mean and covariance are tabulated (spacing 2.5e-4)
 NOMINAL_TABLE_SIZE = 4001
 
-#: per-step quantities written next to ``"observation"``, so collectors carry them and trainers can log them
+#: the unweighted reward terms, written next to ``"observation"`` so collectors carry them and trainers log them
 TERM_KEYS = ("r_sim", "r_col", "r_goal", "r_speed")
 
 
@@ -228,8 +228,6 @@ class ViaPointEnv(EnvBase):
     >>> rollout["next", "r_sim"].shape
     torch.Size([64, 10, 1])
     """
-
-    observation_names = OBSERVATION_LAYOUT
 
     def __init__(
         self,
