@@ -55,6 +55,20 @@ def cholesky_solve_bl(b: torch.Tensor, chol: torch.Tensor) -> torch.Tensor:
     return torch.stack(x)
 
 
+def squared_norm_after_solve_bl(chol: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """``|L^-1 b|^2`` for batch-last ``L [n, n, *B]`` and ``b [n, *B]``: a squared Mahalanobis distance."""
+    n = chol.shape[0]
+    y: list[torch.Tensor] = []
+    total = None
+    for i in range(n):
+        acc = b[i]
+        for k in range(i):
+            acc = acc - chol[i, k] * y[k]
+        y.append(acc / chol[i, i])
+        total = y[-1].square() if total is None else total + y[-1].square()
+    return total
+
+
 def cholesky(s: torch.Tensor) -> torch.Tensor:
     """Lower Cholesky factor of batch-first ``s [*B, n, n]``."""
     if s.shape[-1] > UNROLL_MAX_N:

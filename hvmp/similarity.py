@@ -69,12 +69,20 @@ def mahalanobis(
             f"shapes do not match: y {tuple(y.shape)}, mean {tuple(mean.shape)}, cov {tuple(cov.shape)}; "
             f"expected (*B, {d}), (*B, {d}), (*B, {d}, {d})"
         )
-    diff = (y - mean).unsqueeze(-1)
-    batch = torch.broadcast_shapes(diff.shape[:-2], cov.shape[:-2])
-    # checked LAPACK factorization when validating; the unrolled, sync-free one inside hot loops
-    chol = _jittered_cholesky(cov) if _validation.enabled() else _linalg.cholesky(cov)
-    sol = torch.linalg.solve_triangular(chol.expand(*batch, d, d), diff.expand(*batch, d, 1), upper=False)
-    d2 = sol.squeeze(-1).square().sum(-1)
+    diff = y - mean
+    batch = torch.broadcast_shapes(diff.shape[:-1], cov.shape[:-2])
+    if _validation.enabled() or d > _linalg.UNROLL_MAX_N:
+        # checked LAPACK factorization: an indefinite covariance raises instead of giving a number
+        chol = _jittered_cholesky(cov)
+        sol = torch.linalg.solve_triangular(
+            chol.expand(*batch, d, d), diff.unsqueeze(-1).expand(*batch, d, 1), upper=False
+        )
+        d2 = sol.squeeze(-1).square().sum(-1)
+    else:
+        # inside hot loops: unrolled over the few DoFs, batch-last, no LAPACK calls and no device syncs
+        cov_bl = cov.expand(*batch, d, d).movedim((-2, -1), (0, 1))
+        chol = _linalg.cholesky_bl(cov_bl)
+        d2 = _linalg.squared_norm_after_solve_bl(chol, diff.expand(*batch, d).movedim(-1, 0))
     return d2 if squared else d2.clamp_min(0).sqrt()
 
 
