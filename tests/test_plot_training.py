@@ -1,0 +1,206 @@
+"""trainers.plot: learning curves read back what the trainer's logger wrote, average seeds per cell, keep one
+colour per cell across panels; the command draws a sweep's curves and an episode per checkpointed run.
+
+Runs are synthetic but laid out by the trainer's own parts (hydra's composed config saved as the trainer
+saves it, rows written by ``trainers.factory.make_logger``), so the layout cannot drift from the trainer's.
+"""
+
+import re
+
+import matplotlib
+
+matplotlib.use("Agg")
+
+import matplotlib.pyplot as plt
+import numpy as np
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+from matplotlib.colors import to_rgba
+from omegaconf import OmegaConf
+from PIL import Image
+
+import hvmp.plot as hp
+from trainers import checkpoint as ckpt
+from trainers import plot as tp
+from trainers.config import CONFIG_DIR, RUN_CONFIG
+from trainers.factory import make_actor, make_env, make_logger
+
+STEPS = np.arange(100, 600, 100)
+SMALL = {"network.hidden_sizes": "[16,16]", "eval.max_episode_steps": 5}
+
+
+@pytest.fixture(autouse=True)
+def _close_figures():
+    yield
+    plt.close("all")
+
+
+def composed(**overrides):
+    with initialize_config_dir(config_dir=CONFIG_DIR, version_base=None):
+        return compose("train", overrides=[f"{k}={v}" for k, v in {**SMALL, **overrides}.items()])
+
+
+def curve(metric: str, dataset: str, mp: str, seed: int) -> np.ndarray:
+    """The synthetic value of ``metric`` at STEPS: distinct per dataset, cell and seed."""
+    offset = {"angle": 0.0, "lshape": 10.0}[dataset] + {"promp": 0.0, "vmp": 1.0}[mp] + 0.25 * seed
+    scale = {"episode_length": 1e-3, "episode_return": 1e-2, "success_rate": 1e-4}[metric]
+    return offset * scale * 100 + scale * STEPS
+
+
+def make_run(root, dataset="angle", mp="vmp", seed=0, evaluate=False, **overrides):
+    """A run directory with the trainer's config.yaml and train/ (and eval/) rows from its CSV logger."""
+    cfg = composed(dataset=dataset, mp=mp, seed=seed, **overrides)
+    run = root / f"dataset={dataset},mp={mp},seed={seed}"
+    run.mkdir(parents=True)
+    OmegaConf.save(cfg, run / RUN_CONFIG, resolve=True)
+    logger = make_logger(cfg, run)
+    for i, step in enumerate(STEPS):
+        values = {m: float(curve(m, dataset, mp, seed)[i]) for m in tp.CURVES}
+        row = {"train/loss_actor": 1.0, **{f"train/{m}": value for m, value in values.items()}}
+        if evaluate and step % 200 == 0:
+            row.update({f"eval/{m}": value for m, value in values.items()})
+        logger.log_metrics(row, step=int(step))
+    logger.close()
+    # hydra's own record of the launch: a config.yaml that is not a run
+    (run / ".hydra").mkdir()
+    OmegaConf.save(cfg, run / ".hydra" / "config.yaml")
+    return run
+
+
+@pytest.fixture
+def sweep(tmp_path):
+    """2 datasets x 2 MPs x 2 seeds."""
+    for dataset in ("angle", "lshape"):
+        for mp in ("promp", "vmp"):
+            for seed in (0, 1):
+                make_run(tmp_path, dataset, mp, seed, evaluate=True)
+    return tmp_path
+
+
+# -- reading ----------------------------------------------------------------------------------------------
+def test_find_runs_finds_run_directories_and_skips_hydras_record(sweep):
+    runs = tp.find_runs(sweep)
+    assert len(runs) == 8
+    assert all((run / RUN_CONFIG).is_file() and not run.name.startswith(".") for run in runs)
+    assert tp.find_runs(runs[0]) == [runs[0]]  # a run directory is a sweep of one
+    with pytest.raises(FileNotFoundError, match="not a directory"):
+        tp.find_runs(sweep / "missing")
+
+
+def test_read_scalars_returns_what_the_trainers_logger_wrote(sweep):
+    run = sweep / "dataset=angle,mp=vmp,seed=1"
+    curves = tp.read_scalars(run)
+    assert set(curves) == {*tp.CURVES, "loss_actor"}
+    for metric in tp.CURVES:
+        np.testing.assert_array_equal(curves[metric][:, 0], STEPS)
+        np.testing.assert_allclose(curves[metric][:, 1], curve(metric, "angle", "vmp", 1), rtol=1e-15)
+    np.testing.assert_array_equal(tp.read_scalars(run, "eval")["success_rate"][:, 0], [200, 400])
+    assert tp.read_scalars(run, "test") == {}
+
+
+def test_seed_band_is_mean_and_population_std_over_the_seeds_logged_at_each_step():
+    a = np.array([[0, 1.0], [10, 2.0], [20, 3.0]])
+    b = np.array([[0, 3.0], [10, 6.0]])  # stopped early
+    steps, mean, std, count = tp.seed_band([a, b])
+    np.testing.assert_array_equal(steps, [0, 10, 20])
+    np.testing.assert_allclose(mean, [2.0, 4.0, 3.0])
+    np.testing.assert_allclose(std, [1.0, 2.0, 0.0])
+    np.testing.assert_array_equal(count, [2, 2, 1])
+    with pytest.raises(ValueError, match="at least one seed"):
+        tp.seed_band([])
+
+
+# -- learning curves --------------------------------------------------------------------------------------
+def test_learning_curves_average_seeds_per_cell_in_a_metric_by_dataset_grid(sweep):
+    axes = tp.plot_learning_curves(sweep)
+    assert axes.shape == (3, 2)
+    fig = axes[0, 0].figure
+    image = hp.figure_to_array(fig)
+    w, h = fig.get_size_inches() * fig.dpi
+    assert image.shape == (round(h), round(w), 4) and image[..., :3].std() > 10.0
+    assert [ax.get_title() for ax in axes[0]] == ["angle", "lshape"]
+    assert [ax.get_ylabel() for ax in axes[:, 0]] == list(tp.CURVES.values())
+    assert all(ax.get_xlabel() == "env steps" for ax in axes[-1])
+    labels = {"ProMP ReLU (2 seeds): mean ± std", "VMP ReLU (2 seeds): mean ± std"}
+    for col, dataset in enumerate(("angle", "lshape")):
+        for row, metric in enumerate(tp.CURVES):
+            ax = axes[row, col]
+            assert {line.get_label() for line in ax.lines} == labels
+            for mp, name in (("promp", "ProMP"), ("vmp", "VMP")):
+                line = next(line for line in ax.lines if line.get_label().startswith(name))
+                seeds = np.stack([curve(metric, dataset, mp, s) for s in (0, 1)])
+                np.testing.assert_array_equal(line.get_xdata(), STEPS)
+                np.testing.assert_allclose(line.get_ydata(), seeds.mean(0), rtol=1e-12)
+    # one colour per cell, the same in every panel: ProMP green, VMP blue as in the thesis
+    colors = {line.get_label(): to_rgba(line.get_color()) for ax in axes.flat for line in ax.lines}
+    assert len(set(colors.values())) == 2
+    for ax in axes.flat:
+        assert {line.get_label(): to_rgba(line.get_color()) for line in ax.lines} == colors
+    assert axes[2, 0].get_ylim() == pytest.approx((-0.03, 1.03))
+    assert set(t.get_text() for t in fig.legends[-1].texts) == labels
+
+
+def test_a_setting_that_differs_between_runs_makes_its_own_cell(tmp_path):
+    for seed in (0, 1, 2):
+        make_run(tmp_path / "low", seed=seed)
+        make_run(tmp_path / "high", seed=seed, **{"+env.overrides.k_speed": 0.5})
+    axes = tp.plot_learning_curves(tmp_path)
+    assert axes.shape == (3, 1)
+    assert {line.get_label() for line in axes[0, 0].lines} == {
+        "VMP ReLU, env.overrides.k_speed=default (3 seeds): mean ± std",
+        "VMP ReLU, env.overrides.k_speed=0.5 (3 seeds): mean ± std",
+    }
+
+
+def test_learning_curves_need_csv_logs(tmp_path):
+    cfg = composed()
+    (tmp_path / "run").mkdir()
+    OmegaConf.save(cfg, tmp_path / "run" / RUN_CONFIG, resolve=True)
+    with pytest.raises(FileNotFoundError, match="logger=csv"):
+        tp.plot_learning_curves(tmp_path)
+
+
+# -- the command ---------------------------------------------------------------------------------------------
+def test_command_writes_the_curves_of_a_sweep(sweep, capsys):
+    tp.main([str(sweep), "--no-episodes"])
+    for name in ("learning_curves.png", "eval_curves.png"):
+        with Image.open(sweep / name) as image:
+            assert image.size[0] > 400 and image.size[1] > 400
+    out = capsys.readouterr().out
+    assert "learning_curves.png" in out and "eval_curves.png" in out
+    assert not list(sweep.rglob("episode.*"))
+
+
+def test_command_draws_an_episode_of_each_checkpointed_run(tmp_path, capsys):
+    run = make_run(tmp_path, dataset="lshape", mp="vmp", seed=0)
+    bare = make_run(tmp_path, dataset="lshape", mp="promp", seed=0)
+    cfg = composed(dataset="lshape")
+    actor = make_actor(cfg, make_env(cfg, num_envs=1, seed=0), torch.device("cpu"))
+    ckpt.save_checkpoint({"actor": actor.state_dict()}, run / ckpt.CHECKPOINT)
+
+    tp.main([str(tmp_path), "--frames-per-step", "1", "--max-steps", "2"])
+    assert (run / "episode.png").is_file()
+    assert not (bare / "episode.png").exists()
+    out = capsys.readouterr().out
+    assert f"{bare}: no checkpoint.pt" in out
+    assert (tmp_path / "learning_curves.png").is_file() and "no eval/ CSV logs" in out
+    # the GIF holds the start and one frame per macro step of the episode drawn
+    (n_steps,) = re.findall(r"episode\.gif \(\w+, (\d+) via points?\)", out)
+    assert 1 <= int(n_steps) <= 2
+    with Image.open(run / "episode.gif") as gif:
+        assert gif.n_frames == 1 + int(n_steps)
+
+
+def test_a_checkpoint_of_other_networks_is_refused_naming_the_file(tmp_path):
+    run = make_run(tmp_path)
+    cfg = composed(**{"network.hidden_sizes": "[8]"})
+    actor = make_actor(cfg, make_env(cfg, num_envs=1, seed=0), torch.device("cpu"))
+    ckpt.save_checkpoint({"actor": actor.state_dict()}, run / ckpt.CHECKPOINT)
+    with pytest.raises(ckpt.CheckpointError, match=r"checkpoint\.pt: does not match"):
+        tp.plot_run_episode(run)
+
+
+def test_command_refuses_a_directory_without_runs(tmp_path):
+    with pytest.raises(SystemExit, match="no training runs"):
+        tp.main([str(tmp_path)])

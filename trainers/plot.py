@@ -1,0 +1,374 @@
+"""Pictures of training runs: ``python -m trainers.plot <dir>`` (or ``hvmp-plot <dir>``).
+
+``<dir>`` is one run directory (it holds the run's ``config.yaml``) or any directory above runs, such as a
+sweep's. Everything is written next to the runs:
+
+=================================  ================================================================  =========
+file                               shows                                                             thesis
+=================================  ================================================================  =========
+``<dir>/learning_curves.png``      episode length, episodic return and success rate over env        A.1, A.2
+                                   steps from the ``train/`` rows: a column per dataset, a colour
+                                   per cell (MP x phase and whatever else differs), mean ± std over
+                                   seeds
+``<dir>/eval_curves.png``          the same from the deterministic ``eval/`` rows, when logged       --
+``<run>/episode.png``              one deterministic episode of the checkpointed policy, 2 x 2       4.4-4.19
+``<run>/episode.gif``              the same episode animated                                         --
+=================================  ================================================================  =========
+
+The curves read the CSV files of TorchRL's ``CSVLogger`` (``logger=csv``, the default), one ``step,value``
+file per metric under ``<run>/logs/scalars/<prefix>/<name>.csv`` (docs/training.md lists the metrics).
+The episode pictures need the run's ``checkpoint.pt``; a run without one gets its curves only.
+
+::
+
+    python -m trainers.plot runs/sweeps/<time>                  # curves of the sweep, an episode per run
+    python -m trainers.plot runs/angle/vmp-relu/seed=0/<time>   # one run
+    python -m trainers.plot <dir> --no-episodes                 # curves only (fast)
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections import defaultdict
+from collections.abc import Sequence
+from pathlib import Path
+
+import matplotlib.pyplot as plt
+import numpy as np
+import torch
+from matplotlib.ticker import EngFormatter
+from omegaconf import DictConfig, OmegaConf
+
+import hvmp.plot as hp
+from envs.render import Episode, plot_episode, run_episode, save_gif
+from trainers import checkpoint as ckpt
+from trainers.config import RUN_CONFIG, load_run_config
+from trainers.evaluate import MP_LABELS, PHASE_LABELS
+from trainers.factory import make_actor, make_env
+
+__all__ = [
+    "CURVES",
+    "find_runs",
+    "main",
+    "plot_learning_curves",
+    "plot_run_episode",
+    "read_scalars",
+    "seed_band",
+]
+
+#: the curves of Figures A.1/A.2, metric name -> axis label
+CURVES = {
+    "episode_length": "episode length (via points)",
+    "episode_return": "episodic return",
+    "success_rate": "success rate",
+}
+LEARNING_CURVES, EVAL_CURVES, EPISODE_PNG, EPISODE_GIF = (
+    "learning_curves.png",
+    "eval_curves.png",
+    "episode.png",
+    "episode.gif",
+)
+#: matplotlib's tab10 reordered so that two cells (ProMP, VMP) come out green and blue, as in the thesis
+_PALETTE = [plt.get_cmap("tab10")(i) for i in (2, 0, 1, 4, 3, 5, 6, 7, 8, 9)]
+#: config keys that never tell cells apart: the seed is what a cell averages over, resume is a path
+_NOT_A_CELL = ("seed", "resume")
+_FIGURE_DPI = 110
+#: figure titles by log prefix: whose episodes the rows average
+_SOURCES = {
+    "train": "training episodes (exploring policy)",
+    "eval": "evaluation episodes (deterministic policy)",
+}
+
+
+def _save(fig, path: Path) -> None:
+    fig.savefig(path, dpi=_FIGURE_DPI)
+    plt.close(fig)
+
+
+# ---------------------------------------------------------------------------------------------------------
+# runs and their logs
+# ---------------------------------------------------------------------------------------------------------
+def find_runs(root: str | Path) -> list[Path]:
+    """The run directories at or below ``root``: those holding a ``config.yaml`` the trainer wrote.
+
+    Hydra's own record (``.hydra/config.yaml``) and anything else below a hidden directory is skipped.
+    """
+    root = Path(root)
+    if not root.is_dir():
+        raise FileNotFoundError(f"{root} is not a directory")
+    runs = [
+        path.parent
+        for path in root.rglob(RUN_CONFIG)
+        if not any(part.startswith(".") for part in path.parent.relative_to(root).parts)
+    ]
+    return sorted(runs)
+
+
+def read_scalars(run_dir: str | Path, prefix: str = "train") -> dict[str, np.ndarray]:
+    """A run's logged curves under ``prefix`` (``train``, ``eval`` or ``test``).
+
+    Returns
+    -------
+    dict of str to ndarray
+        Metric name (``"success_rate"``, ...) -> ``[n_rows, 2]`` float64 array of (env step, value), sorted
+        by step; empty when the run logged nothing there (``logger=none`` or ``wandb``, or no rows yet).
+    """
+    folder = Path(run_dir) / "logs" / "scalars" / prefix
+    curves = {}
+    for path in sorted(folder.glob("*.csv")):
+        rows = np.loadtxt(path, delimiter=",", ndmin=2)
+        if rows.size:
+            curves[path.stem] = rows[np.argsort(rows[:, 0], kind="stable")]
+    return curves
+
+
+def seed_band(curves: Sequence[np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Mean and standard deviation over seeds at every logged step.
+
+    Seeds of one cell log at the same steps; a seed that stopped early (or skipped a row because no episode
+    ended in it) simply does not count at the steps it lacks.
+
+    Parameters
+    ----------
+    curves : sequence of ndarray, each shape (n_rows, 2)
+        (step, value) rows of one metric, one array per seed.
+
+    Returns
+    -------
+    steps, mean, std, count : ndarray, shape (n_steps,)
+        The union of the seeds' steps; mean and population std (``ddof=0``, as the test tables) over the
+        ``count`` seeds logged at each step.
+    """
+    if not curves:
+        raise ValueError("curves must hold at least one seed's (step, value) rows")
+    steps = np.unique(np.concatenate([np.asarray(c)[:, 0] for c in curves]))
+    table = np.full((len(curves), len(steps)), np.nan)  # [n_seeds, n_steps]
+    for row, curve in zip(table, curves):
+        curve = np.asarray(curve)
+        row[np.searchsorted(steps, curve[:, 0])] = curve[:, 1]
+    count = np.isfinite(table).sum(0)
+    mean = np.nanmean(table, axis=0)
+    std = np.sqrt(np.nanmean((table - mean) ** 2, axis=0))
+    return steps, mean, std, count
+
+
+def _flat(cfg: DictConfig) -> dict[str, str]:
+    """A config's leaves as dotted keys -> printed values, for comparing runs (an empty group has none)."""
+    flat = {}
+
+    def walk(node, prefix):
+        if isinstance(node, dict):
+            for key, value in node.items():
+                walk(value, f"{prefix}{key}.")
+        else:
+            flat[prefix[:-1]] = str(node)
+
+    walk(OmegaConf.to_container(cfg, resolve=True), "")
+    return flat
+
+
+def _cells(runs: Sequence[Path]) -> dict[str, dict[str, list[Path]]]:
+    """Runs grouped by dataset, then by cell label, both in thesis order (linear phase first, ProMP first)."""
+    configs = {run: load_run_config(run) for run in runs}
+    flats = {run: _flat(cfg) for run, cfg in configs.items()}
+    keys = set().union(*flats.values())
+    # what tells two cells apart beyond dataset, MP and phase: any other key whose value differs
+    extra = sorted(
+        key
+        for key in keys
+        if len({flat.get(key) for flat in flats.values()}) > 1
+        and key not in _NOT_A_CELL
+        and key.split(".")[0] not in ("dataset", "mp", "phase")
+    )
+    phase_order = list(PHASE_LABELS)
+    grouped: dict[str, dict[tuple, list[Path]]] = defaultdict(lambda: defaultdict(list))
+    for run, cfg in configs.items():
+        key = (
+            phase_order.index(cfg.phase.name),
+            cfg.phase.name,
+            cfg.mp.name,
+            # a key only some runs set (an env override) keeps the environment's default in the others
+            tuple(f"{k}={flats[run].get(k, 'default')}" for k in extra),
+        )
+        grouped[cfg.dataset.name][key].append(run)
+    cells: dict[str, dict[str, list[Path]]] = {}
+    for dataset in sorted(grouped):
+        cells[dataset] = {}
+        for key in sorted(grouped[dataset]):
+            _, phase, mp, extras = key
+            label = f"{MP_LABELS.get(mp, mp)} {PHASE_LABELS.get(phase, phase)}"
+            cells[dataset][", ".join([label, *extras])] = grouped[dataset][key]
+    return cells
+
+
+# ---------------------------------------------------------------------------------------------------------
+# learning curves
+# ---------------------------------------------------------------------------------------------------------
+def plot_learning_curves(
+    runs: str | Path | Sequence[str | Path],
+    axes=None,
+    *,
+    prefix: str = "train",
+    metrics: dict[str, str] | None = None,
+) -> np.ndarray:
+    """Learning curves of runs over env steps, mean ± std over seeds per cell (thesis Figures A.1, A.2).
+
+    Parameters
+    ----------
+    runs : path or sequence of paths
+        A run or sweep directory (searched with :func:`find_runs`), or run directories.
+    axes : Axes, shape (n_metrics, n_datasets), optional
+    prefix : {"train", "eval"}
+        Which rows: ``train`` averages the exploring policy's episodes since the previous row, ``eval`` the
+        deterministic evaluation episodes.
+    metrics : dict, optional
+        Metric name -> axis label, a row of panels each; default :data:`CURVES`.
+
+    Returns
+    -------
+    axes : ndarray of Axes, shape (n_metrics, n_datasets)
+        A column per dataset; in every panel one colour per cell (the same cell has the same colour in
+        every column) with a line for the mean and a band of ± one std over seeds.
+    """
+    metrics = CURVES if metrics is None else metrics
+    if isinstance(runs, (str, Path)):
+        runs = find_runs(runs)
+    runs = [Path(run) for run in runs]
+    logs = {run: read_scalars(run, prefix) for run in runs}
+    runs = [run for run in runs if logs[run]]
+    if not runs:
+        raise FileNotFoundError(
+            f"no {prefix}/ curves found: the runs need CSV logs under <run>/logs/scalars/{prefix}/ (logger=csv)"
+        )
+    cells = _cells(runs)
+    labels = list(dict.fromkeys(label for by_cell in cells.values() for label in by_cell))
+    colors = {label: _PALETTE[i % len(_PALETTE)] for i, label in enumerate(labels)}
+    if axes is None:
+        _, axes = plt.subplots(
+            len(metrics), len(cells), figsize=(max(6.0, 4.6 * len(cells) + 0.6), 2.5 * len(metrics) + 0.9),
+            layout="constrained", squeeze=False, sharex="col",
+        )  # fmt: skip
+    axes = np.asarray(axes, dtype=object).reshape(len(metrics), len(cells))
+    for col, (dataset, by_cell) in enumerate(cells.items()):
+        for row, (metric, axis_label) in enumerate(metrics.items()):
+            ax = axes[row, col]
+            for label, cell_runs in by_cell.items():
+                curves = [logs[run][metric] for run in cell_runs if metric in logs[run]]
+                if not curves:
+                    continue
+                steps, mean, std, _ = seed_band(curves)
+                seeds = f"{len(curves)} seed{'s' * (len(curves) != 1)}"
+                hp.line_band(steps, mean, std, ax, color=colors[label],
+                             label=f"{label} ({seeds}): mean ± std")  # fmt: skip
+            ax.set_ylabel(axis_label)
+            ax.xaxis.set_major_formatter(EngFormatter(sep=""))
+            ax.grid(alpha=0.3)
+            if metric.endswith("_rate"):
+                ax.set_ylim(-0.03, 1.03)
+        axes[0, col].set_title(dataset)
+        axes[-1, col].set_xlabel("env steps")
+    fig = axes[0, 0].figure
+    fig.suptitle(_SOURCES.get(prefix, f"{prefix}/ rows"))
+    hp.legend(fig, list(axes.flat), loc="outside lower center", ncols=min(len(labels), 3))
+    return axes
+
+
+# ---------------------------------------------------------------------------------------------------------
+# episodes of a checkpointed policy
+# ---------------------------------------------------------------------------------------------------------
+def _checkpointed_policy(run_dir: Path):
+    """The run's environment cell (one env, on the CPU) and its last checkpointed actor."""
+    cfg = load_run_config(run_dir)
+    cfg.env.device = "cpu"  # drawing needs no accelerator, whatever the run trained on
+    path = run_dir / ckpt.CHECKPOINT
+    state = ckpt.load_checkpoint(path)
+    env = make_env(cfg, num_envs=1, seed=cfg.eval.seed)
+    actor = make_actor(cfg, env, torch.device("cpu"))
+    try:
+        actor.load_state_dict(state["actor"])
+    except (RuntimeError, KeyError) as err:
+        raise ckpt.CheckpointError(f"{path}: does not match {run_dir / RUN_CONFIG} ({err})") from err
+    return cfg, env, actor
+
+
+def plot_run_episode(
+    run_dir: str | Path,
+    *,
+    seed: int | None = None,
+    max_steps: int | None = None,
+    frames_per_step: int = 6,
+) -> Episode:
+    """Run one deterministic episode of a run's checkpointed policy; write ``episode.png`` and ``.gif``.
+
+    Parameters
+    ----------
+    run_dir : path
+        A run directory with ``config.yaml`` and ``checkpoint.pt``.
+    seed : int, optional
+        Seed of the episode's start and obstacle; default: the run's ``eval.seed``, so the picture shows
+        the first of its evaluation episodes.
+    max_steps : int, optional
+        Macro steps at most; default: the run's ``eval.max_episode_steps``.
+    frames_per_step : int
+        GIF frames per macro step (see :func:`envs.render.save_gif`).
+
+    Returns
+    -------
+    Episode
+        What was drawn.
+    """
+    run_dir = Path(run_dir)
+    cfg, env, actor = _checkpointed_policy(run_dir)
+    seed = cfg.eval.seed if seed is None else seed
+    max_steps = cfg.eval.max_episode_steps if max_steps is None else max_steps
+    episode = run_episode(env, actor, seed=seed, max_steps=max_steps)
+    _save(plot_episode(env, episode)[0, 0].figure, run_dir / EPISODE_PNG)
+    save_gif(env, episode, run_dir / EPISODE_GIF, frames_per_step=frames_per_step)
+    env.close()
+    return episode
+
+
+# ---------------------------------------------------------------------------------------------------------
+# command line
+# ---------------------------------------------------------------------------------------------------------
+def main(argv: list[str] | None = None) -> None:
+    """Entry point of ``python -m trainers.plot`` and ``hvmp-plot``."""
+    parser = argparse.ArgumentParser(
+        prog="python -m trainers.plot",
+        description="Learning curves of a run or sweep directory, and an episode (PNG + GIF) per run.",
+    )
+    parser.add_argument("dir", type=Path, help="a run directory or a directory of runs (a sweep)")
+    parser.add_argument("--no-episodes", action="store_true", help="draw the learning curves only")
+    parser.add_argument("--seed", type=int, default=None, help="episode seed (default: the run's eval.seed)")
+    parser.add_argument("--max-steps", type=int, default=None, help="macro steps per episode at most")
+    parser.add_argument("--frames-per-step", type=int, default=6, help="GIF frames per macro step")
+    args = parser.parse_args(sys.argv[1:] if argv is None else argv)
+
+    runs = find_runs(args.dir)
+    if not runs:
+        raise SystemExit(f"{args.dir}: no training runs there (directories with a {RUN_CONFIG})")
+    plt.switch_backend("Agg")  # files only: no window is ever opened
+    torch.set_grad_enabled(False)
+    for prefix, name in (("train", LEARNING_CURVES), ("eval", EVAL_CURVES)):
+        if any(read_scalars(run, prefix) for run in runs):
+            _save(plot_learning_curves(runs, prefix=prefix)[0, 0].figure, args.dir / name)
+            print(f"-> {args.dir / name}")
+        else:
+            print(f"{args.dir}: no {prefix}/ CSV logs (logger=csv), no {name}")
+    if args.no_episodes:
+        return
+    for run in runs:
+        if not (run / ckpt.CHECKPOINT).exists():
+            print(f"{run}: no {ckpt.CHECKPOINT}, no episode pictures")
+            continue
+        episode = plot_run_episode(
+            run, seed=args.seed, max_steps=args.max_steps, frames_per_step=args.frames_per_step
+        )
+        outcome = "success" if episode.success else "collision" if episode.collision else "unfinished"
+        vias = f"{episode.n_steps} via point{'s' * (episode.n_steps != 1)}"
+        print(f"-> {run / EPISODE_PNG}, {run / EPISODE_GIF} ({outcome}, {vias})")
+
+
+if __name__ == "__main__":
+    main()
