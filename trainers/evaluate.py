@@ -186,14 +186,15 @@ def main(argv: list[str] | None = None) -> None:
         raise SystemExit(usage)
     if args.steps is not None and args.steps < 1:
         raise SystemExit(f"steps ({args.steps}) must be a positive integer")
-    torch.set_grad_enabled(False)
-    if args.run is not None:
-        evaluate_run(args.run, steps=args.steps, seed=args.seed)
-        print((Path(args.run) / TEST_MD).read_text())
-        print(f"-> {Path(args.run) / TEST_CSV}, {Path(args.run) / TEST_MD}")
-    else:
-        print(aggregate_sweep(args.sweep, retest=args.retest, steps=args.steps, seed=args.seed))
-        print(f"-> {Path(args.sweep) / SUMMARY_CSV}, {Path(args.sweep) / SUMMARY_MD}")
+    # a context, not torch.set_grad_enabled(False): main() also runs in-process (tests, notebooks)
+    with torch.no_grad():
+        if args.run is not None:
+            evaluate_run(args.run, steps=args.steps, seed=args.seed)
+            print((Path(args.run) / TEST_MD).read_text())
+            print(f"-> {Path(args.run) / TEST_CSV}, {Path(args.run) / TEST_MD}")
+        else:
+            print(aggregate_sweep(args.sweep, retest=args.retest, steps=args.steps, seed=args.seed))
+            print(f"-> {Path(args.sweep) / SUMMARY_CSV}, {Path(args.sweep) / SUMMARY_MD}")
 
 
 if __name__ == "__main__":
