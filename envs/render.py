@@ -38,7 +38,7 @@ from pathlib import Path
 import matplotlib.pyplot as plt
 import numpy as np
 import torch
-from matplotlib.animation import FuncAnimation, PillowWriter
+from matplotlib.animation import PillowWriter
 from matplotlib.axes import Axes
 from matplotlib.patches import Ellipse, Rectangle
 from tensordict import TensorDictBase
@@ -157,10 +157,10 @@ def _draw_instant(env, snapshot, ax: Axes, t: float, z: float, cond, trail, n_st
                 zorder=_Z_LINE, label="obstacle")
     )  # fmt: skip
     if np.hypot(*velocity) > 0:
-        # where it will be half a demonstration duration later, so its drift reads from a still picture
-        ax.annotate("", xy=tuple(centre + 0.5 * velocity), xytext=tuple(centre), zorder=_Z_MARKER,
-                    arrowprops={"arrowstyle": "-|>", "color": C["obstacle"], "lw": 1.4})  # fmt: skip
-        ax.plot([], [], color=C["obstacle"], lw=1.4, label="obstacle motion in the next 0.5")
+        # where it will be one demonstration duration later, so its drift reads from a still picture
+        ax.annotate("", xy=tuple(centre + velocity), xytext=tuple(centre), zorder=_Z_MARKER,
+                    arrowprops={"arrowstyle": "-|>", "color": C["obstacle"], "lw": 2.0})  # fmt: skip
+        ax.plot([], [], color=C["obstacle"], lw=2.0, label="obstacle motion in the next time unit")
     if trail is not None:
         ax.plot(*_numpy(trail).reshape(-1, 2).T, color=C["particle"], lw=1.3, zorder=_Z_LINE,
                 label="path so far")  # fmt: skip
@@ -497,11 +497,13 @@ def save_gif(
     *,
     frames_per_step: int = 6,
     fps: float = 6.0,
-    pause: float = 1.5,
+    pause: float = 1.0,
     dpi: float = 80.0,
     n_std: float = 2.0,
 ) -> Path:
-    """Animate an episode and write it as a GIF (matplotlib's ``FuncAnimation`` with ``PillowWriter``).
+    """Animate an episode and write it as a GIF with matplotlib's ``PillowWriter``.
+
+    The background (arena, demonstrations) is drawn once; each frame redraws what moves.
 
     Parameters
     ----------
@@ -534,29 +536,38 @@ def save_gif(
     background = set(ax.get_children())
     conditioned = [_recondition(env, snapshot) for snapshot in episode.snapshots]
 
-    def add(t: float) -> None:
+    def dynamic() -> list:
+        return [artist for artist in ax.get_children() if artist not in background]
+
+    def draw(t: float) -> list:
+        """Draw instant ``t`` over the background; returns the artists it added."""
         step, trail, instant = _moment(episode, t)
         snapshot, cond = episode.snapshots[step], conditioned[step]
         _draw_instant(env, snapshot, ax, *_instant(env, snapshot, instant, cond), cond, trail, n_std)
+        return dynamic()
 
-    def draw(t: float) -> list:
-        for artist in ax.get_children():
-            if artist not in background:
-                artist.remove()
-        add(t)
-        return []
-
-    # One legend for the whole animation, made from the instants that between them show every kind of
-    # artist (the last step's planned rest can vanish at its end, a collision shows only there); then the
-    # layout is fixed, so the axes keep still while titles and legend entries come and go.
+    # One legend for the whole animation, from instants that between them show every kind of artist (the
+    # last step's planned rest can vanish at its end, a collision shows only there), each label taken from
+    # one instant only; then the layout is fixed, so the axes keep still while the title changes.
     for t in sorted({times[1], times[-frames_per_step], times[-1]}):
-        add(t)
+        kept = set(dynamic())
+        seen = {artist.get_label() for artist in kept}
+        for artist in draw(t):
+            if artist not in kept and artist.get_label() in seen:
+                artist.remove()
     background.add(hp.legend(ax, loc="upper left", bbox_to_anchor=(1.02, 1.0), borderaxespad=0.0))
     fig.canvas.draw()
     fig.set_layout_engine("none")
-    # repeats of the last frame hold it: Pillow merges identical frames and adds up their durations
-    frames = times + [times[-1]] * round(pause * fps)
-    animation = FuncAnimation(fig, draw, frames=frames, repeat=False, cache_frame_data=False)
-    animation.save(path, writer=PillowWriter(fps=fps), dpi=dpi)
+
+    writer = PillowWriter(fps=fps)
+    with writer.saving(fig, path, dpi):
+        for t in times:
+            for artist in dynamic():
+                artist.remove()
+            draw(t)
+            writer.grab_frame()
+        # repeats of the last frame hold it: Pillow merges identical frames and adds up their durations
+        for _ in range(round(pause * fps)):
+            writer.grab_frame()
     plt.close(fig)
     return path
