@@ -15,6 +15,7 @@ function                   does                                                 
 :func:`run_episode`        runs one episode of a policy and records every macro step        --
 :func:`plot_episode`       an episode at four chosen times as a 2 x 2 grid                  Figs. 4.4-4.19
 :func:`save_gif`           an episode as an animated GIF (matplotlib's PillowWriter)        --
+:func:`episode_times`      the instants a GIF shows                                         --
 =========================  ===============================================================  ==============
 
 >>> import matplotlib
@@ -52,8 +53,8 @@ from envs.viapoint import OBSERVATION_LAYOUT, TERM_KEYS, ViaPointEnv
 __all__ = ["Episode", "episode_times", "plot_episode", "render_state", "run_episode", "save_gif"]
 
 C = hp.COLORS
-# draw order, back to front (the values hvmp.plot uses): bands, lines, ellipses, markers
-_Z_BAND, _Z_LINE, _Z_ELLIPSE, _Z_MARKER = 1.0, 3.0, 4.0, 5.0
+# draw order (the values hvmp.plot uses): obstacle and path with the means, markers on top of everything
+_Z_LINE, _Z_MARKER = 3.0, 5.0
 _STATE_FIGSIZE = (9.0, 5.2)
 _GRID_FIGSIZE = (10.0, 10.6)
 #: phases drawn per unit of phase for the conditioned mean and band
@@ -135,8 +136,8 @@ def _instant(
     phase, t0, alpha = env.phase, snapshot["t0"].to(mp.dtype), snapshot["alpha"].to(mp.dtype)
     with torch.no_grad():
         # the step started when the phase, running at this step's speed from t0, was at z_from
-        t_from = float(phase.time_at(torch.tensor(z_from, dtype=mp.dtype), t0, alpha))
-        z = float(phase.phase(torch.tensor(t, dtype=mp.dtype), t0, alpha))
+        t_from = float(phase.time_at(torch.tensor(z_from, dtype=mp.dtype, device=mp.device), t0, alpha))
+        z = float(phase.phase(torch.tensor(t, dtype=mp.dtype, device=mp.device), t0, alpha))
     if not t_from - 1e-6 <= t <= t_end:
         raise ValueError(
             f"t ({t!r}) lies outside the last macro step, which ran from time {t_from:g} to {t_end:g}"
