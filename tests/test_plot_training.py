@@ -68,14 +68,15 @@ def make_run(root, dataset="angle", mp="vmp", seed=0, evaluate=False, **override
     return run
 
 
-@pytest.fixture
-def sweep(tmp_path):
+@pytest.fixture(scope="module")
+def sweep(tmp_path_factory):
     """2 datasets x 2 MPs x 2 seeds."""
+    root = tmp_path_factory.mktemp("sweep")
     for dataset in ("angle", "lshape"):
         for mp in ("promp", "vmp"):
             for seed in (0, 1):
-                make_run(tmp_path, dataset, mp, seed, evaluate=True)
-    return tmp_path
+                make_run(root, dataset, mp, seed, evaluate=True)
+    return root
 
 
 # -- reading ----------------------------------------------------------------------------------------------
