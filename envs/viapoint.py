@@ -585,6 +585,9 @@ class ViaPointEnv(EnvBase):
             Obstacle centre at each episode's current time.
         velocity : tensor, shape (N, 2) or (2,), optional
             Its constant velocity; default: at rest.
+
+        The observation returned by the last ``reset``/``step`` still shows the old obstacle; the next step's
+        observation shows the new one (``envs.render.run_episode`` patches its first observation itself).
         """
         s, n = self._s, self.batch_size[0]
         like = s["obstacle_start"]
@@ -600,6 +603,12 @@ class ViaPointEnv(EnvBase):
         s["obstacle_start"] = position - s["obstacle_velocity"] * s["t"][:, None]
 
     # -- inspection -------------------------------------------------------------------------------------
+    def render(self, i: int = 0, ax=None, **kwargs):
+        """Draw episode ``i``'s current state in the thesis's legend (see :func:`envs.render.render_state`)."""
+        from envs.render import render_state  # matplotlib is imported only when drawing
+
+        return render_state(self, self.snapshot(i), ax, **kwargs)
+
     def snapshot(self, i: int = 0) -> dict[str, torch.Tensor]:
         """What a renderer needs to redraw the last step of episode ``i`` (copies, on the env's device).
 

@@ -349,25 +349,26 @@ def main(argv: list[str] | None = None) -> None:
     if not runs:
         raise SystemExit(f"{args.dir}: no training runs there (directories with a {RUN_CONFIG})")
     plt.switch_backend("Agg")  # files only: no window is ever opened
-    torch.set_grad_enabled(False)
-    for prefix, name in (("train", LEARNING_CURVES), ("eval", EVAL_CURVES)):
-        if any(read_scalars(run, prefix) for run in runs):
-            _save(plot_learning_curves(runs, prefix=prefix)[0, 0].figure, args.dir / name)
-            print(f"-> {args.dir / name}")
-        else:
-            print(f"{args.dir}: no {prefix}/ CSV logs (logger=csv), no {name}")
-    if args.no_episodes:
-        return
-    for run in runs:
-        if not (run / ckpt.CHECKPOINT).exists():
-            print(f"{run}: no {ckpt.CHECKPOINT}, no episode pictures")
-            continue
-        episode = plot_run_episode(
-            run, seed=args.seed, max_steps=args.max_steps, frames_per_step=args.frames_per_step
-        )
-        outcome = "success" if episode.success else "collision" if episode.collision else "unfinished"
-        vias = f"{episode.n_steps} via point{'s' * (episode.n_steps != 1)}"
-        print(f"-> {run / EPISODE_PNG}, {run / EPISODE_GIF} ({outcome}, {vias})")
+    # a context, not torch.set_grad_enabled(False): main() also runs in-process (tests, notebooks)
+    with torch.no_grad():
+        for prefix, name in (("train", LEARNING_CURVES), ("eval", EVAL_CURVES)):
+            if any(read_scalars(run, prefix) for run in runs):
+                _save(plot_learning_curves(runs, prefix=prefix)[0, 0].figure, args.dir / name)
+                print(f"-> {args.dir / name}")
+            else:
+                print(f"{args.dir}: no {prefix}/ CSV logs (logger=csv), no {name}")
+        if args.no_episodes:
+            return
+        for run in runs:
+            if not (run / ckpt.CHECKPOINT).exists():
+                print(f"{run}: no {ckpt.CHECKPOINT}, no episode pictures")
+                continue
+            episode = plot_run_episode(
+                run, seed=args.seed, max_steps=args.max_steps, frames_per_step=args.frames_per_step
+            )
+            outcome = "success" if episode.success else "collision" if episode.collision else "unfinished"
+            vias = f"{episode.n_steps} via point{'s' * (episode.n_steps != 1)}"
+            print(f"-> {run / EPISODE_PNG}, {run / EPISODE_GIF} ({outcome}, {vias})")
 
 
 if __name__ == "__main__":
