@@ -14,13 +14,13 @@ defaults:
 
 seed: 0          # seeds torch, numpy, python and the training envs: same seed, same run
 device: cpu      # networks and replay buffer: cpu | cuda | cuda:N | auto (cuda when available)
-threads: 1       # torch intra-op threads; MLPs this small gain nothing from more, and idle ones spin. null: torch's default
+threads: 1       # torch intra-op threads: these small MLPs gain nothing from more; null: torch's default
 resume: null     # a run directory: continue that run in place from its last checkpoint
 
 env:
   num_envs: 1    # batched training environments; the thesis trains on one
   device: cpu    # where the batched MP conditioning runs
-  overrides: {}  # fields of envs.ViaPointConfig, e.g. `+env.overrides.k_speed=0.5`; unknown fields fail at start
+  overrides: {}  # envs.ViaPointConfig fields, e.g. `+env.overrides.k_speed=0.5`; unknown ones fail at start
 
 network:
   hidden_sizes: [256, 256]  # actor and each Q network (stable-baselines3's SAC default, used by the thesis)
@@ -34,32 +34,32 @@ optim:
 
 loss:
   gamma: 0.99            # discount per macro step (Table A.1)
-  tau: 0.005             # target networks <- (1 - tau) target + tau online, after every gradient step (Table A.1)
+  tau: 0.005             # targets <- (1 - tau) targets + tau online, every gradient step (Table A.1)
   alpha_init: 1.0        # initial entropy coefficient, tuned automatically from there (Table A.1)
-  target_entropy: 0.25   # 1 / dim(action) (Table A.1); "auto" is TorchRL's -dim(action)
+  target_entropy: 0.25   # 1 / dim(action) (Table A.1); "auto": TorchRL's -dim(action)
   loss_function: l2      # Q regression loss: l2 | l1 | smooth_l1
   num_qvalue_nets: 2     # clipped double-Q
 
 collector:
-  total_frames: 20_000                # budget in env (macro) steps; the thesis trains 500_000 (Table A.1)
+  total_frames: 5_000                 # budget in env (macro) steps; the thesis trains 500_000 (Table A.1)
   frames_per_batch: ${env.num_envs}   # env steps per collector iteration, a multiple of env.num_envs
   init_random_frames: 100             # learning starts: uniform random actions, no updates (Table A.1)
 
 replay_buffer:
   size: 1_000_000   # transitions kept (Table A.1)
-  storage: tensor   # tensor: LazyTensorStorage in memory | memmap: LazyMemmapStorage under <run dir>/replay_buffer
+  storage: tensor   # tensor: LazyTensorStorage (memory) | memmap: LazyMemmapStorage (<run dir>/replay_buffer)
 
 logger:
-  interval: 1_000     # env steps between train/* rows (every row averages the episodes since the last one)
+  interval: 250       # env steps between train/* rows (every row averages the episodes since the last one)
   progress_bar: true  # tqdm bar: steps, rate, ETA and the latest success rate
 
 checkpoint:
-  interval: 5_000      # env steps between checkpoints, a multiple of logger.interval; the last step is always saved
+  interval: 1_000      # env steps between checkpoints (a multiple of logger.interval); the last one always
   replay_buffer: true  # include the replay buffer so a resumed run continues where it stopped (larger files)
 
 eval:
-  interval: 5_000       # env steps between deterministic evaluations (a multiple of logger.interval); 0 = never
-  episodes: 100         # episodes per evaluation, run in parallel from the same seeded start states every time
+  interval: 1_000       # env steps between deterministic evaluations (multiple of logger.interval), 0: never
+  episodes: 100         # episodes per evaluation, in parallel, from the same seeded start states every time
   seed: 12_345          # seed of the evaluation and test episodes, independent of the training seed
   max_episode_steps: 50 # macro steps after which an unfinished evaluation episode is cut off
   test_steps: 1_000     # macro steps of the final test (thesis 4.1: 1000 steps with a fixed seed)

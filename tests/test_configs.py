@@ -129,7 +129,7 @@ def test_run_directories_are_named_after_the_cell_and_resume_reuses_its_own():
             r"collector\.frames_per_batch .* multiple of env\.num_envs",
         ),
         (["collector.total_frames=1001", "env.num_envs=2"], r"collector\.total_frames .* multiple"),
-        (["checkpoint.interval=1500"], r"checkpoint\.interval .* multiple of logger\.interval"),
+        (["checkpoint.interval=1100"], r"checkpoint\.interval .* multiple of logger\.interval"),
         (["eval.interval=-1"], r"eval\.interval"),
         (["loss.gamma=1.5"], r"loss\.gamma"),
         (["loss.target_entropy=high"], r"loss\.target_entropy"),

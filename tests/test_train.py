@@ -220,6 +220,17 @@ def test_same_seed_gives_the_same_first_losses_and_another_seed_does_not(tmp_pat
     assert first_losses(tmp_path / "a") != first_losses(tmp_path / "c")
 
 
+def test_memmap_replay_buffer_is_checkpointed_and_resumed(tmp_path):
+    memmap = {"replay_buffer.storage": "memmap", "eval.interval": 0, "eval.test_at_end": "false"}
+    run = tmp_path / "run"
+    train(compose_tiny(**memmap, **{"collector.total_frames": 40}), run)
+    assert ckpt.load_checkpoint(run / ckpt.CHECKPOINT)["replay_buffer"]["size"] == 40
+    train(compose_tiny(**memmap, **{"collector.total_frames": 60}), run)  # continues in place
+    state = ckpt.load_checkpoint(run / ckpt.CHECKPOINT)
+    assert state["frames"] == 60 and state["replay_buffer"]["size"] == 60
+    assert (run / "replay_buffer").is_dir()
+
+
 def test_corrupt_or_mismatched_checkpoints_fail_naming_the_file(tmp_path):
     quick = {"collector.total_frames": 20, "eval.interval": 0, "eval.test_at_end": "false"}
     run = tmp_path / "run"

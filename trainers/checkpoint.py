@@ -99,7 +99,12 @@ def set_rng_state(state: dict) -> None:
 def state_of_buffer(buffer: TensorDictReplayBuffer) -> dict:
     """The filled part of ``buffer``'s storage, in storage order, and its writer's cursor."""
     size = len(buffer)
-    data = buffer.storage[:size].to("cpu").to_dict() if size else {}
+    # plain tensors: a memmap storage hands out MemoryMappedTensors, which weights_only loading refuses
+    data = (
+        buffer.storage[:size].apply(lambda x: x.cpu().as_subclass(torch.Tensor).clone()).to_dict()
+        if size
+        else {}
+    )
     return {"size": size, "data": data, "writer": buffer.writer.state_dict()}
 
 

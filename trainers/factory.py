@@ -8,10 +8,13 @@ coefficient), ``SoftUpdate`` targets, a ``TensorDictReplayBuffer`` and a ``Colle
 
 from __future__ import annotations
 
+import shutil
+from collections.abc import Callable
 from pathlib import Path
 
 import torch
 from omegaconf import DictConfig, OmegaConf
+from tensordict import TensorDictBase
 from tensordict.nn import InteractionType, NormalParamExtractor, TensorDictModule
 from torch import nn
 from torchrl.collectors import Collector
@@ -24,6 +27,7 @@ from torchrl.record.loggers import CSVLogger, Logger, WandbLogger
 import envs
 
 __all__ = [
+    "LOSS_KEYS",
     "make_actor",
     "make_collector",
     "make_critic",
@@ -33,9 +37,12 @@ __all__ = [
     "make_optimizer",
     "make_replay_buffer",
     "make_sac_agent",
+    "make_update",
 ]
 
 ACTIVATIONS = {"relu": nn.ReLU, "tanh": nn.Tanh, "elu": nn.ELU}
+#: what one gradient step reports, in this order
+LOSS_KEYS = ("loss_actor", "loss_qvalue", "loss_alpha", "alpha", "entropy")
 
 
 def make_env(cfg: DictConfig, *, num_envs: int, seed: int) -> EnvBase:
@@ -134,6 +141,27 @@ def make_optimizer(cfg: DictConfig, loss: SACLoss) -> torch.optim.Optimizer:
     )
 
 
+def make_update(
+    cfg: DictConfig, loss: SACLoss, optimizer: torch.optim.Optimizer, target_updater: SoftUpdate
+) -> Callable[[TensorDictBase], torch.Tensor]:
+    """One SAC gradient step: batch of transitions -> :data:`LOSS_KEYS` values ``[5]`` (detached).
+
+    Actor, critics and entropy coefficient step together on the sum of their losses (their parameters are
+    disjoint), then the targets move a fraction ``loss.tau`` towards them. ``compile.enabled`` wraps the step in
+    ``torch.compile``.
+    """
+
+    def update(batch: TensorDictBase) -> torch.Tensor:
+        losses = loss(batch)
+        (losses["loss_actor"] + losses["loss_qvalue"] + losses["loss_alpha"]).backward()
+        optimizer.step()
+        optimizer.zero_grad(set_to_none=True)
+        target_updater.step()
+        return torch.stack([losses[key].detach() for key in LOSS_KEYS])
+
+    return torch.compile(update, mode=cfg.compile.mode) if cfg.compile.enabled else update
+
+
 def make_replay_buffer(cfg: DictConfig, device: torch.device, run_dir: Path) -> TensorDictReplayBuffer:
     """Uniform replay of ``replay_buffer.size`` transitions, sampled in batches of ``optim.batch_size``.
 
@@ -142,7 +170,10 @@ def make_replay_buffer(cfg: DictConfig, device: torch.device, run_dir: Path) -> 
     """
     size = cfg.replay_buffer.size
     if cfg.replay_buffer.storage == "memmap":
-        storage = LazyMemmapStorage(size, scratch_dir=run_dir / "replay_buffer", device="cpu")
+        # scratch space: a resumed run refills the buffer from its checkpoint, not from these files
+        scratch = run_dir / "replay_buffer"
+        shutil.rmtree(scratch, ignore_errors=True)
+        storage = LazyMemmapStorage(size, scratch_dir=scratch, device="cpu")
     else:
         storage = LazyTensorStorage(size, device=device)
     buffer = TensorDictReplayBuffer(storage=storage, batch_size=cfg.optim.batch_size)

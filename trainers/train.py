@@ -41,6 +41,7 @@ from trainers.config import (
 from trainers.episodes import EpisodeTracker, episode_metrics, run_episodes
 from trainers.evaluate import TEST_MD, test_run
 from trainers.factory import (
+    LOSS_KEYS,
     make_collector,
     make_env,
     make_logger,
@@ -48,11 +49,13 @@ from trainers.factory import (
     make_optimizer,
     make_replay_buffer,
     make_sac_agent,
+    make_update,
 )
 
 __all__ = ["main", "train"]
 
-LOSS_KEYS = ("loss_actor", "loss_qvalue", "loss_alpha", "alpha", "entropy")
+#: Table A.1's number of training steps
+THESIS_STEPS = 500_000
 
 
 class _Window:
@@ -142,17 +145,13 @@ def train(cfg: DictConfig, run_dir: Path) -> dict[str, torch.Tensor] | None:
         f"hvmp-train: {cfg.dataset.name} / {cfg.mp.name} / {cfg.phase.name} phase, seed {cfg.seed}: "
         f"{'resuming at' if state else 'starting'} step {frames} of {cfg.collector.total_frames} -> {run_dir}"
     )
+    if cfg.collector.total_frames < THESIS_STEPS:
+        print(
+            f"hvmp-train: a short budget, minutes on a laptop CPU (the progress bar shows the ETA); the thesis "
+            f"trains {THESIS_STEPS:_} steps: collector.total_frames={THESIS_STEPS:_} or experiment=table4_*"
+        )
 
-    def update(batch):
-        losses = loss(batch)
-        (losses["loss_actor"] + losses["loss_qvalue"] + losses["loss_alpha"]).backward()
-        optimizer.step()
-        optimizer.zero_grad(set_to_none=True)
-        target_updater.step()
-        return torch.stack([losses[key].detach() for key in LOSS_KEYS])
-
-    if cfg.compile.enabled:
-        update = torch.compile(update, mode=cfg.compile.mode)
+    update = make_update(cfg, loss, optimizer, target_updater)
 
     def log(metrics: dict[str, float]) -> None:
         if logger is not None and metrics:
@@ -186,7 +185,8 @@ def train(cfg: DictConfig, run_dir: Path) -> dict[str, torch.Tensor] | None:
         before, frames = frames, frames + batch.numel()
         for t in range(batch.shape[-1]):
             window.episodes.append(tracker.update(batch[..., t]))
-        replay_buffer.extend(batch.reshape(-1))
+        # the policy's loc/scale are recomputed by the loss; storing them would only cost memory
+        replay_buffer.extend(batch.reshape(-1).exclude("loc", "scale"))
 
         due = math.floor(max(frames - cfg.collector.init_random_frames, 0) * cfg.optim.utd_ratio) - updates
         for _ in range(due):
@@ -195,12 +195,12 @@ def train(cfg: DictConfig, run_dir: Path) -> dict[str, torch.Tensor] | None:
         window.frames += frames - before
         window.updates += due
 
-        if _crossed(before, frames, cfg.logger.interval) or frames == total:
+        row_due = _crossed(before, frames, cfg.logger.interval) or frames == total
+        if row_due:
             row = window.row()
             log(row)
             if "train/success_rate" in row:
                 progress.set_postfix(success=f"{row['train/success_rate']:.2f}", refresh=False)
-            window = _Window()
         if eval_env is not None and (_crossed(before, frames, cfg.eval.interval) or frames == total):
             log(_evaluate(cfg, eval_env, actor))
         if frames == total and cfg.eval.test_at_end and not tested:
@@ -209,6 +209,8 @@ def train(cfg: DictConfig, run_dir: Path) -> dict[str, torch.Tensor] | None:
             tested = True
         if _crossed(before, frames, cfg.checkpoint.interval) or frames == total:
             save()
+        if row_due:  # the next row's rates start after this row's evaluation and checkpoint
+            window = _Window()
         progress.update(frames - before)
     progress.close()
     collector.shutdown()

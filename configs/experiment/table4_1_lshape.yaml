@@ -9,6 +9,8 @@ defaults:
 
 collector:
   total_frames: 500_000  # Table A.1
+logger:
+  interval: 1_000
 checkpoint:
   interval: 50_000
 eval:

@@ -1,0 +1,263 @@
+"""This trainer against stable-baselines3's SAC on the same task, in one run on the same machine.
+
+Task: LASA Angle, VMP lower layer, ReLU phase. Both agents use Table A.1's hyperparameters (learning rate 3e-4,
+buffer 1e6, learning starts 100, batch 256, entropy coefficient auto from 1, gamma 0.99, tau 0.005, target
+entropy 0.25); stable-baselines3 trains on one environment through the gymnasium view with one gradient step
+per step, as the thesis did; this trainer runs with ``--preset`` (the tuned ``fast`` preset by default: batched
+environments, smaller networks, fewer gradient steps per transition) plus any ``--override``.
+
+Both are evaluated by the same function on the same 100 episodes: ``trainers.episodes.run_episodes`` with
+the deterministic policy on a batched environment of 100 reseeded with ``--eval-seed`` each time, every
+``--eval-every`` seconds of training and at every budget. The training clock stops while evaluating.
+
+Reported:
+
+(a) wall-clock seconds and environment steps until the evaluation success rate first reaches ``--target``
+    (0.95), and the ratio (target: this trainer <= 0.2 x stable-baselines3's time);
+(b) evaluation success rate and return after each wall-clock budget (``--budgets``, seconds), with the ratios
+    (target: a higher return at every budget).
+
+Both train with ``torch.set_num_threads(--threads)``. The full comparison takes about twice the largest budget
+plus evaluations (about 25 minutes for the default 2/5/10-minute budgets): run it on a quiet machine.
+``python benchmarks/bench_train.py --budgets 20 40 --eval-every 10`` is a quick check that it works.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import platform
+import time
+from dataclasses import dataclass, field
+
+import gymnasium
+import numpy as np
+import torch
+from hydra import compose, initialize_config_dir
+from tensordict import TensorDictBase
+from torch import nn
+
+import envs
+from trainers.config import CONFIG_DIR, resolve_device, validate_config
+from trainers.episodes import run_episodes
+from trainers.factory import (
+    make_collector,
+    make_env,
+    make_loss,
+    make_optimizer,
+    make_replay_buffer,
+    make_sac_agent,
+    make_update,
+)
+
+TASK = {"dataset": "angle", "mp": "vmp", "phase": "relu"}
+EVAL_EPISODES = 100
+#: macro steps after which an unfinished evaluation episode is cut off (episodes end within t_max anyway)
+EVAL_MAX_STEPS = 50
+
+
+@dataclass
+class Curve:
+    """Evaluations of one agent, in order: (scheduled s, training s, env steps, success rate, mean return)."""
+
+    name: str
+    points: list[tuple[float, float, int, float, float]] = field(default_factory=list)
+
+    def first_reaching(self, target: float) -> tuple[float, int] | None:
+        """Training seconds and env steps of the first evaluation with success >= ``target``."""
+        for _, seconds, steps, success, _ in self.points:
+            if success >= target:
+                return seconds, steps
+        return None
+
+    def at(self, budget: float) -> tuple[float, float]:
+        """Success and return of the evaluation scheduled at ``budget`` training seconds."""
+        for mark, _, _, success, episode_return in self.points:
+            if mark == budget:
+                return success, episode_return
+        return math.nan, math.nan
+
+
+class Schedule:
+    """Training clock with evaluations every ``every`` s and at each budget; stops after the last budget."""
+
+    def __init__(self, curve: Curve, evaluate, every: float, budgets: list[float]):
+        self.curve, self.evaluate = curve, evaluate
+        self.marks = sorted({*budgets, *np.arange(every, max(budgets), every).tolist()})
+        self.trained = 0.0
+        self.resumed = time.perf_counter()
+
+    def tick(self, steps: int) -> bool:
+        """Call between training iterations; evaluates when due. False once the last budget is reached."""
+        elapsed = self.trained + time.perf_counter() - self.resumed
+        if elapsed < self.marks[0]:
+            return True
+        self.trained = elapsed
+        while self.marks and self.marks[0] <= elapsed:
+            mark = self.marks.pop(0)
+        success, episode_return = self.evaluate()
+        self.curve.points.append((mark, elapsed, steps, success, episode_return))
+        print(
+            f"  {self.curve.name:>18}: {elapsed:7.1f} s {steps:8d} steps  success {success:.2f}  return {episode_return:+.2f}"
+        )
+        self.resumed = time.perf_counter()
+        return bool(self.marks)
+
+
+def evaluator(eval_env, policy, seed: int):
+    def evaluate() -> tuple[float, float]:
+        episodes = run_episodes(
+            eval_env, policy, seed=seed, max_steps=EVAL_MAX_STEPS, first_episode_only=True
+        )
+        return episodes["success"].mean().item(), episodes["episode_return"].mean().item()
+
+    return evaluate
+
+
+# -- this trainer ------------------------------------------------------------------------------------------
+def run_ours(args, eval_env) -> Curve:
+    """The loop of trainers.train, built from the same factory parts, stopped by the training clock."""
+    overrides = [f"{k}={v}" for k, v in TASK.items()] + [f"seed={args.seed}", "logger=none"]
+    if args.preset:
+        overrides.append(f"preset={args.preset}")
+    with initialize_config_dir(config_dir=CONFIG_DIR, version_base=None):
+        cfg = compose("train", overrides=[*overrides, *args.override])
+    cfg.collector.total_frames = cfg.collector.frames_per_batch * 10**8  # the clock stops it
+    validate_config(cfg)
+    torch.manual_seed(cfg.seed)
+    device = resolve_device(cfg.device)
+    env = make_env(cfg, num_envs=cfg.env.num_envs, seed=cfg.seed)
+    actor, critic = make_sac_agent(cfg, env, device)
+    loss, target_updater = make_loss(cfg, actor, critic)
+    update = make_update(cfg, loss, make_optimizer(cfg, loss), target_updater)
+    buffer = make_replay_buffer(cfg, device, run_dir=None)
+    collector = make_collector(cfg, env, actor, device)
+    label = f"hvmp ({args.preset or 'Table A.1'})"
+    print(
+        f"{label}: num_envs {cfg.env.num_envs}, hidden {list(cfg.network.hidden_sizes)}, "
+        f"utd {cfg.optim.utd_ratio}, compile {cfg.compile.enabled}"
+    )
+    curve = Curve(label)
+    schedule = Schedule(curve, evaluator(eval_env, actor, args.eval_seed), args.eval_every, args.budgets)
+    frames = updates = 0
+    for batch in collector:
+        frames += batch.numel()
+        buffer.extend(batch.reshape(-1))
+        due = math.floor(max(frames - cfg.collector.init_random_frames, 0) * cfg.optim.utd_ratio) - updates
+        for _ in range(due):
+            update(buffer.sample().to(device))
+        updates += due
+        if not schedule.tick(frames):
+            break
+    collector.shutdown()
+    return curve
+
+
+# -- stable-baselines3 -------------------------------------------------------------------------------------
+class SB3Policy(nn.Module):
+    """stable-baselines3's deterministic actor as a TorchRL-style policy (reads "observation", writes "action")."""
+
+    def __init__(self, model):
+        super().__init__()
+        self.model, self.actor = model, model.policy.actor
+
+    def forward(self, td: TensorDictBase) -> TensorDictBase:
+        action, _ = self.model.predict(td["observation"].cpu().numpy(), deterministic=True)
+        return td.set("action", torch.as_tensor(action, dtype=torch.float32))
+
+
+def run_sb3(args, eval_env) -> Curve:
+    from stable_baselines3 import SAC
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    env = gymnasium.make(envs.ENV_ID, **TASK, seed=args.seed)
+    model = SAC(
+        "MlpPolicy",
+        env,
+        learning_rate=3e-4,
+        buffer_size=1_000_000,
+        learning_starts=100,
+        batch_size=256,
+        tau=0.005,
+        gamma=0.99,
+        train_freq=1,
+        gradient_steps=1,
+        ent_coef="auto_1.0",
+        target_entropy=0.25,
+        seed=args.seed,
+        device="cpu",
+    )
+    curve = Curve("stable-baselines3")
+    schedule = Schedule(
+        curve, evaluator(eval_env, SB3Policy(model), args.eval_seed), args.eval_every, args.budgets
+    )
+
+    class Clock(BaseCallback):
+        def _on_step(self) -> bool:
+            return schedule.tick(self.num_timesteps)
+
+    print("stable-baselines3: 1 env, hidden [256, 256], one gradient step per step")
+    model.learn(total_timesteps=10**9, callback=Clock())
+    return curve
+
+
+# -- report ------------------------------------------------------------------------------------------------
+def report(ours: Curve, sb3: Curve, args) -> None:
+    print(
+        f"\nLASA Angle, VMP, ReLU phase; {platform.processor() or platform.machine()}, torch threads {args.threads}"
+    )
+    print(f"\n(a) until evaluation success >= {args.target} ({EVAL_EPISODES} fixed-seed episodes)\n")
+    print("| agent | wall-clock s | env steps |")
+    print("|---|---|---|")
+    reached = {}
+    for curve in (ours, sb3):
+        hit = reached[curve.name] = curve.first_reaching(args.target)
+        cells = ("not reached", "-") if hit is None else (f"{hit[0]:.0f}", f"{hit[1]}")
+        print(f"| {curve.name} | {cells[0]} | {cells[1]} |")
+    a, b = reached[ours.name], reached[sb3.name]
+    if a is not None and b is not None:
+        ratio = a[0] / b[0]
+        print(
+            f"\ntime ratio hvmp / stable-baselines3: {ratio:.2f} (target <= 0.2: {'met' if ratio <= 0.2 else 'missed'})"
+        )
+    print("\n(b) after equal wall-clock budgets\n")
+    print(
+        "| budget | hvmp success | SB3 success | hvmp return | SB3 return | return difference | success ratio |"
+    )
+    print("|---|---|---|---|---|---|---|")
+    for budget in args.budgets:
+        (s1, r1), (s2, r2) = ours.at(budget), sb3.at(budget)
+        ratio = s1 / s2 if s2 > 0 else math.inf
+        print(
+            f"| {budget:.0f} s | {s1:.2f} | {s2:.2f} | {r1:+.2f} | {r2:+.2f} | {r1 - r2:+.2f} | {ratio:.2f} |"
+        )
+    higher = all(ours.at(b)[1] > sb3.at(b)[1] for b in args.budgets)
+    print(f"\nhigher return at every budget: {'yes' if higher else 'no'}")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--budgets", type=float, nargs="+", default=[120.0, 300.0, 600.0], help="seconds")
+    parser.add_argument("--eval-every", type=float, default=15.0, help="training seconds between evaluations")
+    parser.add_argument("--target", type=float, default=0.95, help="evaluation success rate for (a)")
+    parser.add_argument("--preset", default="fast", help="configs/preset/ of this trainer ('' for Table A.1)")
+    parser.add_argument("--override", nargs="*", default=[], help="hydra overrides for this trainer")
+    parser.add_argument("--agents", nargs="+", default=["hvmp", "sb3"], choices=["hvmp", "sb3"])
+    parser.add_argument("--threads", type=int, default=1, help="torch threads, the same for both")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--eval-seed", type=int, default=12_345)
+    args = parser.parse_args()
+    args.budgets = sorted(args.budgets)
+    torch.set_num_threads(args.threads)
+    eval_env = envs.make_env(**TASK, num_envs=EVAL_EPISODES, seed=args.eval_seed)
+    curves = {}
+    if "hvmp" in args.agents:
+        curves["hvmp"] = run_ours(args, eval_env)
+    if "sb3" in args.agents:
+        curves["sb3"] = run_sb3(args, eval_env)
+    if len(curves) == 2:
+        report(curves["hvmp"], curves["sb3"], args)
+
+
+if __name__ == "__main__":
+    main()
