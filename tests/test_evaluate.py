@@ -101,12 +101,14 @@ def test_sweep_aggregate_is_laid_out_like_the_thesis_tables(trained_run, tmp_pat
     assert {row["seeds"] for row in summary} == {"2"}
 
 
-def test_evaluate_needs_exactly_one_of_run_or_sweep(tmp_path):
+def test_evaluate_refuses_bad_arguments(trained_run, tmp_path):
     with pytest.raises(SystemExit, match="usage"):
         main([])
     with pytest.raises(SystemExit, match="usage"):
         main([f"run={tmp_path}", f"sweep={tmp_path}"])
     with pytest.raises(SystemExit, match="Key 'runs' not in 'EvaluateArgs'"):
         main(["runs=x"])
+    with pytest.raises(ValueError, match=r"eval\.test_steps \(3\) must be an integer >= 10"):
+        main([f"run={trained_run}", "steps=3"])  # fewer steps than test environments
     with pytest.raises(FileNotFoundError, match="not a training run directory"):
         main([f"run={tmp_path}"])

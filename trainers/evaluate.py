@@ -29,11 +29,11 @@ from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import ConfigKeyError, ValidationError
 
 from trainers import checkpoint as ckpt
-from trainers.config import RUN_CONFIG, load_run_config, resolve_device
+from trainers.config import RUN_CONFIG, load_run_config, resolve_device, validate_config
 from trainers.episodes import REWARD_TERMS, run_episodes, summarize
 from trainers.factory import make_actor, make_env
 
-__all__ = ["TEST_ROWS", "aggregate_sweep", "evaluate_run", "main", "test_run"]
+__all__ = ["TEST_ROWS", "aggregate_sweep", "evaluate_run", "main", "run_test_protocol"]
 
 #: table row label -> episode field, in the order of Tables 4.1-4.4
 TEST_ROWS = {
@@ -57,7 +57,7 @@ def _markdown(header: list[str], rows: list[list[str]]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def test_run(cfg: DictConfig, actor, run_dir: Path) -> dict[str, torch.Tensor]:
+def run_test_protocol(cfg: DictConfig, actor, run_dir: Path) -> dict[str, torch.Tensor]:
     """Run the test protocol for ``actor`` and write its table to ``run_dir`` (``test.csv``, ``test.md``).
 
     Returns
@@ -89,13 +89,14 @@ def test_run(cfg: DictConfig, actor, run_dir: Path) -> dict[str, torch.Tensor]:
 
 
 def evaluate_run(run_dir: str | Path, *, steps: int | None = None, seed: int | None = None) -> dict:
-    """Run :func:`test_run` on a run's policy as last checkpointed (the final one for a finished run)."""
+    """Run :func:`run_test_protocol` on a run's policy as last checkpointed (the final one for a finished run)."""
     run_dir = Path(run_dir)
     cfg = load_run_config(run_dir)
     if steps is not None:
         cfg.eval.test_steps = steps
     if seed is not None:
         cfg.eval.seed = seed
+    validate_config(cfg)
     path = run_dir / ckpt.CHECKPOINT
     state = ckpt.load_checkpoint(path)
     env = make_env(cfg, num_envs=1, seed=cfg.eval.seed)
@@ -105,7 +106,7 @@ def evaluate_run(run_dir: str | Path, *, steps: int | None = None, seed: int | N
         actor.load_state_dict(state["actor"])
     except (RuntimeError, KeyError) as err:
         raise ckpt.CheckpointError(f"{path}: does not match {run_dir / RUN_CONFIG} ({err})") from err
-    return test_run(cfg, actor, run_dir)
+    return run_test_protocol(cfg, actor, run_dir)
 
 
 def _read_test(run_dir: Path) -> dict[str, float]:

@@ -147,8 +147,8 @@ def make_update(
     """One SAC gradient step: batch of transitions -> :data:`LOSS_KEYS` values ``[5]`` (detached).
 
     Actor, critics and entropy coefficient step together on the sum of their losses (their parameters are
-    disjoint), then the targets move a fraction ``loss.tau`` towards them. ``compile.enabled`` wraps the step in
-    ``torch.compile``.
+    disjoint), then the target Q networks move a fraction ``loss.tau`` towards the online ones.
+    ``compile.enabled`` wraps the step in ``torch.compile``.
     """
 
     def update(batch: TensorDictBase) -> torch.Tensor:
@@ -162,11 +162,12 @@ def make_update(
     return torch.compile(update, mode=cfg.compile.mode) if cfg.compile.enabled else update
 
 
-def make_replay_buffer(cfg: DictConfig, device: torch.device, run_dir: Path) -> TensorDictReplayBuffer:
+def make_replay_buffer(cfg: DictConfig, device: torch.device, run_dir: Path | None) -> TensorDictReplayBuffer:
     """Uniform replay of ``replay_buffer.size`` transitions, sampled in batches of ``optim.batch_size``.
 
     ``storage: tensor`` keeps the buffer in memory on ``device`` (allocated on the first write);
-    ``storage: memmap`` keeps it in files under ``<run_dir>/replay_buffer`` and moves samples to ``device``.
+    ``storage: memmap`` keeps it in files under ``<run_dir>/replay_buffer`` (so it needs ``run_dir``) and moves
+    samples to ``device``.
     """
     size = cfg.replay_buffer.size
     if cfg.replay_buffer.storage == "memmap":

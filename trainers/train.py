@@ -39,7 +39,7 @@ from trainers.config import (
     validate_config,
 )
 from trainers.episodes import EpisodeTracker, episode_metrics, run_episodes
-from trainers.evaluate import TEST_MD, test_run
+from trainers.evaluate import TEST_MD, run_test_protocol
 from trainers.factory import (
     LOSS_KEYS,
     make_collector,
@@ -204,7 +204,7 @@ def train(cfg: DictConfig, run_dir: Path) -> dict[str, torch.Tensor] | None:
         if eval_env is not None and (_crossed(before, frames, cfg.eval.interval) or frames == total):
             log(_evaluate(cfg, eval_env, actor))
         if frames == total and cfg.eval.test_at_end and not tested:
-            test_episodes = test_run(cfg, actor, run_dir)
+            test_episodes = run_test_protocol(cfg, actor, run_dir)
             log(episode_metrics("test", test_episodes))
             tested = True
         if _crossed(before, frames, cfg.checkpoint.interval) or frames == total:
