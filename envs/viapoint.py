@@ -557,6 +557,14 @@ class ViaPointEnv(EnvBase):
         else:
             self._rng.manual_seed(int(seed))
 
+    def rng_state(self) -> torch.Tensor:
+        """The state of the environment's generator (start positions, obstacles), for checkpoints."""
+        return self._rng.get_state()
+
+    def set_rng_state(self, state: torch.Tensor) -> None:
+        """Restore what :meth:`rng_state` returned: the next resets draw the same episodes again."""
+        self._rng.set_state(state)
+
     def to(self, device) -> ViaPointEnv:
         """Move the environment, its state and its primitive; the random stream continues from a drawn seed."""
         device = torch.device(device)

@@ -348,6 +348,17 @@ def test_same_seed_same_episodes(lshape, nominal):
     assert not torch.equal(a[0]["observation"], c[0]["observation"])
 
 
+def test_rng_state_round_trip_redraws_the_same_episodes(lshape, nominal):
+    # what a checkpoint saves: restoring the generator state makes the next resets draw the same scenes
+    env = build(lshape, nominal, "vmp", "relu", n=5, seed=0)
+    env.reset()
+    state = env.rng_state()
+    first = env.reset()["observation"]
+    env.reset()
+    env.set_rng_state(state)
+    torch.testing.assert_close(env.reset()["observation"], first, atol=0, rtol=0)
+
+
 def test_set_seed_restarts_the_stream_and_scenes_match_across_primitives(lshape, nominal):
     env = build(lshape, nominal, "vmp", "relu", n=5, seed=0)
     env.set_seed(3)

@@ -131,9 +131,12 @@ def train(cfg: DictConfig, run_dir: Path) -> dict[str, torch.Tensor] | None:
         if "replay_buffer" in state:
             ckpt.load_buffer(replay_buffer, state["replay_buffer"])
         frames, updates, tested = state["frames"], state["updates"], state["tested"]
-        # Environment states do not survive a restart: start fresh episodes, seeded by the step so that a
-        # resumed run is reproducible too.
-        train_env.set_seed(cfg.seed + frames)
+        # Episodes in flight do not survive a restart: the collector starts fresh ones, drawn from the
+        # environment's generator as it was at the checkpoint (older checkpoints: seeded by the step).
+        if "env_rng" in state:
+            train_env.set_rng_state(state["env_rng"])
+        else:
+            train_env.set_seed(cfg.seed + frames)
         collector.reset()
         ckpt.set_rng_state(state["rng"])
         if cfg.logger.backend == "csv":
@@ -168,6 +171,7 @@ def train(cfg: DictConfig, run_dir: Path) -> dict[str, torch.Tensor] | None:
             "optimizer": optimizer.state_dict(),
             "collector": collector.state_dict(),
             "rng": ckpt.get_rng_state(),
+            "env_rng": train_env.rng_state(),
         }
         if cfg.checkpoint.replay_buffer:
             payload["replay_buffer"] = ckpt.state_of_buffer(replay_buffer)
