@@ -33,7 +33,16 @@ from trainers.config import RUN_CONFIG, load_run_config, resolve_device, validat
 from trainers.episodes import REWARD_TERMS, run_episodes, summarize
 from trainers.factory import make_actor, make_env
 
-__all__ = ["TEST_ROWS", "aggregate_sweep", "evaluate_run", "main", "run_test_protocol"]
+__all__ = [
+    "MP_LABELS",
+    "PHASE_LABELS",
+    "TEST_ROWS",
+    "aggregate_sweep",
+    "evaluate_run",
+    "load_policy",
+    "main",
+    "run_test_protocol",
+]
 
 #: table row label -> episode field, in the order of Tables 4.1-4.4
 TEST_ROWS = {
@@ -88,6 +97,35 @@ def run_test_protocol(cfg: DictConfig, actor, run_dir: Path) -> dict[str, torch.
     return episodes
 
 
+def load_policy(run_dir: str | Path, *, cfg: DictConfig | None = None, device=None):
+    """A run's config, a one-episode environment of its cell and its last checkpointed actor.
+
+    Parameters
+    ----------
+    run_dir : path
+        A training run directory (it holds the run's config and checkpoint).
+    cfg : DictConfig, optional
+        The run's config with changes (e.g. another evaluation seed); default: as the run saved it.
+    device : torch.device or str, optional
+        Where the actor runs; default: the run's configured device.
+
+    Returns
+    -------
+    cfg, env, actor
+    """
+    run_dir = Path(run_dir)
+    cfg = load_run_config(run_dir) if cfg is None else cfg
+    path = run_dir / ckpt.CHECKPOINT
+    state = ckpt.load_checkpoint(path)
+    env = make_env(cfg, num_envs=1, seed=cfg.eval.seed)
+    actor = make_actor(cfg, env, resolve_device(cfg.device) if device is None else torch.device(device))
+    try:
+        actor.load_state_dict(state["actor"])
+    except (RuntimeError, KeyError) as err:
+        raise ckpt.CheckpointError(f"{path}: does not match {run_dir / RUN_CONFIG} ({err})") from err
+    return cfg, env, actor
+
+
 def evaluate_run(run_dir: str | Path, *, steps: int | None = None, seed: int | None = None) -> dict:
     """Run :func:`run_test_protocol` on a run's policy as last checkpointed (the final one for a finished run)."""
     run_dir = Path(run_dir)
@@ -97,15 +135,8 @@ def evaluate_run(run_dir: str | Path, *, steps: int | None = None, seed: int | N
     if seed is not None:
         cfg.eval.seed = seed
     validate_config(cfg)
-    path = run_dir / ckpt.CHECKPOINT
-    state = ckpt.load_checkpoint(path)
-    env = make_env(cfg, num_envs=1, seed=cfg.eval.seed)
-    actor = make_actor(cfg, env, resolve_device(cfg.device))
+    cfg, env, actor = load_policy(run_dir, cfg=cfg)
     env.close()
-    try:
-        actor.load_state_dict(state["actor"])
-    except (RuntimeError, KeyError) as err:
-        raise ckpt.CheckpointError(f"{path}: does not match {run_dir / RUN_CONFIG} ({err})") from err
     return run_test_protocol(cfg, actor, run_dir)
 
 

@@ -44,8 +44,7 @@ import hvmp.plot as hp
 from envs.render import Episode, plot_episode, run_episode, save_gif
 from trainers import checkpoint as ckpt
 from trainers.config import RUN_CONFIG, load_run_config
-from trainers.evaluate import MP_LABELS, PHASE_LABELS
-from trainers.factory import make_actor, make_env
+from trainers.evaluate import MP_LABELS, PHASE_LABELS, load_policy
 
 __all__ = [
     "CURVES",
@@ -277,21 +276,6 @@ def plot_learning_curves(
 # ---------------------------------------------------------------------------------------------------------
 # episodes of a checkpointed policy
 # ---------------------------------------------------------------------------------------------------------
-def _checkpointed_policy(run_dir: Path):
-    """The run's environment cell (one env, on the CPU) and its last checkpointed actor."""
-    cfg = load_run_config(run_dir)
-    cfg.env.device = "cpu"  # drawing needs no accelerator, whatever the run trained on
-    path = run_dir / ckpt.CHECKPOINT
-    state = ckpt.load_checkpoint(path)
-    env = make_env(cfg, num_envs=1, seed=cfg.eval.seed)
-    actor = make_actor(cfg, env, torch.device("cpu"))
-    try:
-        actor.load_state_dict(state["actor"])
-    except (RuntimeError, KeyError) as err:
-        raise ckpt.CheckpointError(f"{path}: does not match {run_dir / RUN_CONFIG} ({err})") from err
-    return cfg, env, actor
-
-
 def plot_run_episode(
     run_dir: str | Path,
     *,
@@ -319,7 +303,9 @@ def plot_run_episode(
         What was drawn.
     """
     run_dir = Path(run_dir)
-    cfg, env, actor = _checkpointed_policy(run_dir)
+    cfg = load_run_config(run_dir)
+    cfg.env.device = "cpu"  # drawing needs no accelerator, whatever the run trained on
+    cfg, env, actor = load_policy(run_dir, cfg=cfg, device="cpu")
     seed = cfg.eval.seed if seed is None else seed
     max_steps = cfg.eval.max_episode_steps if max_steps is None else max_steps
     episode = run_episode(env, actor, seed=seed, max_steps=max_steps)
