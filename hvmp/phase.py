@@ -34,6 +34,7 @@ True
 
 from __future__ import annotations
 
+import abc
 import math
 
 import torch
@@ -56,8 +57,12 @@ def _edge(dtype: torch.dtype) -> float:
     return 1e-6 if dtype == torch.float64 else 1e-4
 
 
-class Phase:
-    """Base class: ``z = psi(alpha * (t - t0))``; subclasses provide ``psi``, its inverse and derivative."""
+class Phase(abc.ABC):
+    """Base class: ``z = psi(alpha * (t - t0))``; subclasses provide ``psi``, its inverse and derivative.
+
+    A new phase function for an ablation is a subclass with those three methods, a ``name`` and an
+    ``alpha_standard``; every environment and trainer then accepts it.
+    """
 
     #: short name used by configs and :func:`make_phase`
     name: str = ""
@@ -67,14 +72,17 @@ class Phase:
     uses_alpha: bool = True
 
     # -- canonical shape, x = alpha (t - t0) >= 0 -------------------------------------------------------
-    def _psi(self, x: torch.Tensor) -> torch.Tensor:  # pragma: no cover - abstract
-        raise NotImplementedError
+    @abc.abstractmethod
+    def _psi(self, x: torch.Tensor) -> torch.Tensor:
+        """The canonical shape psi(x), rising from 0 at x = 0 towards 1."""
 
-    def _psi_inv(self, z: torch.Tensor) -> torch.Tensor:  # pragma: no cover - abstract
-        raise NotImplementedError
+    @abc.abstractmethod
+    def _psi_inv(self, z: torch.Tensor) -> torch.Tensor:
+        """Its inverse, x = psi^-1(z)."""
 
-    def _dpsi(self, x: torch.Tensor, z: torch.Tensor) -> torch.Tensor:  # pragma: no cover - abstract
-        raise NotImplementedError
+    @abc.abstractmethod
+    def _dpsi(self, x: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
+        """Its derivative dpsi/dx at x (``z = psi(x)`` is passed along, as some shapes need only it)."""
 
     # -- public API ----------------------------------------------------------------------------------
     def _args(self, a_name: str, a, b_name: str, b, alpha) -> list[torch.Tensor]:
