@@ -269,7 +269,9 @@ def plot_learning_curves(
         axes[-1, col].set_xlabel("env steps")
     fig = axes[0, 0].figure
     fig.suptitle(_SOURCES.get(prefix, f"{prefix}/ rows"))
-    hp.legend(fig, list(axes.flat), loc="outside lower center", ncols=min(len(labels), 3))
+    # a single column of panels is too narrow for three legend entries side by side
+    ncols = min(len(labels), 3 if axes.shape[1] > 1 else 2)
+    hp.legend(fig, list(axes.flat), loc="outside lower center", ncols=ncols)
     return axes
 
 
