@@ -183,13 +183,10 @@ def _draw_instant(env, snapshot, ax: Axes, t: float, z: float, cond, trail, n_st
         confidence = env.config.confidence
         hp.confidence_ellipse(nominal_mean, nominal_cov, ax, confidence=confidence,
                               label=f"nominal {confidence:.0%} ellipse at the target's phase")  # fmt: skip
-        ax.plot(*_numpy(snapshot["via_y"]).T, ls="none", marker="o", ms=8, color=C["via"], mec="white",
-                mew=1.2, zorder=_Z_MARKER, label="via points: step start, target")  # fmt: skip
-    ax.plot(*position, ls="none", marker="o", ms=7, color=C["particle"], mec="white", mew=0.8,
-            zorder=_Z_MARKER + 0.1, label="particle")  # fmt: skip
+        hp.plot_points(snapshot["via_y"], ax, C["via"], label="via points: step start, target")
+    hp.plot_points(position, ax, C["particle"], size=7, edge_width=0.8, above=0.1, label="particle")
     if at_end and bool(snapshot["collision"]):
-        ax.plot(*position, ls="none", marker="X", ms=15, color="black", mec="white", mew=1.2,
-                zorder=_Z_MARKER + 0.2, label="collision")  # fmt: skip
+        hp.plot_points(position, ax, "black", marker="X", size=15, above=0.2, label="collision")
     ax.set_title(f"t = {t:.3f}, z = {z:.2f}, via point {int(snapshot['n_via'])}\n"
                  f"{_status(env, snapshot, at_end, cond)}", fontsize="medium")  # fmt: skip
 

@@ -65,6 +65,7 @@ __all__ = [
     "plot_dofs",
     "plot_mp",
     "plot_phases",
+    "plot_points",
     "plot_start_goal",
     "plot_via",
     "plot_vmp_parts",
@@ -404,31 +405,34 @@ def confidence_ellipse(
     return ax
 
 
+def plot_points(
+    points,
+    ax: Axes,
+    color: str,
+    *,
+    marker: str = "o",
+    size: float = 8,
+    edge: str = "white",
+    edge_width: float = 1.2,
+    face: str | None = None,
+    above: float = 0.0,
+    label: str | None = None,
+):
+    """Point markers in the figures' one style (a white rim keeps them visible on bands), ``points [n, 2]``
+    or ``[2]``; ``above`` lifts them over other markers. Returns the line artist."""
+    xy = _numpy(points).reshape(-1, 2).T
+    (line,) = ax.plot(*xy, ls="none", marker=marker, ms=size, color=color, mfc=face, mec=edge, mew=edge_width,
+                      zorder=_Z_MARKER + above, label=label)  # fmt: skip
+    return line
+
+
 def plot_start_goal(start, goal, ax: Axes | None = None, *, labels: bool = True) -> Axes:
     """The start as a hollow circle and the goal as a red star (thesis section 4.2)."""
     ax = _new_axes(ax)
-    start, goal = _numpy(start).reshape(-1), _numpy(goal).reshape(-1)
-    ax.plot(
-        *start,
-        ls="none",
-        marker="o",
-        ms=9,
-        mfc="white",
-        mec=COLORS["start"],
-        mew=1.6,
-        zorder=_Z_MARKER,
-        label="start" if labels else None,
-    )
-    ax.plot(
-        *goal,
-        ls="none",
-        marker="*",
-        ms=15,
-        color=COLORS["goal"],
-        mec="white",
-        mew=0.6,
-        zorder=_Z_MARKER,
-        label="goal" if labels else None,
+    plot_points(start, ax, COLORS["start"], size=9, face="white", edge=COLORS["start"], edge_width=1.6,
+                label="start" if labels else None)  # fmt: skip
+    plot_points(
+        goal, ax, COLORS["goal"], marker="*", size=15, edge_width=0.6, label="goal" if labels else None
     )
     return ax
 
@@ -593,17 +597,8 @@ def plot_via(
                 label=f"nominal {confidence:.0%} ellipse at via phase",
             )
     for point, label, out in zip(y, labels, outside):
-        ax.plot(
-            *point,
-            ls="none",
-            marker="o",
-            ms=9,
-            color=COLORS["via"],
-            mec=COLORS["via_outside"] if out else "white",
-            mew=1.5,
-            zorder=_Z_MARKER,
-            label=label,
-        )
+        plot_points(point, ax, COLORS["via"], size=9, edge=COLORS["via_outside"] if out else "white",
+                    edge_width=1.5, label=label)  # fmt: skip
     _task_axes(ax)
     if show_legend:
         _task_legend(ax)
@@ -745,18 +740,7 @@ def plot_dofs(
             raise ValueError("z_via is needed to place y_via on the phase axis")
         zv, yv = (_numpy(a) for a in _via_arrays(mp, z_via, y_via))
         for dof, ax in enumerate(axes):
-            ax.plot(
-                zv,
-                yv[:, dof],
-                ls="none",
-                marker="o",
-                ms=8,
-                color=COLORS["via"],
-                mec="white",
-                mew=1.2,
-                zorder=_Z_MARKER,
-                label="via point",
-            )
+            plot_points(np.stack([zv, yv[:, dof]], -1), ax, COLORS["via"], label="via point")
     for ax, name in zip(axes, names):
         ax.set_xlabel("phase z")
         ax.set_ylabel(name)
@@ -858,8 +842,7 @@ def plot_vmp_parts(conditioned: VMP, demos, axes=None, *, n_std: float = 2.0) ->
     plot_mp(
         cond.shape, ax_f, n_std=n_std, role="conditioned", label=f"conditioned f: {band}", show_legend=False
     )
-    ax_f.plot(*f_via.T, ls="none", marker="o", ms=8, color=COLORS["via"], mec="white", zorder=_Z_MARKER,
-              label="f at the via phase")  # fmt: skip
+    plot_points(f_via, ax_f, COLORS["via"], edge_width=1.0, label="f at the via phase")
     ax_f.set_title("shape term f = y − h")
     # f is narrow next to the whole motion: widen its limits, not its box, so both panels keep their size
     ax_f.set_aspect("equal", adjustable="datalim")
