@@ -14,6 +14,7 @@ function                   does                                                 
 :func:`render_state`       one state: the last macro step, or an instant inside it          Fig. 4.4 panel
 :func:`run_episode`        runs one episode of a policy and records every macro step        --
 :func:`plot_episode`       an episode at four chosen times as a 2 x 2 grid                  Figs. 4.4-4.19
+:func:`plot_episode_path`  a whole episode in one panel: path, via points, obstacle track    --
 :func:`save_gif`           an episode as an animated GIF (matplotlib's PillowWriter)        --
 :func:`episode_times`      the instants a GIF shows                                         --
 =========================  ===============================================================  ==============
@@ -50,7 +51,15 @@ import hvmp
 import hvmp.plot as hp
 from envs.viapoint import OBSERVATION_LAYOUT, TERM_KEYS, ViaPointEnv
 
-__all__ = ["Episode", "episode_times", "plot_episode", "render_state", "run_episode", "save_gif"]
+__all__ = [
+    "Episode",
+    "episode_times",
+    "plot_episode",
+    "plot_episode_path",
+    "render_state",
+    "run_episode",
+    "save_gif",
+]
 
 C = hp.COLORS
 # draw order (the values hvmp.plot uses): obstacle and path with the means, markers on top of everything
@@ -474,6 +483,68 @@ def plot_episode(
     fig.suptitle(title)
     hp.legend(fig, list(axes.flat), loc="outside lower center", ncols=3)
     return axes
+
+
+def plot_episode_path(
+    env: ViaPointEnv,
+    episode: Episode,
+    ax: Axes | None = None,
+    *,
+    n_std: float = 2.0,
+    title: str | None = None,
+) -> Axes:
+    """A whole episode in one panel: the path, every target via point, the obstacle at the start and end.
+
+    The compact view for comparing cells side by side (one panel per MP x phase on the same scene); the
+    obstacle is drawn hollow where it started, filled where it was when the episode ended, and its track
+    between them dotted. Via points outside the nominal 95 % ellipse at their phase (r_sim < 0) are drawn hollow.
+
+    Parameters
+    ----------
+    env : ViaPointEnv
+        The environment the episode ran in.
+    episode : Episode
+        From :func:`run_episode`, at least one macro step.
+    ax : Axes, optional
+    n_std : float
+        Band radius of the demonstrations, in standard deviations.
+    title : str, optional
+        Default: the outcome, the number of via points and the return.
+
+    Returns
+    -------
+    ax : Axes
+    """
+    _check_episode(env, episode)
+    if episode.n_steps == 0:
+        raise ValueError("episode has no macro step to draw; run_episode records at least one")
+    if ax is None:
+        _, ax = plt.subplots(figsize=_STATE_FIGSIZE, layout="constrained")
+    first, last = episode.snapshots[0], episode.snapshots[-1]
+    _draw_background(env, last, ax, n_std)
+    radii = _numpy(last["obstacle_radii"])
+    start, end = _numpy(first["obstacle_position"]), _numpy(last["obstacle_position"])
+    ax.add_patch(Ellipse(tuple(start), *(2.0 * radii), fill=False, ec=C["obstacle"], lw=1.2, ls="--",
+                         zorder=_Z_LINE, label="obstacle at the start"))  # fmt: skip
+    ax.add_patch(Ellipse(tuple(end), *(2.0 * radii), fc=C["obstacle"], ec=C["obstacle"], alpha=0.35,
+                         lw=1.5, zorder=_Z_LINE, label="obstacle at the end"))  # fmt: skip
+    ax.plot(*np.stack([start, end]).T, color=C["obstacle"], ls=":", lw=1.5, zorder=_Z_LINE)
+    ax.plot(*episode.trail(episode.n_steps + 1).T, color=C["particle"], lw=1.5, zorder=_Z_LINE, label="path")
+    targets = torch.stack([snap["via_y"][1] for snap in episode.snapshots[1:]])  # [n_steps, 2]
+    phases = torch.stack([snap["via_z"][1] for snap in episode.snapshots[1:]])  # [n_steps]
+    with torch.no_grad():
+        inside = env.mp.mahalanobis(phases.to(env.mp.dtype), targets.to(env.mp.dtype)) <= env.threshold
+    for mask, face, edge, where in (
+        (inside, None, "white", "inside"),
+        (~inside, "white", C["via"], "outside"),
+    ):
+        if bool(mask.any()):
+            hp.plot_points(targets[mask], ax, C["via"], face=face, edge=edge, edge_width=1.6,
+                           label=f"via points {where} the nominal {env.config.confidence:.0%} ellipse")  # fmt: skip
+    if episode.collision:
+        hp.plot_points(last["position"], ax, "black", marker="X", size=15, above=0.2, label="collision")
+    ax.set_title(_outcome(episode) if title is None else title, fontsize="medium")
+    return ax
 
 
 def episode_times(episode: Episode, frames_per_step: int) -> list[float]:

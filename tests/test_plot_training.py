@@ -205,3 +205,67 @@ def test_a_checkpoint_of_other_networks_is_refused_naming_the_file(tmp_path):
 def test_command_refuses_a_directory_without_runs(tmp_path):
     with pytest.raises(SystemExit, match="no training runs"):
         tp.main([str(tmp_path)])
+
+
+def _checkpoint(run, dataset):
+    cfg = composed(dataset=dataset)
+    actor = make_actor(cfg, make_env(cfg, num_envs=1, seed=0), torch.device("cpu"))
+    ckpt.save_checkpoint({"actor": actor.state_dict()}, run / ckpt.CHECKPOINT)
+
+
+def test_cell_episodes_draw_each_cells_first_seed_a_row_per_dataset(tmp_path, capsys):
+    # angle: two cells (ProMP with two seeds, VMP); lshape: one cell, plus one without a checkpoint
+    checkpointed = [
+        make_run(tmp_path, "angle", "promp", 0),
+        make_run(tmp_path, "angle", "promp", 1),
+        make_run(tmp_path, "angle", "vmp", 0),
+        make_run(tmp_path, "lshape", "vmp", 0),
+    ]
+    make_run(tmp_path, "lshape", "promp", 0)
+    for run in checkpointed:
+        _checkpoint(run, run.name.split(",")[0].split("=")[1])
+    axes = tp.plot_cell_episodes(tmp_path, max_steps=2)
+    assert axes.shape == (2, 2)
+    titles = [ax.get_title().split("\n")[0] for ax in axes.flat if ax.get_visible()]
+    assert titles == ["angle: ProMP ReLU", "angle: VMP ReLU", "lshape: VMP ReLU"]
+    assert not axes[1, 1].get_visible()
+    for ax in axes.flat[:3]:
+        n_via = int(re.search(r"(\d+) via", ax.get_title()).group(1))
+        assert 1 <= n_via <= 2
+        # the path holds the start and at least one visited sample point
+        path = next(line for line in ax.lines if line.get_label() == "path")
+        assert len(path.get_xdata()) >= 2
+    # the same scene in every cell of a row: the dashed start ellipse of the obstacle lies at one place
+    starts = [
+        next(p for p in ax.patches if p.get_label() == "obstacle at the start").center for ax in axes[0]
+    ]
+    np.testing.assert_allclose(starts[0], starts[1], rtol=0, atol=1e-12)
+
+    tp.main([str(tmp_path), "--cells-only", "--max-steps", "1"])
+    assert (tmp_path / "cell_episodes.png").is_file()
+    assert not list(tmp_path.rglob("episode.png"))
+    assert "cell_episodes.png" in capsys.readouterr().out
+
+
+def test_cell_episodes_need_a_checkpoint(tmp_path):
+    make_run(tmp_path)
+    with pytest.raises(FileNotFoundError, match=r"no run with a checkpoint\.pt among 1 runs"):
+        tp.plot_cell_episodes(tmp_path)
+
+
+def test_episode_path_marks_via_points_by_the_ellipse_test_and_a_collision():
+    from envs import make_env as make_task
+    from envs.render import plot_episode_path, run_episode
+
+    env = make_task("angle", mp="promp", phase="linear", seed=0)
+    # one far via point (outside) on the nominal timing: the particle leaves the demonstrations
+    episode = run_episode(env, lambda obs: torch.tensor([[1.0, -1.0, -1.0, 0.0]]), seed=0, max_steps=3)
+    ax = plot_episode_path(env, episode)
+    labels = {line.get_label() for line in ax.lines}
+    assert "via points outside the nominal 95% ellipse" in labels
+    assert "via points inside the nominal 95% ellipse" not in labels
+    assert ("collision" in labels) == episode.collision
+    target = next(line for line in ax.lines if line.get_label().startswith("via points outside"))
+    np.testing.assert_allclose(target.get_xydata()[0], episode.snapshots[1]["via_y"][1].numpy(), atol=1e-6)
+    with pytest.raises(TypeError, match="episode must be"):
+        plot_episode_path(env, "not an episode")

@@ -11,6 +11,8 @@ file                               shows                                        
                                    per cell (MP x phase and whatever else differs), mean ± std over
                                    seeds
 ``<dir>/eval_curves.png``          the same from the deterministic ``eval/`` rows, when logged       --
+``<dir>/cell_episodes.png``        one deterministic episode per cell (its first seed's policy) on   4.4-4.19
+                                   the same scene, a row per dataset: path, via points, obstacle
 ``<run>/episode.png``              one deterministic episode of the checkpointed policy, 2 x 2       4.4-4.19
 ``<run>/episode.gif``              the same episode animated                                         --
 =================================  ================================================================  =========
@@ -23,6 +25,7 @@ The episode pictures need the run's ``checkpoint.pt``; a run without one gets it
 
     python -m trainers.plot runs/sweeps/<time>                  # curves of the sweep, an episode per run
     python -m trainers.plot runs/angle/vmp-relu/seed=0/<time>   # one run
+    python -m trainers.plot <dir> --cells-only                  # curves and cell_episodes.png only
     python -m trainers.plot <dir> --no-episodes                 # curves only (fast)
 """
 
@@ -41,7 +44,7 @@ from matplotlib.ticker import EngFormatter
 from omegaconf import DictConfig, OmegaConf
 
 import hvmp.plot as hp
-from envs.render import Episode, plot_episode, run_episode, save_gif
+from envs.render import Episode, plot_episode, plot_episode_path, run_episode, save_gif
 from trainers import checkpoint as ckpt
 from trainers.config import RUN_CONFIG, load_run_config
 from trainers.evaluate import MP_LABELS, PHASE_LABELS, load_policy
@@ -50,6 +53,7 @@ __all__ = [
     "CURVES",
     "find_runs",
     "main",
+    "plot_cell_episodes",
     "plot_learning_curves",
     "plot_run_episode",
     "read_scalars",
@@ -62,9 +66,10 @@ CURVES = {
     "episode_return": "episodic return",
     "success_rate": "success rate",
 }
-LEARNING_CURVES, EVAL_CURVES, EPISODE_PNG, EPISODE_GIF = (
+LEARNING_CURVES, EVAL_CURVES, CELL_EPISODES, EPISODE_PNG, EPISODE_GIF = (
     "learning_curves.png",
     "eval_curves.png",
+    "cell_episodes.png",
     "episode.png",
     "episode.gif",
 )
@@ -317,6 +322,77 @@ def plot_run_episode(
     return episode
 
 
+def plot_cell_episodes(
+    runs: str | Path | Sequence[str | Path],
+    axes=None,
+    *,
+    seed: int | None = None,
+    max_steps: int | None = None,
+) -> np.ndarray:
+    """One deterministic episode per cell, a row per dataset, every cell of a row on the same scene.
+
+    Each cell shows its first seed's checkpointed policy (runs sorted by path; cells without a checkpoint
+    are left out), so a row compares how the MP x phase cells of a dataset pass the same obstacle.
+
+    Parameters
+    ----------
+    runs : path or sequence of paths
+        A run or sweep directory (searched with :func:`find_runs`), or run directories.
+    axes : Axes, shape (n_datasets, n_cells), optional
+        ``n_cells`` is the largest number of checkpointed cells of a dataset; spare panels are hidden.
+    seed : int, optional
+        Seed of the scene (start and obstacle); default: each run's ``eval.seed``.
+    max_steps : int, optional
+        Macro steps at most; default: each run's ``eval.max_episode_steps``.
+
+    Returns
+    -------
+    axes : ndarray of Axes, shape (n_datasets, n_cells)
+    """
+    runs = find_runs(runs) if isinstance(runs, str | Path) else [Path(run) for run in runs]
+    chosen = {
+        dataset: {
+            label: sorted(cell)[0]
+            for label, cell in cells.items()
+            if (sorted(cell)[0] / ckpt.CHECKPOINT).exists()
+        }
+        for dataset, cells in _cells(runs).items()
+    }
+    chosen = {dataset: cells for dataset, cells in chosen.items() if cells}
+    if not chosen:
+        raise FileNotFoundError(f"no run with a {ckpt.CHECKPOINT} among {len(runs)} runs: nothing to draw")
+    n_rows, n_cols = len(chosen), max(len(cells) for cells in chosen.values())
+    if axes is None:
+        _, axes = plt.subplots(n_rows, n_cols, figsize=(3.6 * n_cols, 3.6 * n_rows + 0.8), layout="constrained",
+                               squeeze=False)  # fmt: skip
+    axes = np.asarray(axes, dtype=object).reshape(n_rows, n_cols)
+    for row, (dataset, cells) in zip(axes, chosen.items()):
+        for ax, (label, run) in zip(row, cells.items()):
+            cfg = load_run_config(run)
+            cfg.env.device = "cpu"
+            cfg, env, actor = load_policy(run, cfg=cfg, device="cpu")
+            episode = run_episode(
+                env,
+                actor,
+                seed=cfg.eval.seed if seed is None else seed,
+                max_steps=cfg.eval.max_episode_steps if max_steps is None else max_steps,
+            )
+            end = "success" if episode.success else "collision" if episode.collision else "no end"
+            title = f"{dataset}: {label}\n{end}, {episode.n_steps} via, return {episode.episode_return:.2f}"
+            plot_episode_path(env, episode, ax, title=title)
+            env.close()
+        for ax in row[len(cells) :]:
+            ax.set_visible(False)
+    for ax in axes[:, 1:].flat:
+        ax.set_ylabel("")
+    for ax in axes[:-1].flat:
+        ax.set_xlabel("")
+    visible = [ax for ax in axes.flat if ax.get_visible()]
+    # the legend spans the figure: as many columns as a row of panels has room for
+    hp.legend(axes[0, 0].figure, visible, loc="outside lower center", ncols=min(4, max(2, n_cols)))
+    return axes
+
+
 # ---------------------------------------------------------------------------------------------------------
 # command line
 # ---------------------------------------------------------------------------------------------------------
@@ -324,10 +400,13 @@ def main(argv: list[str] | None = None) -> None:
     """Entry point of ``python -m trainers.plot`` and ``hvmp-plot``."""
     parser = argparse.ArgumentParser(
         prog="python -m trainers.plot",
-        description="Learning curves of a run or sweep directory, and an episode (PNG + GIF) per run.",
+        description="Learning curves of a run or sweep directory, an episode per cell, and one (PNG + GIF) per run.",
     )
     parser.add_argument("dir", type=Path, help="a run directory or a directory of runs (a sweep)")
     parser.add_argument("--no-episodes", action="store_true", help="draw the learning curves only")
+    parser.add_argument(
+        "--cells-only", action="store_true", help="the curves and one episode per cell, no picture per run"
+    )
     parser.add_argument("--seed", type=int, default=None, help="episode seed (default: the run's eval.seed)")
     parser.add_argument("--max-steps", type=int, default=None, help="macro steps per episode at most")
     parser.add_argument("--frames-per-step", type=int, default=6, help="GIF frames per macro step")
@@ -346,6 +425,12 @@ def main(argv: list[str] | None = None) -> None:
             else:
                 print(f"{args.dir}: no {prefix}/ CSV logs (logger=csv), no {name}")
         if args.no_episodes:
+            return
+        if any((run / ckpt.CHECKPOINT).exists() for run in runs):
+            axes = plot_cell_episodes(runs, seed=args.seed, max_steps=args.max_steps)
+            _save(axes[0, 0].figure, args.dir / CELL_EPISODES)
+            print(f"-> {args.dir / CELL_EPISODES}")
+        if args.cells_only:
             return
         for run in runs:
             if not (run / ckpt.CHECKPOINT).exists():
