@@ -270,3 +270,17 @@ def test_truncate_csv_drops_rows_after_the_checkpoint_and_torn_lines(tmp_path):
     assert ckpt.truncate_csv(tmp_path, 40) == 2
     assert (log / "a.csv").read_text() == "20,1.0\n40,2.0\n"
     assert (log / "b.csv").read_text() == "20,1.0\n40,2.0\n"
+
+
+def test_a_run_continued_to_a_larger_budget_is_tested_again_at_its_new_end(tmp_path):
+    run = tmp_path / "run"
+    quick = {"eval.interval": 0, "checkpoint.interval": 40}
+    train(compose_tiny(**quick, **{"collector.total_frames": 40}), run)
+    assert ckpt.load_checkpoint(run / ckpt.CHECKPOINT)["tested"]
+    episodes = train(compose_tiny(**quick, **{"collector.total_frames": 80}), run)
+    assert episodes is not None  # the test ran again, at step 80
+    assert read_csv(run / "logs/scalars/test/success_rate.csv")[-1][0] == 80
+    assert [step for step, _ in read_csv(run / "logs/scalars/test/success_rate.csv")] == [40, 80]
+    # and a finished run resumed at the same budget is not tested twice
+    assert train(compose_tiny(**quick, **{"collector.total_frames": 80}), run) is None
+    assert [step for step, _ in read_csv(run / "logs/scalars/test/success_rate.csv")] == [40, 80]

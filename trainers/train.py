@@ -130,7 +130,10 @@ def train(cfg: DictConfig, run_dir: Path) -> dict[str, torch.Tensor] | None:
             ) from err
         if "replay_buffer" in state:
             ckpt.load_buffer(replay_buffer, state["replay_buffer"])
-        frames, updates, tested = state["frames"], state["updates"], state["tested"]
+        frames, updates = state["frames"], state["updates"]
+        # a run continued to a larger budget is tested again at its new end: test.csv must describe
+        # the policy the run ends with
+        tested = state["tested"] and frames >= cfg.collector.total_frames
         # Episodes in flight do not survive a restart: the collector starts fresh ones, drawn from the
         # environment's generator as it was at the checkpoint (older checkpoints: seeded by the step).
         if "env_rng" in state:
