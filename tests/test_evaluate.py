@@ -89,15 +89,26 @@ def test_sweep_aggregate_is_laid_out_like_the_thesis_tables(trained_run, tmp_pat
                 value = 1 + 2 * seed + (10 if mp == "vmp" else 0)
                 rows = "".join(f"{label},{value},0.5,7\n" for label in THESIS_ROWS)
                 (run / TEST_CSV).write_text("metric,mean,std,episodes\n" + rows)
+                if mp == "vmp" and phase == "relu":  # the trainer's cumulative wall clock, last row counts
+                    log = run / "logs" / "scalars" / "train"
+                    log.mkdir(parents=True)
+                    (log / "wall_clock_s.csv").write_text(f"20,5.0\n40,{60 * (2 + seed)}\n")
     text = aggregate_sweep(sweep)
     assert (sweep / SUMMARY_MD).read_text() == text
     header, _, *rows = [line for line in text.splitlines() if line.startswith("|")]
     assert header == "| metric | ProMP linear | VMP linear | ProMP ReLU | VMP ReLU |"
-    assert [row.split(" | ")[0].strip("| ") for row in rows] == THESIS_ROWS
+    assert [row.split(" | ")[0].strip("| ") for row in rows] == [
+        *THESIS_ROWS,
+        "env steps",
+        "wall-clock (min)",
+    ]
     assert rows[0] == "| r | 2.00 ± 1.00 | 12.00 ± 1.00 | 2.00 ± 1.00 | 12.00 ± 1.00 |"
+    # what the runs cost: their budget, and minutes where the run logged its wall clock (2 and 3 min)
+    assert rows[-2] == f"| env steps | {' | '.join(['40'] * 4)} |"
+    assert rows[-1] == "| wall-clock (min) | n/a | n/a | n/a | 2.50 ± 0.50 |"
     with open(sweep / SUMMARY_CSV, newline="") as file:
         summary = list(csv.DictReader(file))
-    assert len(summary) == 4 * len(THESIS_ROWS)
+    assert len(summary) == 4 * (len(THESIS_ROWS) + 2)
     assert {row["seeds"] for row in summary} == {"2"}
 
 

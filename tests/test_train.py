@@ -196,6 +196,10 @@ def test_resume_after_sigkill_logs_every_step_exactly_once_and_ends_at_the_budge
         steps = [s for s, _ in read_csv(path)]
         assert steps == sorted(set(steps)), f"{path.name}: a step was logged twice or out of order"
     assert [s for s, _ in read_csv(rows)] == list(range(20, budget + 1, 20))
+    # the wall clock continues from the checkpoint's count: it rises across the restart
+    wall = [v for _, v in read_csv(run / "logs/scalars/train/wall_clock_s.csv")]
+    assert len(wall) == budget // 20 and all(b > a for a, b in zip(wall, wall[1:]))
+    assert ckpt.load_checkpoint(run / ckpt.CHECKPOINT)["wall_clock_s"] >= wall[-1]
     assert [s for s, _ in read_csv(run / "logs/scalars/eval/success_rate.csv")] == [200, 400, 600]
     assert [s for s, _ in read_csv(run / "logs/scalars/test/success_rate.csv")] == [budget]
     state = ckpt.load_checkpoint(run / ckpt.CHECKPOINT)

@@ -19,6 +19,7 @@ re-runs tests that already have a table.
 from __future__ import annotations
 
 import csv
+import math
 import sys
 from collections import defaultdict
 from dataclasses import dataclass
@@ -50,6 +51,11 @@ TEST_ROWS = {
     **{term: term for term in REWARD_TERMS},
     "success rate": "success",
     "number of via points": "episode_length",
+}
+#: rows after the thesis's: what each run of a cell cost (a run that logged no wall clock shows n/a)
+COST_ROWS = {
+    "env steps": lambda mean, std: f"{mean:,.0f}" if std == 0 else f"{mean:,.0f} ± {std:,.0f}",
+    "wall-clock (min)": lambda mean, std: "n/a" if math.isnan(mean) else _pm(mean, std),
 }
 TEST_CSV, TEST_MD, SUMMARY_CSV, SUMMARY_MD = "test.csv", "test.md", "summary.csv", "summary.md"
 MP_LABELS = {"promp": "ProMP", "vmp": "VMP"}
@@ -145,6 +151,15 @@ def _read_test(run_dir: Path) -> dict[str, float]:
         return {row["metric"]: float(row["mean"]) for row in csv.DictReader(file)}
 
 
+def _read_cost(run_dir: Path, cfg: DictConfig) -> dict[str, float]:
+    """What a run cost: its budget and, from its CSV log, its wall-clock minutes (NaN when not logged)."""
+    wall = run_dir / "logs" / "scalars" / "train" / "wall_clock_s.csv"
+    minutes = float("nan")
+    if wall.is_file() and (lines := wall.read_text().split()):
+        minutes = float(lines[-1].split(",")[1]) / 60.0
+    return {"env steps": float(cfg.collector.total_frames), "wall-clock (min)": minutes}
+
+
 def aggregate_sweep(sweep_dir: str | Path, *, retest: bool = False, **test_kwargs) -> str:
     """Test every run under ``sweep_dir`` (unless tested already) and write the thesis-style summary tables.
 
@@ -165,7 +180,9 @@ def aggregate_sweep(sweep_dir: str | Path, *, retest: bool = False, **test_kwarg
         if retest or not (run_dir / TEST_CSV).exists():
             evaluate_run(run_dir, **test_kwargs)
         cfg = load_run_config(run_dir)
-        cells[cfg.dataset.name][(cfg.mp.name, cfg.phase.name)].append(_read_test(run_dir))
+        cells[cfg.dataset.name][(cfg.mp.name, cfg.phase.name)].append(
+            {**_read_test(run_dir), **_read_cost(run_dir, cfg)}
+        )
 
     markdown, csv_rows = [], []
     phase_order = list(PHASE_LABELS)
@@ -174,12 +191,12 @@ def aggregate_sweep(sweep_dir: str | Path, *, retest: bool = False, **test_kwarg
         keys = sorted(by_cell, key=lambda cell: (phase_order.index(cell[1]), cell[0]))
         header = ["metric"] + [f"{MP_LABELS[mp]} {PHASE_LABELS[phase]}" for mp, phase in keys]
         rows = []
-        for label in TEST_ROWS:
+        for label in [*TEST_ROWS, *COST_ROWS]:
             row = [label]
             for key in keys:
                 values = torch.tensor([run[label] for run in by_cell[key]], dtype=torch.float64)
                 mean, std = values.mean().item(), values.std(correction=0).item()
-                row.append(_pm(mean, std))
+                row.append(COST_ROWS[label](mean, std) if label in COST_ROWS else _pm(mean, std))
                 csv_rows.append([dataset, key[0], key[1], label, mean, std, len(values)])
             rows.append(row)
         seeds = {

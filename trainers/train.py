@@ -117,6 +117,7 @@ def train(cfg: DictConfig, run_dir: Path) -> dict[str, torch.Tensor] | None:
     replay_buffer = make_replay_buffer(cfg, device, run_dir)
     collector = make_collector(cfg, train_env, actor, device)
     frames = updates = 0
+    wall_clock_before = 0.0  # seconds of training before this process, summed over earlier resumes
     tested = False
     test_episodes = None
     if state is not None:
@@ -131,6 +132,7 @@ def train(cfg: DictConfig, run_dir: Path) -> dict[str, torch.Tensor] | None:
         if "replay_buffer" in state:
             ckpt.load_buffer(replay_buffer, state["replay_buffer"])
         frames, updates = state["frames"], state["updates"]
+        wall_clock_before = state.get("wall_clock_s", 0.0)
         # a run continued to a larger budget is tested again at its new end: test.csv must describe
         # the policy the run ends with
         tested = state["tested"] and frames >= cfg.collector.total_frames
@@ -159,6 +161,11 @@ def train(cfg: DictConfig, run_dir: Path) -> dict[str, torch.Tensor] | None:
 
     update = make_update(cfg, loss, optimizer, target_updater)
 
+    started = time.perf_counter()
+
+    def wall_clock() -> float:
+        return wall_clock_before + time.perf_counter() - started
+
     def log(metrics: dict[str, float]) -> None:
         if logger is not None and metrics:
             logger.log_metrics(metrics, step=frames)
@@ -167,6 +174,7 @@ def train(cfg: DictConfig, run_dir: Path) -> dict[str, torch.Tensor] | None:
         payload = {
             "frames": frames,
             "updates": updates,
+            "wall_clock_s": wall_clock(),
             "tested": tested,
             "config": OmegaConf.to_container(cfg, resolve=True),
             "actor": actor.state_dict(),
@@ -205,6 +213,7 @@ def train(cfg: DictConfig, run_dir: Path) -> dict[str, torch.Tensor] | None:
         row_due = _crossed(before, frames, cfg.logger.interval) or frames == total
         if row_due:
             row = window.row()
+            row["train/wall_clock_s"] = wall_clock()
             log(row)
             if "train/success_rate" in row:
                 progress.set_postfix(success=f"{row['train/success_rate']:.2f}", refresh=False)
