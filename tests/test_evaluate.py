@@ -57,7 +57,8 @@ def test_evaluate_cli_writes_the_test_table_deterministically(trained_run):
     result = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert result.returncode == 0, result.stderr[-3000:]
     table = read_table(trained_run / TEST_CSV)
-    assert list(table) == THESIS_ROWS
+    assert list(table) == [*THESIS_ROWS, "via points inside"]
+    assert 0.0 <= float(table["via points inside"]["mean"]) <= 1.0
     episodes = int(table["r"]["episodes"])
     assert episodes >= 1
     assert 0.0 <= float(table["success rate"]["mean"]) <= 1.0
@@ -99,6 +100,7 @@ def test_sweep_aggregate_is_laid_out_like_the_thesis_tables(trained_run, tmp_pat
     assert header == "| metric | ProMP linear | VMP linear | ProMP ReLU | VMP ReLU |"
     assert [row.split(" | ")[0].strip("| ") for row in rows] == [
         *THESIS_ROWS,
+        "via points inside",
         "env steps",
         "wall-clock (min)",
     ]
@@ -106,9 +108,10 @@ def test_sweep_aggregate_is_laid_out_like_the_thesis_tables(trained_run, tmp_pat
     # what the runs cost: their budget, and minutes where the run logged its wall clock (2 and 3 min)
     assert rows[-2] == f"| env steps | {' | '.join(['40'] * 4)} |"
     assert rows[-1] == "| wall-clock (min) | n/a | n/a | n/a | 2.50 ± 0.50 |"
+    assert rows[-3] == "| via points inside | n/a | n/a | n/a | n/a |"  # these test.csv files predate the row
     with open(sweep / SUMMARY_CSV, newline="") as file:
         summary = list(csv.DictReader(file))
-    assert len(summary) == 4 * (len(THESIS_ROWS) + 2)
+    assert len(summary) == 4 * (len(THESIS_ROWS) + 3)
     assert {row["seeds"] for row in summary} == {"2"}
 
 

@@ -5,6 +5,7 @@ Runs are tiny (tens of steps, 16-unit networks, the generated l-shape demonstrat
 about a minute on two cores; what they check is behaviour, not learning.
 """
 
+import itertools
 import os
 import random
 import re
@@ -198,7 +199,7 @@ def test_resume_after_sigkill_logs_every_step_exactly_once_and_ends_at_the_budge
     assert [s for s, _ in read_csv(rows)] == list(range(20, budget + 1, 20))
     # the wall clock continues from the checkpoint's count: it rises across the restart
     wall = [v for _, v in read_csv(run / "logs/scalars/train/wall_clock_s.csv")]
-    assert len(wall) == budget // 20 and all(b > a for a, b in zip(wall, wall[1:]))
+    assert len(wall) == budget // 20 and all(b > a for a, b in itertools.pairwise(wall))
     assert ckpt.load_checkpoint(run / ckpt.CHECKPOINT)["wall_clock_s"] >= wall[-1]
     assert [s for s, _ in read_csv(run / "logs/scalars/eval/success_rate.csv")] == [200, 400, 600]
     assert [s for s, _ in read_csv(run / "logs/scalars/test/success_rate.csv")] == [budget]

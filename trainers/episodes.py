@@ -17,8 +17,9 @@ __all__ = ["EPISODE_FIELDS", "REWARD_TERMS", "EpisodeTracker", "episode_metrics"
 #: the unweighted reward terms of Eq. (3.1), as the environment reports them
 REWARD_TERMS = ("r_sim", "r_speed", "r_goal", "r_col")
 #: one value per finished episode: the return and each term summed over the episode, whether it reached the
-#: goal without collision, whether it collided, and its length in via points (macro steps)
-EPISODE_FIELDS = ("episode_return", *REWARD_TERMS, "success", "collision", "episode_length")
+#: goal without collision, whether it collided, its length in via points (macro steps), and the fraction of
+#: its via points inside the nominal confidence ellipse (r_sim > 0 exactly then, eq. 3.2)
+EPISODE_FIELDS = ("episode_return", *REWARD_TERMS, "success", "collision", "episode_length", "via_inside")
 
 
 class EpisodeTracker:
@@ -33,6 +34,7 @@ class EpisodeTracker:
     def __init__(self, num_envs: int):
         self.sums = torch.zeros(num_envs, 1 + len(REWARD_TERMS))  # [n_envs, return + terms]
         self.collided = torch.zeros(num_envs, dtype=torch.bool)
+        self.inside = torch.zeros(num_envs)  # via points inside the nominal ellipse so far
         #: episodes each environment has finished so far
         self.finished = torch.zeros(num_envs, dtype=torch.long)
 
@@ -54,16 +56,19 @@ class EpisodeTracker:
         terms = [nxt["reward"], *(nxt[key] for key in REWARD_TERMS)]
         self.sums += torch.cat(terms, dim=-1).to(self.sums)
         self.collided |= nxt["collision"].reshape(-1).cpu()
+        self.inside += (nxt["r_sim"].reshape(-1) > 0).cpu()
         done = nxt["done"].reshape(-1).cpu()
         sums = self.sums[done]
         episodes = {name: sums[:, i] for i, name in enumerate(("episode_return", *REWARD_TERMS))}
         episodes["success"] = nxt["success"].reshape(-1).cpu()[done].float()
         episodes["collision"] = self.collided[done].float()
         episodes["episode_length"] = nxt["n_via"].reshape(-1).cpu()[done].float()
+        episodes["via_inside"] = self.inside[done] / episodes["episode_length"]
         episodes["env"] = done.nonzero().reshape(-1)
         episodes["ordinal"] = self.finished[done]
         self.sums[done] = 0
         self.collided[done] = False
+        self.inside[done] = 0
         self.finished += done
         return episodes
 
@@ -132,7 +137,7 @@ def episode_metrics(prefix: str, episodes: dict[str, torch.Tensor]) -> dict[str,
     """The logged episode curves ``<prefix>/<name>``: means over ``episodes`` (empty when none ended).
 
     Names: ``episode_return``, the four reward terms, ``success_rate``, ``collision_rate``, ``episode_length``
-    (via points) and ``episodes`` (how many episodes the means are over).
+    (via points), ``via_inside`` and ``episodes`` (how many episodes the means are over).
     """
     count = episodes["episode_return"].numel()
     if count == 0:

@@ -3,7 +3,9 @@
 The test (thesis 4.1) runs the trained policy deterministically for ``eval.test_steps`` (1000) macro steps
 from a fixed seed and reports, as mean +/- std over the episodes that ended, the rows of Tables 4.1-4.4: the
 return r, the reward terms r_sim, r_speed, r_goal and r_col (each summed over the episode), the success rate
-and the number of via points per episode.
+and the number of via points per episode; then the fraction of via points inside the nominal 95 % ellipse
+(``EXTRA_ROWS``), which tells a negative r_sim from bad luck: outside via points are what make it negative.
+A sweep's summary adds what each run cost (``COST_ROWS``: env steps and wall-clock minutes).
 
 ::
 
@@ -35,6 +37,7 @@ from trainers.episodes import REWARD_TERMS, run_episodes, summarize
 from trainers.factory import make_actor, make_env
 
 __all__ = [
+    "EXTRA_ROWS",
     "MP_LABELS",
     "PHASE_LABELS",
     "TEST_ROWS",
@@ -52,6 +55,8 @@ TEST_ROWS = {
     "success rate": "success",
     "number of via points": "episode_length",
 }
+#: rows after the thesis's in every test table: how the via points relate to the demonstrations
+EXTRA_ROWS = {"via points inside": "via_inside"}
 #: rows after the thesis's: what each run of a cell cost (a run that logged no wall clock shows n/a)
 COST_ROWS = {
     "env steps": lambda mean, std: f"{mean:,.0f}" if std == 0 else f"{mean:,.0f} ± {std:,.0f}",
@@ -90,7 +95,7 @@ def run_test_protocol(cfg: DictConfig, actor, run_dir: Path) -> dict[str, torch.
     )
     env.close()
     per_field = summarize(episodes)
-    summary = {label: per_field[field] for label, field in TEST_ROWS.items()}
+    summary = {label: per_field[field] for label, field in {**TEST_ROWS, **EXTRA_ROWS}.items()}
     n = episodes["episode_return"].numel()
     with open(run_dir / TEST_CSV, "w", newline="") as file:
         writer = csv.writer(file)
@@ -191,12 +196,17 @@ def aggregate_sweep(sweep_dir: str | Path, *, retest: bool = False, **test_kwarg
         keys = sorted(by_cell, key=lambda cell: (phase_order.index(cell[1]), cell[0]))
         header = ["metric"] + [f"{MP_LABELS[mp]} {PHASE_LABELS[phase]}" for mp, phase in keys]
         rows = []
-        for label in [*TEST_ROWS, *COST_ROWS]:
+        for label in [*TEST_ROWS, *EXTRA_ROWS, *COST_ROWS]:
             row = [label]
             for key in keys:
-                values = torch.tensor([run[label] for run in by_cell[key]], dtype=torch.float64)
+                # a row an older test.csv lacks is NaN: shown as n/a (python -m trainers.evaluate retest=true)
+                values = [run.get(label, math.nan) for run in by_cell[key]]
+                values = torch.tensor(values, dtype=torch.float64)
                 mean, std = values.mean().item(), values.std(correction=0).item()
-                row.append(COST_ROWS[label](mean, std) if label in COST_ROWS else _pm(mean, std))
+                if label in COST_ROWS:
+                    row.append(COST_ROWS[label](mean, std))
+                else:
+                    row.append("n/a" if math.isnan(mean) else _pm(mean, std))
                 csv_rows.append([dataset, key[0], key[1], label, mean, std, len(values)])
             rows.append(row)
         seeds = {

@@ -1,0 +1,64 @@
+"""trainers.episodes: per-episode sums and counts from batched transitions, reset when an episode ends."""
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from trainers.episodes import EPISODE_FIELDS, EpisodeTracker, episode_metrics, summarize
+
+
+def transition(reward, r_sim, done, n_via, success=None, collision=None) -> TensorDict:
+    """One step of 2 environments, the ``("next", ...)`` entries the tracker reads, ``[2, 1]`` each."""
+    n = len(reward)
+
+    def column(values, dtype=torch.float32):
+        return torch.tensor(values, dtype=dtype).reshape(n, 1)
+
+    nxt = {
+        "reward": column(reward),
+        "r_sim": column(r_sim),
+        "r_speed": column([-0.1] * n),
+        "r_goal": column([0.0] * n),
+        "r_col": column([0.0] * n),
+        "done": column(done, torch.bool),
+        "success": column(success or [False] * n, torch.bool),
+        "collision": column(collision or [False] * n, torch.bool),
+        "n_via": column(n_via, torch.int64),
+    }
+    return TensorDict({"next": TensorDict(nxt, [n])}, [n])
+
+
+def test_tracker_sums_each_episode_and_counts_its_via_points_inside_the_ellipse():
+    tracker = EpisodeTracker(2)
+    # env 0: inside, then outside and done (success); env 1: outside, outside, inside and done (collision)
+    assert tracker.update(transition([1.0, 2.0], [0.5, -0.2], [False, False], [1, 1]))["env"].numel() == 0
+    first = tracker.update(transition([3.0, 4.0], [-0.3, -0.1], [True, False], [2, 2], success=[True, False]))
+    second = tracker.update(
+        transition([5.0, 6.0], [0.2, 0.9], [False, True], [1, 3], collision=[False, True])
+    )
+    torch.testing.assert_close(first["episode_return"], torch.tensor([4.0]))
+    torch.testing.assert_close(first["r_sim"], torch.tensor([0.2]))
+    torch.testing.assert_close(first["via_inside"], torch.tensor([0.5]))
+    assert first["success"].tolist() == [1.0] and first["collision"].tolist() == [0.0]
+    torch.testing.assert_close(second["episode_return"], torch.tensor([12.0]))
+    torch.testing.assert_close(second["r_speed"], torch.tensor([-0.3]))
+    torch.testing.assert_close(second["via_inside"], torch.tensor([1.0 / 3.0]))
+    assert second["collision"].tolist() == [1.0] and second["env"].tolist() == [1]
+    # env 0 restarted after its episode: its running sums hold only the new step
+    torch.testing.assert_close(tracker.sums[0, 0], torch.tensor(5.0))
+    torch.testing.assert_close(tracker.inside, torch.tensor([1.0, 0.0]))
+    assert tracker.finished.tolist() == [1, 1]
+
+
+def test_summaries_and_logged_metrics_cover_every_field():
+    tracker = EpisodeTracker(2)
+    episodes = tracker.update(
+        transition([1.0, -1.0], [0.5, -0.5], [True, True], [1, 1], success=[True, False])
+    )
+    summary = summarize(episodes)
+    assert set(summary) == set(EPISODE_FIELDS)
+    assert summary["via_inside"] == pytest.approx((0.5, 0.5))
+    metrics = episode_metrics("eval", episodes)
+    assert metrics["eval/via_inside"] == pytest.approx(0.5)
+    assert metrics["eval/success_rate"] == pytest.approx(0.5) and metrics["eval/episodes"] == 2.0
+    assert episode_metrics("eval", {name: torch.zeros(0) for name in episodes}) == {}
