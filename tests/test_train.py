@@ -23,7 +23,7 @@ from omegaconf import OmegaConf
 
 from trainers import checkpoint as ckpt
 from trainers.config import CONFIG_DIR
-from trainers.evaluate import TEST_ROWS
+from trainers.evaluate import EXTRA_ROWS, TEST_ROWS
 from trainers.train import train
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -138,7 +138,7 @@ def test_cli_sweep_trains_every_mp_phase_cell_and_logs_the_documented_metrics(tm
             if phase == "linear":  # the linear phase ignores the speed action: no speed penalty, ever
                 assert all(v == 0.0 for _, v in read_csv(scalars / "eval" / "r_speed.csv"))
             table = (run / "test.csv").read_text().splitlines()
-            assert [row.split(",")[0] for row in table[1:]] == list(TEST_ROWS)
+            assert [row.split(",")[0] for row in table[1:]] == [*TEST_ROWS, *EXTRA_ROWS]
 
 
 @pytest.mark.parametrize(
