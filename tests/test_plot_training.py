@@ -269,3 +269,19 @@ def test_episode_path_marks_via_points_by_the_ellipse_test_and_a_collision():
     np.testing.assert_allclose(target.get_xydata()[0], episode.snapshots[1]["via_y"][1].numpy(), atol=1e-6)
     with pytest.raises(TypeError, match="episode must be"):
         plot_episode_path(env, "not an episode")
+
+
+def test_command_draws_several_sweeps_together_into_out(tmp_path, capsys):
+    a, b, out = tmp_path / "a", tmp_path / "b", tmp_path / "figures"
+    make_run(a, "angle", "promp", 0)
+    make_run(b, "angle", "vmp", 0)
+    tp.main([str(a), str(b), "--out", str(out), "--no-episodes"])
+    assert (out / "learning_curves.png").is_file() and not (a / "learning_curves.png").exists()
+    axes = tp.plot_learning_curves([*tp.find_runs(a), *tp.find_runs(b)])
+    assert {line.get_label() for line in axes[0, 0].lines} == {
+        "ProMP ReLU (1 seed): mean ± std",
+        "VMP ReLU (1 seed): mean ± std",
+    }
+    with pytest.raises(SystemExit):
+        tp.main([str(a), str(b)])
+    assert "--out is required with several directories" in capsys.readouterr().err

@@ -1,7 +1,8 @@
 """Pictures of training runs: ``python -m trainers.plot <dir>`` (or ``hvmp-plot <dir>``).
 
 ``<dir>`` is one run directory (it holds the run's ``config.yaml``) or any directory above runs, such as a
-sweep's. Everything is written next to the runs:
+sweep's. Figures of all runs go into ``<dir>`` (several directories are drawn together into ``--out``),
+pictures of one run into the run:
 
 =================================  ================================================================  =========
 file                               shows                                                             thesis
@@ -27,6 +28,7 @@ The episode pictures need the run's ``checkpoint.pt``; a run without one gets it
     python -m trainers.plot runs/angle/vmp-relu/seed=0/<time>   # one run
     python -m trainers.plot <dir> --cells-only                  # curves and cell_episodes.png only
     python -m trainers.plot <dir> --no-episodes                 # curves only (fast)
+    python -m trainers.plot <sweep a> <sweep b> --out <dir>     # several sweeps in one set of figures
 """
 
 from __future__ import annotations
@@ -402,7 +404,15 @@ def main(argv: list[str] | None = None) -> None:
         prog="python -m trainers.plot",
         description="Learning curves of a run or sweep directory, an episode per cell, and one (PNG + GIF) per run.",
     )
-    parser.add_argument("dir", type=Path, help="a run directory or a directory of runs (a sweep)")
+    parser.add_argument(
+        "dirs", type=Path, nargs="+", metavar="dir", help="run directories or directories of runs (sweeps)"
+    )
+    parser.add_argument(
+        "--out",
+        type=Path,
+        default=None,
+        help="where the figures go (default: the one dir; needed for several)",
+    )
     parser.add_argument("--no-episodes", action="store_true", help="draw the learning curves only")
     parser.add_argument(
         "--cells-only", action="store_true", help="the curves and one episode per cell, no picture per run"
@@ -412,24 +422,29 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--frames-per-step", type=int, default=6, help="GIF frames per macro step")
     args = parser.parse_args(sys.argv[1:] if argv is None else argv)
 
-    runs = find_runs(args.dir)
+    if args.out is None and len(args.dirs) > 1:
+        parser.error("--out is required with several directories: where should their figures go?")
+    out = args.dirs[0] if args.out is None else args.out
+    runs = sorted({run for folder in args.dirs for run in find_runs(folder)})
     if not runs:
-        raise SystemExit(f"{args.dir}: no training runs there (directories with a {RUN_CONFIG})")
+        where = ", ".join(str(folder) for folder in args.dirs)
+        raise SystemExit(f"{where}: no training runs there (directories with a {RUN_CONFIG})")
+    out.mkdir(parents=True, exist_ok=True)
     plt.switch_backend("Agg")  # files only: no window is ever opened
     # a context, not torch.set_grad_enabled(False): main() also runs in-process (tests, notebooks)
     with torch.no_grad():
         for prefix, name in (("train", LEARNING_CURVES), ("eval", EVAL_CURVES)):
             if any(read_scalars(run, prefix) for run in runs):
-                _save(plot_learning_curves(runs, prefix=prefix)[0, 0].figure, args.dir / name)
-                print(f"-> {args.dir / name}")
+                _save(plot_learning_curves(runs, prefix=prefix)[0, 0].figure, out / name)
+                print(f"-> {out / name}")
             else:
-                print(f"{args.dir}: no {prefix}/ CSV logs (logger=csv), no {name}")
+                print(f"{out}: no {prefix}/ CSV logs (logger=csv), no {name}")
         if args.no_episodes:
             return
         if any((run / ckpt.CHECKPOINT).exists() for run in runs):
             axes = plot_cell_episodes(runs, seed=args.seed, max_steps=args.max_steps)
-            _save(axes[0, 0].figure, args.dir / CELL_EPISODES)
-            print(f"-> {args.dir / CELL_EPISODES}")
+            _save(axes[0, 0].figure, out / CELL_EPISODES)
+            print(f"-> {out / CELL_EPISODES}")
         if args.cells_only:
             return
         for run in runs:
