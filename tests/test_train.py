@@ -289,3 +289,33 @@ def test_a_run_continued_to_a_larger_budget_is_tested_again_at_its_new_end(tmp_p
     # and a finished run resumed at the same budget is not tested twice
     assert train(compose_tiny(**quick, **{"collector.total_frames": 80}), run) is None
     assert [step for step, _ in read_csv(run / "logs/scalars/test/success_rate.csv")] == [40, 80]
+
+
+def test_paths_with_hydra_grammar_are_quoted_and_everything_else_passes():
+    from trainers.train import quote_paths
+
+    args = [
+        "resume=runs/s/mp=vmp,seed=0",
+        "seed=1",
+        "hydra.run.dir=out/a=b",
+        "resume='already'",
+        "resume=plain/dir",
+    ]
+    assert quote_paths(args) == [
+        "resume='runs/s/mp=vmp,seed=0'",
+        "seed=1",
+        "hydra.run.dir='out/a=b'",
+        "resume='already'",
+        "resume=plain/dir",
+    ]
+    assert quote_paths(["resume=it's=here"]) == ["resume='it\\'s=here'"]
+
+
+def test_cli_resumes_a_sweep_run_directory_typed_as_is(tmp_path):
+    # a sweep names its runs after their overrides: = and , are hydra grammar
+    run = tmp_path / "mp=vmp,phase=relu,seed=0"
+    quick = {"collector.total_frames": 20, "eval.interval": 0, "eval.test_at_end": "false"}
+    train(compose_tiny(**quick), run)
+    result = cli(f"resume={run}", "collector.total_frames=20")
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert f"{run} had already finished at step 20" in result.stdout

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import math
 import random
+import sys
 import time
 from pathlib import Path
 
@@ -52,7 +53,7 @@ from trainers.factory import (
     make_update,
 )
 
-__all__ = ["main", "train"]
+__all__ = ["cli", "main", "quote_paths", "train"]
 
 #: Table A.1's number of training steps
 THESIS_STEPS = 500_000
@@ -268,9 +269,36 @@ def _resume_config(cfg: DictConfig, run_dir: Path) -> DictConfig:
     return saved
 
 
+#: characters of hydra's override grammar that run directories contain (``seed=0``, ``mp=vmp,phase=relu``)
+_GRAMMAR = set("=,[]{}()'\" ")
+#: overrides whose value is a path typed by a user
+_PATH_KEYS = ("resume", "hydra.run.dir", "hydra.sweep.dir")
+
+
+def quote_paths(args: list[str]) -> list[str]:
+    """``resume=<run dir>`` as typed: hydra would parse the ``=`` and ``,`` of run directory names as grammar.
+
+    Each path value of :data:`_PATH_KEYS` that holds such characters and is not quoted already is quoted for
+    hydra (``resume='runs/sweeps/x/mp=vmp,seed=0'``); everything else passes through unchanged.
+    """
+    quoted = []
+    for arg in args:
+        key, sep, value = arg.partition("=")
+        if sep and key in _PATH_KEYS and value[:1] not in ("'", '"') and _GRAMMAR & set(value):
+            arg = f"{key}='" + value.replace("\\", "\\\\").replace("'", "\\'") + "'"
+        quoted.append(arg)
+    return quoted
+
+
+def cli() -> None:
+    """``python -m trainers.train`` and ``hvmp-train``: hydra's command line, run directories as typed."""
+    sys.argv[1:] = quote_paths(sys.argv[1:])
+    main()
+
+
 @hydra.main(version_base=None, config_path=CONFIG_DIR, config_name=CONFIG_NAME)
 def main(cfg: DictConfig) -> None:
-    """The hydra entry point of ``python -m trainers.train`` and ``hvmp-train``."""
+    """The hydra entry point (:func:`cli` is the command line's)."""
     run_dir = Path(HydraConfig.get().runtime.output_dir)
     if cfg.resume is not None:
         cfg = _resume_config(cfg, run_dir)
@@ -280,4 +308,4 @@ def main(cfg: DictConfig) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    cli()
