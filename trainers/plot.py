@@ -365,7 +365,7 @@ def plot_cell_episodes(
         raise FileNotFoundError(f"no run with a {ckpt.CHECKPOINT} among {len(runs)} runs: nothing to draw")
     n_rows, n_cols = len(chosen), max(len(cells) for cells in chosen.values())
     if axes is None:
-        _, axes = plt.subplots(n_rows, n_cols, figsize=(3.6 * n_cols, 3.6 * n_rows + 0.8), layout="constrained",
+        _, axes = plt.subplots(n_rows, n_cols, figsize=(3.6 * n_cols, 3.9 * n_rows + 1.0), layout="constrained",
                                squeeze=False)  # fmt: skip
     axes = np.asarray(axes, dtype=object).reshape(n_rows, n_cols)
     for row, (dataset, cells) in zip(axes, chosen.items()):
