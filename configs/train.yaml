@@ -36,7 +36,9 @@ loss:
   gamma: 0.99            # discount per macro step (Table A.1)
   tau: 0.005             # targets <- (1 - tau) targets + tau online, every gradient step (Table A.1)
   alpha_init: 1.0        # initial entropy coefficient, tuned automatically from there (Table A.1)
-  target_entropy: 0.25   # 1 / dim(action) (Table A.1); "auto": TorchRL's -dim(action)
+  target_entropy: 0.25   # 1 / dim(action) (Table A.1); "auto": TorchRL's -dim(action), see the note below
+  # A policy whose best actions lie at the action bounds cannot keep an entropy of 0.25 and oscillates;
+  # "auto" lets it settle (docs/results.md: Sine, ProMP, exp phase).
   loss_function: l2      # Q regression loss: l2 | l1 | smooth_l1
   num_qvalue_nets: 2     # clipped double-Q
 
