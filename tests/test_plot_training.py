@@ -154,6 +154,13 @@ def test_a_setting_that_differs_between_runs_makes_its_own_cell(tmp_path):
     }
 
 
+def test_runs_continued_to_different_budgets_stay_one_cell(tmp_path):
+    make_run(tmp_path, seed=0, **{"collector.total_frames": 32000})
+    make_run(tmp_path, seed=1, **{"collector.total_frames": 64000})
+    axes = tp.plot_learning_curves(tmp_path)
+    assert {line.get_label() for line in axes[0, 0].lines} == {"VMP ReLU (2 seeds): mean ± std"}
+
+
 def test_learning_curves_need_csv_logs(tmp_path):
     cfg = composed()
     (tmp_path / "run").mkdir()

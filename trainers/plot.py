@@ -77,8 +77,9 @@ LEARNING_CURVES, EVAL_CURVES, CELL_EPISODES, EPISODE_PNG, EPISODE_GIF = (
 )
 #: matplotlib's tab10 reordered so that two cells (ProMP, VMP) come out green and blue, as in the thesis
 _PALETTE = [plt.get_cmap("tab10")(i) for i in (2, 0, 1, 4, 3, 5, 6, 7, 8, 9)]
-#: config keys that never tell cells apart: the seed is what a cell averages over, resume is a path
-_NOT_A_CELL = ("seed", "resume")
+#: config keys that never tell cells apart: the seed is what a cell averages over, resume is a path, and a
+#: budget shows as the length of a cell's curves (cells continued to different budgets stay one table)
+_NOT_A_CELL = ("seed", "resume", "collector.total_frames")
 _FIGURE_DPI = 110
 #: figure titles by log prefix: whose episodes the rows average
 _SOURCES = {
