@@ -297,6 +297,11 @@ class Episode:
         return bool(self.snapshots[-1]["collision"])
 
     @property
+    def outcome(self) -> str:
+        """``"success"``, ``"collision"`` or ``"unfinished"`` (cut off by ``max_steps`` or the time limit)."""
+        return "success" if self.success else "collision" if self.collision else "unfinished"
+
+    @property
     def episode_return(self) -> float:
         return float(self.rewards["reward"].sum())
 
@@ -430,9 +435,8 @@ def _moment(episode: Episode, t: float):
 
 
 def _outcome(episode: Episode) -> str:
-    end = "success" if episode.success else "collision" if episode.collision else "no end"
     vias = f"{episode.n_steps} via point{'s' * (episode.n_steps != 1)}"
-    return f"{end} after {vias}, return {episode.episode_return:.2f}"
+    return f"{episode.outcome} after {vias}, return {episode.episode_return:.2f}"
 
 
 def plot_episode(

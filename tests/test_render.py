@@ -165,7 +165,7 @@ def test_render_of_a_collision_marks_it_at_the_particle(env, crash):
 def test_leaving_the_arena_is_marked_as_a_collision_with_the_arena(demos):
     env = make_env(demos, mp="vmp", phase="relu", seed=0, n_basis=10, dp_scale=4.0)
     episode = run_episode(env, lambda obs: torch.tensor([[1.0, 1.0, 0.0, 0.0]]), seed=1, obstacle=FAR_AWAY)
-    assert episode.collision
+    assert episode.collision and episode.outcome == "collision"
     ax = render_state(env, episode.snapshots[-1])
     labelled(ax, "collision")
     assert "COLLISION: left the arena" in ax.get_title()
@@ -196,6 +196,7 @@ def test_render_refuses_bad_input(env, success):
 def test_run_episode_records_every_step_and_its_reward_terms(env, success):
     assert isinstance(success, Episode)
     assert (success.n_steps, success.success, success.collision) == (2, True, False)
+    assert success.outcome == "success"
     assert len(success.snapshots) == 3 and success.actions.shape == (2, 4)
     torch.testing.assert_close(success.actions[1], TO_GOAL[0].to(success.actions))
     cfg = env.config

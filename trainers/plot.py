@@ -286,6 +286,19 @@ def plot_learning_curves(
 # ---------------------------------------------------------------------------------------------------------
 # episodes of a checkpointed policy
 # ---------------------------------------------------------------------------------------------------------
+def _policy_episode(run_dir: Path, seed: int | None, max_steps: int | None):
+    """One deterministic episode of a run's checkpointed policy on the CPU: ``(env, Episode)``.
+
+    Defaults: the run's ``eval.seed`` (its first evaluation scene) and ``eval.max_episode_steps``.
+    """
+    cfg = load_run_config(run_dir)
+    cfg.env.device = "cpu"  # drawing needs no accelerator, whatever the run trained on
+    cfg, env, actor = load_policy(run_dir, cfg=cfg, device="cpu")
+    seed = cfg.eval.seed if seed is None else seed
+    max_steps = cfg.eval.max_episode_steps if max_steps is None else max_steps
+    return env, run_episode(env, actor, seed=seed, max_steps=max_steps)
+
+
 def plot_run_episode(
     run_dir: str | Path,
     *,
@@ -313,12 +326,7 @@ def plot_run_episode(
         What was drawn.
     """
     run_dir = Path(run_dir)
-    cfg = load_run_config(run_dir)
-    cfg.env.device = "cpu"  # drawing needs no accelerator, whatever the run trained on
-    cfg, env, actor = load_policy(run_dir, cfg=cfg, device="cpu")
-    seed = cfg.eval.seed if seed is None else seed
-    max_steps = cfg.eval.max_episode_steps if max_steps is None else max_steps
-    episode = run_episode(env, actor, seed=seed, max_steps=max_steps)
+    env, episode = _policy_episode(run_dir, seed, max_steps)
     _save(plot_episode(env, episode)[0, 0].figure, run_dir / EPISODE_PNG)
     save_gif(env, episode, run_dir / EPISODE_GIF, frames_per_step=frames_per_step)
     env.close()
@@ -371,17 +379,11 @@ def plot_cell_episodes(
     axes = np.asarray(axes, dtype=object).reshape(n_rows, n_cols)
     for row, (dataset, cells) in zip(axes, chosen.items()):
         for ax, (label, run) in zip(row, cells.items()):
-            cfg = load_run_config(run)
-            cfg.env.device = "cpu"
-            cfg, env, actor = load_policy(run, cfg=cfg, device="cpu")
-            episode = run_episode(
-                env,
-                actor,
-                seed=cfg.eval.seed if seed is None else seed,
-                max_steps=cfg.eval.max_episode_steps if max_steps is None else max_steps,
+            env, episode = _policy_episode(run, seed, max_steps)
+            title = (
+                f"{dataset}: {label}\n{episode.outcome}, {episode.n_steps} via, "
+                f"return {episode.episode_return:.2f}"
             )
-            end = "success" if episode.success else "collision" if episode.collision else "no end"
-            title = f"{dataset}: {label}\n{end}, {episode.n_steps} via, return {episode.episode_return:.2f}"
             plot_episode_path(env, episode, ax, title=title)
             env.close()
         for ax in row[len(cells) :]:
@@ -455,9 +457,8 @@ def main(argv: list[str] | None = None) -> None:
             episode = plot_run_episode(
                 run, seed=args.seed, max_steps=args.max_steps, frames_per_step=args.frames_per_step
             )
-            outcome = "success" if episode.success else "collision" if episode.collision else "unfinished"
             vias = f"{episode.n_steps} via point{'s' * (episode.n_steps != 1)}"
-            print(f"-> {run / EPISODE_PNG}, {run / EPISODE_GIF} ({outcome}, {vias})")
+            print(f"-> {run / EPISODE_PNG}, {run / EPISODE_GIF} ({episode.outcome}, {vias})")
 
 
 if __name__ == "__main__":
