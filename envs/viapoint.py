@@ -29,7 +29,15 @@ import hvmp
 from hvmp.data import Demonstrations
 from hvmp.phase import Phase
 
-__all__ = ["OBSERVATION_LAYOUT", "ViaPointConfig", "ViaPointEnv", "make_env"]
+__all__ = [
+    "OBSERVATION_LAYOUT",
+    "PATH_KEYS",
+    "SCENE_KEYS",
+    "TERM_KEYS",
+    "ViaPointConfig",
+    "ViaPointEnv",
+    "make_env",
+]
 
 #: what each column of ``"observation"`` holds (positions in canonical units, times in demo durations)
 OBSERVATION_LAYOUT = (
@@ -53,6 +61,12 @@ NOMINAL_TABLE_SIZE = 4001
 
 #: the unweighted reward terms, written next to ``"observation"`` so collectors carry them and trainers log them
 TERM_KEYS = ("r_sim", "r_col", "r_goal", "r_speed")
+
+#: the executed path's similarity to the demonstrations, per macro step (see ``ViaPointEnv._path_similarity``)
+PATH_KEYS = ("path_inside", "path_mahalanobis", "path_points")
+
+#: the state that decides an episode's future (the rest of the state only describes the last segment)
+SCENE_KEYS = ("position", "t", "t0", "z", "alpha", "obstacle_start", "obstacle_velocity", "n_via")
 
 
 def _pair(value, name: str) -> tuple[float, float]:
@@ -91,8 +105,15 @@ class ViaPointConfig:
     obstacle_speed_max: float = 0.3
 
     # -- action mapping: a in [-1, 1]^4 -> (dp_x, dp_y, dt, alpha) ---------------------------------
-    #: via point = nominal mean at its phase + dp_scale * a[0:2]
+    #: via point = nominal mean at its phase + offset, the offset mapped from a[0:2] in ``dp_units``:
+    #: "canonical": dp_scale * a[0:2] (canonical units: the same box at every phase);
+    #: "covariance": dp_scale * L a[0:2] + dp_floor * a[0:2], L the Cholesky factor of the nominal covariance at
+    #: the via phase (so "inside the demonstrations" is the same share of the action box at every phase; the
+    #: floor keeps far via points reachable where the demonstrations barely vary)
+    dp_units: str = "canonical"
     dp_scale: float = 1.0
+    #: see ``dp_units`` (covariance units only)
+    dp_floor: float = 0.0
     #: dt = dt_min + (a[2] + 1) / 2 * (dt_max - dt_min); the zero action takes the mid duration
     dt_min: float = 0.05
     dt_max: float = 1.0
@@ -138,7 +159,16 @@ class ViaPointConfig:
             if not (isinstance(value, (int, float)) and math.isfinite(value)):
                 raise ValueError(f"{name} must be a finite number, got {value!r}")
 
-        for name in ("start_radius", "arena_margin", "obstacle_box_margin", "obstacle_speed_max", "dp_scale"):
+        if self.dp_units not in ("canonical", "covariance"):
+            raise ValueError(f"dp_units must be 'canonical' or 'covariance', got {self.dp_units!r}")
+        for name in (
+            "start_radius",
+            "arena_margin",
+            "obstacle_box_margin",
+            "obstacle_speed_max",
+            "dp_scale",
+            "dp_floor",
+        ):
             non_negative(name)
         for name in ("dt_min", "dt_max", "t_max", "sim_length_scale"):
             positive(name)
@@ -332,6 +362,9 @@ class ViaPointEnv(EnvBase):
             collision=flag(),
             n_via=Unbounded(shape=(n, 1), dtype=torch.int64, device=dev),
             dt=scalar(0.0, cfg.dt_max),
+            path_inside=scalar(0.0, 1.0),
+            path_mahalanobis=Unbounded(shape=(n, 1), dtype=torch.float32, device=dev),
+            path_points=scalar(0.0, float(cfg.n_samples)),
             shape=(n,),
             device=dev,
         )
@@ -361,7 +394,7 @@ class ViaPointEnv(EnvBase):
             "segment": zeros(k, 2),  # the last segment's sample points (visited up to the first hit)
             "segment_t": zeros(k),
             "dt": zeros(),
-            **{key: zeros() for key in TERM_KEYS},
+            **{key: zeros() for key in (*TERM_KEYS, *PATH_KEYS)},
             "reward": zeros(),
             "success": zeros(dtype=torch.bool),
             "collision": zeros(dtype=torch.bool),
@@ -404,9 +437,9 @@ class ViaPointEnv(EnvBase):
                 s[key] = torch.where(mask.reshape(n, *([1] * (value.dim() - 1))), new, value)
 
     def _action_to_controls(self, action: torch.Tensor):
-        """Map ``action [N, 4]`` in [-1, 1] to the via shift dp [N, 2], duration dt [N] and speed alpha [N]."""
+        """Map ``action [N, 4]`` in [-1, 1] to the duration dt [N] and speed alpha [N] (the via shift needs the
+        via phase: :meth:`_via_offset`)."""
         cfg = self.config
-        dp = cfg.dp_scale * action[:, :2]
         dt = (cfg.dt_min + 0.5 * (action[:, 2] + 1.0) * (cfg.dt_max - cfg.dt_min)).clamp(
             cfg.dt_min, cfg.dt_max
         )
@@ -418,7 +451,21 @@ class ViaPointEnv(EnvBase):
             alpha = alpha_s * torch.exp(u.clamp_min(0.0) * log_hi - u.clamp_max(0.0) * log_lo)
         else:
             alpha = torch.full_like(dt, alpha_s)
-        return dp, dt, alpha
+        return dt, alpha
+
+    def _via_offset(self, a: torch.Tensor, cov: torch.Tensor) -> torch.Tensor:
+        """The via point's offset ``[M, 2]`` from the nominal mean for ``a = action[:, :2]``, given the nominal
+        covariance entries ``cov [M, 3]`` (xx, xy, yy) at the via phase (see ``ViaPointConfig.dp_units``)."""
+        cfg = self.config
+        if cfg.dp_units == "canonical":
+            return cfg.dp_scale * a
+        xx, xy, yy = cov.unbind(-1)
+        l11 = xx.sqrt()
+        l21 = xy / l11
+        l22 = (yy - l21 * l21).clamp_min(0.0).sqrt()
+        ax, ay = a.unbind(-1)
+        scaled = torch.stack([l11 * ax, l21 * ax + l22 * ay], -1)
+        return cfg.dp_scale * scaled + cfg.dp_floor * a
 
     def _nominal(self, z: torch.Tensor) -> torch.Tensor:
         """The nominal marginal at phases ``z [N]``: ``[N, 5]``, columns mean x, mean y, cov xx, xy, yy."""
@@ -446,29 +493,39 @@ class ViaPointEnv(EnvBase):
 
     def _advance(self, action: torch.Tensor) -> None:
         """One macro step for every episode, from an already validated ``action [N, 4]`` in the MP's dtype."""
-        s, cfg, phase, mp = self._s, self.config, self.phase, self.mp
-        n, k = self.batch_size[0], cfg.n_samples
+        self._s = self._transition(self._s, action, path_metrics=True)
+
+    def _transition(self, s: dict, action: torch.Tensor, *, path_metrics: bool) -> dict:
+        """The dynamics: state dict ``s`` (any batch ``[M]``) and ``action [M, 4]`` -> the next state dict.
+
+        Pure (``s`` is not modified) so that :meth:`simulate` can run it on states that are not the
+        environment's own. ``path_metrics`` adds the executed path's similarity to the demonstrations
+        (``path_inside``, ``path_mahalanobis``, ``path_points``), which the reward does not need.
+        """
+        cfg, phase, mp = self.config, self.phase, self.mp
+        n, k = action.shape[0], cfg.n_samples
         action = action.clamp(-1.0, 1.0)
-        dp, dt, alpha = self._action_to_controls(action)
+        dt, alpha = self._action_to_controls(action)
         t, z, position = s["t"], s["z"], s["position"]
-        times = t[:, None] + dt[:, None] * self._fractions  # [N, K]
+        times = t[:, None] + dt[:, None] * self._fractions  # [M, K]
         with hvmp.validation(False):
             # New speed from now on, same phase now (eqs. 3.14, 3.16, 3.18): the trajectory stays continuous.
             t0 = phase.offset(z, t, alpha)
-            phases = phase.phase(times, t0[:, None], alpha[:, None])  # [N, K]
-            z_next = phases[:, -1]  # [N]
-            nominal = self._nominal(z_next)  # [N, 5]
-            y_next = nominal[:, :2] + dp  # [N, 2]
-            via_z = torch.stack([z, z_next], -1)  # [N, 2]
-            via_y = torch.stack([position, y_next], -2)  # [N, 2, 2]
-            segment = mp.condition(via_z, via_y).mean(phases)  # [N, K, 2]
+            phases = phase.phase(times, t0[:, None], alpha[:, None])  # [M, K]
+            z_next = phases[:, -1]  # [M]
+            nominal = self._nominal(z_next)  # [M, 5]
+            dp = self._via_offset(action[:, :2], nominal[:, 2:])  # [M, 2]
+            y_next = nominal[:, :2] + dp  # [M, 2]
+            via_z = torch.stack([z, z_next], -1)  # [M, 2]
+            via_y = torch.stack([position, y_next], -2)  # [M, 2, 2]
+            segment = mp.condition(via_z, via_y).mean(phases)  # [M, K, 2]
         # the via point's offset from the nominal mean is dp itself
         r_sim = self._similarity(dp, nominal[:, 2:])
 
         # collisions at every sample point: the arena, and the obstacle where it is at that instant
-        # (per coordinate on [N, K] tensors with Python-float constants: broadcasting against a trailing
+        # (per coordinate on [M, K] tensors with Python-float constants: broadcasting against a trailing
         # dimension of 2 is several times slower in torch)
-        hit = torch.zeros_like(times, dtype=torch.bool)  # [N, K]
+        hit = torch.zeros_like(times, dtype=torch.bool)  # [M, K]
         distance = torch.zeros_like(times)  # squared elliptic distance to the obstacle's centre
         for d in range(2):
             coordinate = segment[..., d]
@@ -478,7 +535,7 @@ class ViaPointEnv(EnvBase):
         hit |= distance <= 1.0
         collision = hit.any(-1)
         # the particle stops at the first hit, or at the last sample point when nothing was hit
-        stop = torch.where(hit, self._sample_index, k).amin(-1).clamp_max(k - 1)[:, None]  # [N, 1]
+        stop = torch.where(hit, self._sample_index, k).amin(-1).clamp_max(k - 1)[:, None]  # [M, 1]
         position_new = segment.gather(1, stop[..., None].expand(n, 1, 2))[:, 0]
         t_new = times.gather(1, stop)[:, 0]
         z_new = phases.gather(1, stop)[:, 0]
@@ -493,12 +550,45 @@ class ViaPointEnv(EnvBase):
         reward = cfg.k_sim * r_sim + cfg.k_col * r_col + cfg.k_goal * r_goal + cfg.k_speed * r_speed
         terminated = collision | success
 
-        s["position"], s["t"], s["t0"], s["z"], s["alpha"] = position_new, t_new, t0, z_new, alpha
-        s["n_via"] = s["n_via"] + 1
-        s["via_z"], s["via_y"], s["segment"], s["segment_t"], s["dt"] = via_z, via_y, segment, times, dt
-        s["r_sim"], s["r_col"], s["r_goal"], s["r_speed"], s["reward"] = r_sim, r_col, r_goal, r_speed, reward
-        s["success"], s["collision"], s["terminated"] = success, collision, terminated
-        s["truncated"] = ~terminated & (t_new >= cfg.t_max)
+        out = dict(s)
+        out["position"], out["t"], out["t0"], out["z"], out["alpha"] = position_new, t_new, t0, z_new, alpha
+        out["n_via"] = s["n_via"] + 1
+        out["via_z"], out["via_y"], out["segment"], out["segment_t"], out["dt"] = (
+            via_z,
+            via_y,
+            segment,
+            times,
+            dt,
+        )
+        out["r_sim"], out["r_col"], out["r_goal"], out["r_speed"] = r_sim, r_col, r_goal, r_speed
+        out["reward"] = reward
+        out["success"], out["collision"], out["terminated"] = success, collision, terminated
+        out["truncated"] = ~terminated & (t_new >= cfg.t_max)
+        if path_metrics:
+            visited = self._sample_index <= stop  # [M, K]: the path points the particle went through
+            out.update(self._path_similarity(segment, phases, visited))
+        return out
+
+    def _path_similarity(self, segment: torch.Tensor, phases: torch.Tensor, visited: torch.Tensor) -> dict:
+        """How the executed path ``segment [M, K, 2]`` at ``phases [M, K]`` relates to the demonstrations.
+
+        Each visited point is compared with the nominal marginal at its own phase: ``path_inside`` is the
+        share of the visited points inside the nominal 95 % band (squared Mahalanobis distance within the
+        chi-square threshold of eq. 3.2), ``path_mahalanobis`` their mean Mahalanobis distance and
+        ``path_points`` how many there were (all ``[M]``; points after a collision are not executed).
+        """
+        m, k = phases.shape
+        nominal = self._nominal(phases.reshape(-1)).reshape(m, k, 5)
+        x, y = (segment - nominal[..., :2]).unbind(-1)
+        a, b, c = nominal[..., 2:].unbind(-1)
+        d2 = ((c * x * x - 2.0 * b * x * y + a * y * y) / (a * c - b * b)).clamp_min(0.0)
+        weight = visited.to(d2.dtype)
+        points = weight.sum(-1)
+        return {
+            "path_inside": ((d2 <= self.threshold) * weight).sum(-1) / points,
+            "path_mahalanobis": (d2.sqrt() * weight).sum(-1) / points,
+            "path_points": points,
+        }
 
     def _observation(self) -> torch.Tensor:
         """The observation ``[N, 10]`` (float32) of the current state, columns :data:`OBSERVATION_LAYOUT`."""
@@ -530,7 +620,7 @@ class ViaPointEnv(EnvBase):
         s = self._s
         out = {
             "observation": self._observation(),
-            **{key: s[key].to(torch.float32)[:, None] for key in (*TERM_KEYS, "dt")},
+            **{key: s[key].to(torch.float32)[:, None] for key in (*TERM_KEYS, *PATH_KEYS, "dt")},
             "success": s["success"][:, None],
             "collision": s["collision"][:, None],
             "n_via": s["n_via"][:, None],
@@ -564,6 +654,101 @@ class ViaPointEnv(EnvBase):
     def set_rng_state(self, state: torch.Tensor) -> None:
         """Restore what :meth:`rng_state` returned: the next resets draw the same episodes again."""
         self._rng.set_state(state)
+
+    # -- planning ------------------------------------------------------------------------------------
+    def get_state(self) -> TensorDict:
+        """Copies of what decides every episode's future (:data:`SCENE_KEYS`), batch ``[N]``.
+
+        With :meth:`set_state` and :meth:`simulate` this is what planners use: the task is deterministic given
+        this state, and the observation shows all of it (the obstacle's start is its position minus velocity
+        times ``t``).
+        """
+        return TensorDict(
+            {key: self._s[key].clone() for key in SCENE_KEYS}, batch_size=self.batch_size, device=self.device
+        )
+
+    def _scene(self, state: TensorDictBase, name: str) -> dict[str, torch.Tensor]:
+        """``state``'s :data:`SCENE_KEYS` as a state dict on this environment's device and dtypes."""
+        if not isinstance(state, TensorDictBase):
+            raise TypeError(f"{name} must be a TensorDict from get_state(), got {type(state).__name__}")
+        missing = [key for key in SCENE_KEYS if key not in state.keys()]
+        if missing or state.batch_dims != 1:
+            raise ValueError(
+                f"{name} must be a TensorDict with batch [M] and keys {list(SCENE_KEYS)} (as get_state() "
+                f"returns), got batch {list(state.batch_size)}" + (f", missing {missing}" if missing else "")
+            )
+        like = self._s
+        return {key: state.get(key).to(device=self.device, dtype=like[key].dtype) for key in SCENE_KEYS}
+
+    def set_state(self, state: TensorDictBase) -> None:
+        """Continue every episode from ``state`` (batch ``[N]``, as :meth:`get_state` returns it).
+
+        The episodes count as running: the flags and reward terms of the last step are cleared. The observation
+        returned by the last ``reset``/``step`` is stale; :meth:`observation` gives the new one.
+        """
+        scene = self._scene(state, "state")
+        if scene["t"].shape != self._s["t"].shape:
+            raise ValueError(f"state must have batch {list(self.batch_size)}, got {list(state.batch_size)}")
+        for key in ("success", "collision", "terminated", "truncated"):
+            self._s[key] = torch.zeros_like(self._s[key])
+        for key in (*TERM_KEYS, *PATH_KEYS, "reward", "dt"):
+            self._s[key] = torch.zeros_like(self._s[key])
+        self._s.update({key: value.clone() for key, value in scene.items()})
+
+    def observation(self) -> torch.Tensor:
+        """The observation ``[N, 10]`` of the current state (what ``reset``/``step`` return as ``"observation"``)."""
+        return self._observation()
+
+    @torch.no_grad()
+    def simulate(self, state: TensorDictBase, actions: torch.Tensor) -> TensorDict:
+        """Run open-loop action sequences from given states; the environment's own episodes are not touched.
+
+        Parameters
+        ----------
+        state : TensorDict, batch [M]
+            Start states, as :meth:`get_state` returns them (any ``M``: e.g. each scene repeated per candidate).
+        actions : tensor, shape (M, H, 4)
+            Row ``m`` is played from ``state[m]`` until its episode ends or its ``H`` actions are used up.
+
+        Returns
+        -------
+        TensorDict, batch [M]
+            ``"return"`` (the undiscounted sum of rewards), every reward term summed (:data:`TERM_KEYS`),
+            ``"steps"`` (macro steps taken), ``"success"``, ``"collision"``, ``"done"`` (the episode ended within
+            ``H`` steps), all in the MP's dtype or bool. Finished rows are dropped from the batch as they end,
+            so a sequence that ends early costs only its own steps.
+        """
+        scene = self._scene(state, "state")
+        m = scene["t"].shape[0]
+        if not (
+            isinstance(actions, torch.Tensor)
+            and actions.dim() == 3
+            and actions.shape[0] == m
+            and actions.shape[2] == 4
+        ):
+            shape = tuple(actions.shape) if isinstance(actions, torch.Tensor) else type(actions).__name__
+            raise ValueError(f"actions must be a tensor of shape [{m}, H, 4], got {shape}")
+        actions = actions.to(device=self.device, dtype=self.mp.dtype)
+        dtype, dev = self.mp.dtype, self.device
+        sums = torch.zeros(m, 1 + len(TERM_KEYS), dtype=dtype, device=dev)
+        steps = torch.zeros(m, dtype=torch.int64, device=dev)
+        flags = torch.zeros(m, 3, dtype=torch.bool, device=dev)  # success, collision, done
+        rows = torch.arange(m, device=dev)
+        current = scene
+        for h in range(actions.shape[1]):
+            out = self._transition(current, actions[rows, h], path_metrics=False)
+            sums.index_add_(0, rows, torch.stack([out["reward"], *(out[key] for key in TERM_KEYS)], -1))
+            steps[rows] += 1
+            done = out["terminated"] | out["truncated"]
+            flags[rows] |= torch.stack([out["success"], out["collision"], done], -1)
+            running = ~done
+            rows = rows[running]
+            if rows.numel() == 0:
+                break
+            current = {key: out[key][running] for key in SCENE_KEYS}
+        result = {"return": sums[:, 0], **{key: sums[:, i + 1] for i, key in enumerate(TERM_KEYS)}}
+        result.update(steps=steps, success=flags[:, 0], collision=flags[:, 1], done=flags[:, 2])
+        return TensorDict(result, batch_size=[m], device=dev)
 
     def to(self, device) -> ViaPointEnv:
         """Move the environment, its state and its primitive; the random stream continues from a drawn seed."""
