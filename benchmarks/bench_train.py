@@ -106,9 +106,7 @@ class Schedule:
 
 def evaluator(eval_env, policy, seed: int):
     def evaluate() -> tuple[float, float]:
-        episodes = run_episodes(
-            eval_env, policy, seed=seed, max_steps=EVAL_MAX_STEPS, first_episode_only=True
-        )
+        episodes = run_episodes(eval_env, policy, seed=seed, max_steps=EVAL_MAX_STEPS)
         return episodes["success"].mean().item(), episodes["episode_return"].mean().item()
 
     return evaluate

@@ -62,11 +62,33 @@ checkpoint:
 eval:
   interval: 1_000       # env steps between deterministic evaluations (multiple of logger.interval), 0: never
   episodes: 100         # episodes per evaluation, in parallel, from the same seeded start states every time
-  seed: 12_345          # seed of the evaluation and test episodes, independent of the training seed
-  max_episode_steps: 50 # macro steps after which an unfinished evaluation episode is cut off
-  test_steps: 1_000     # macro steps of the final test (thesis 4.1: 1000 steps with a fixed seed)
-  test_envs: 10         # parallel envs of the final test; each runs test_steps / test_envs macro steps
+  seed: 12_345          # seed of the evaluation scenes, independent of the training seed
+  max_episode_steps: 50 # macro steps after which an unfinished episode is cut off (and counts as a failure)
+  test_episodes: 300    # scenes of the final test, one episode each (thesis 4.1: 1000 macro steps, ~300 episodes)
+  test_seed: 2_024      # seed of the test scenes: not the evaluation seed, whose curves chose the budgets
   test_at_end: true     # run the final test when training ends and write test.csv / test.md
+
+# The reference planner (trainers/plan.py): cross-entropy method on the environment's own dynamics, run on the
+# test scenes. Its r is the "planner r" row of every test table; `python -m trainers.plan` prints its table.
+planner:
+  candidates: 128        # action sequences per scene and iteration
+  iterations: 25         # CEM iterations of a fresh plan
+  replan_iterations: 8   # CEM iterations of a warm-started re-plan (receding horizon)
+  horizon: 6             # macro steps per sequence
+  elites: 12             # sequences the Gaussian is refitted to
+  kept_elites: 4         # best sequences kept unchanged in the next population
+  init_std: 0.6          # initial std of every action dimension
+  min_std: 0.02          # floor of the std
+  momentum: 0.3          # weight of the old mean and std in a refit
+  receding: true         # re-plan at every macro step (false: one open-loop plan per episode)
+  seed: 0                # seed of the sampling noise
+# Planner episodes as prior data (trainers/planner_data.py, RLPD's symmetric sampling); off in the thesis's setup.
+planner_data:
+  scenes: 0              # training scenes the planner solves before training; their transitions join every batch
+  ratio: 0.5             # share of every gradient step's batch drawn from the planner's transitions
+  bc_weight: 0.0         # weight of behaviour cloning (policy mode vs planner action) in the actor loss
+  seed_offset: 1_000_000 # the planner's scenes come from seed + this: never the evaluation or test scenes
+plan_cache_dir: runs/plans  # planner results per cell, scene seed and planner settings (null: never cached)
 
 compile:
   enabled: false  # torch.compile the gradient step (pays a one-off compilation of tens of seconds)

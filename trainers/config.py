@@ -138,8 +138,19 @@ def validate_config(cfg: DictConfig) -> None:
     _check_int(cfg, "eval.episodes", 1)
     _check_int(cfg, "eval.seed", 0)
     _check_int(cfg, "eval.max_episode_steps", 1)
-    _check_int(cfg, "eval.test_envs", 1)
-    _check_int(cfg, "eval.test_steps", cfg.eval.test_envs)
+    if "planner_data" in cfg:
+        _check_int(cfg, "planner_data.scenes", 0)
+        _check_int(cfg, "planner_data.seed_offset", 0)
+        if not 0 <= cfg.planner_data.ratio <= 1:
+            _fail("planner_data.ratio", cfg.planner_data.ratio, "in [0, 1]")
+        if not cfg.planner_data.bc_weight >= 0:
+            _fail("planner_data.bc_weight", cfg.planner_data.bc_weight, ">= 0")
+    _check_int(cfg, "eval.test_episodes", 1)
+    _check_int(cfg, "eval.test_seed", 0)
+    if "planner" in cfg:
+        from trainers.plan import PlannerConfig
+
+        PlannerConfig.from_config(cfg)
     if cfg.compile.mode is not None and not cfg.compile.enabled:
         _fail("compile.mode", cfg.compile.mode, "null unless compile.enabled is true")
 

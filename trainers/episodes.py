@@ -1,8 +1,9 @@
 """Per-episode statistics of the batched via-point environment, for training curves and evaluation alike.
 
 An episode is a handful of macro steps (one via point each). :class:`EpisodeTracker` accumulates each
-environment's reward and reward terms step by step and emits one record per finished episode;
-:func:`run_episodes` drives a deterministic policy through an environment and returns those records.
+environment's reward, reward terms and path similarity step by step and emits one record per finished
+episode; :func:`run_episodes` drives a deterministic policy (a trained actor or the planner) through an
+environment's first episodes and returns one record per environment, unfinished episodes included.
 """
 
 from __future__ import annotations
@@ -16,10 +17,23 @@ __all__ = ["EPISODE_FIELDS", "REWARD_TERMS", "EpisodeTracker", "episode_metrics"
 
 #: the unweighted reward terms of Eq. (3.1), as the environment reports them
 REWARD_TERMS = ("r_sim", "r_speed", "r_goal", "r_col")
-#: one value per finished episode: the return and each term summed over the episode, whether it reached the
-#: goal without collision, whether it collided, its length in via points (macro steps), and the fraction of
-#: its via points inside the nominal confidence ellipse (r_sim > 0 exactly then, eq. 3.2)
-EPISODE_FIELDS = ("episode_return", *REWARD_TERMS, "success", "collision", "episode_length", "via_inside")
+#: one value per episode: the return and each term summed over the episode, whether it reached the goal
+#: without collision, whether it collided, its length in via points (macro steps), the fraction of its via
+#: points inside the nominal confidence ellipse (r_sim > 0 exactly then, eq. 3.2), the share of its executed
+#: path inside the demonstrations' 95 % band and the path's mean Mahalanobis distance to the nominal marginal
+#: at the same phase (both over every executed path point), and whether it was cut off unfinished by a step
+#: limit (then neither success nor collision: a failure)
+EPISODE_FIELDS = (
+    "episode_return",
+    *REWARD_TERMS,
+    "success",
+    "collision",
+    "episode_length",
+    "via_inside",
+    "path_inside",
+    "path_mahalanobis",
+    "unfinished",
+)
 
 
 class EpisodeTracker:
@@ -35,6 +49,9 @@ class EpisodeTracker:
         self.sums = torch.zeros(num_envs, 1 + len(REWARD_TERMS))  # [n_envs, return + terms]
         self.collided = torch.zeros(num_envs, dtype=torch.bool)
         self.inside = torch.zeros(num_envs)  # via points inside the nominal ellipse so far
+        # executed path points so far: how many, how many inside the band, their summed Mahalanobis distance
+        self.path = torch.zeros(num_envs, 3)
+        self.length = torch.zeros(num_envs)  # macro steps of the current episodes
         #: episodes each environment has finished so far
         self.finished = torch.zeros(num_envs, dtype=torch.long)
 
@@ -57,20 +74,38 @@ class EpisodeTracker:
         self.sums += torch.cat(terms, dim=-1).to(self.sums)
         self.collided |= nxt["collision"].reshape(-1).cpu()
         self.inside += (nxt["r_sim"].reshape(-1) > 0).cpu()
+        points = nxt["path_points"]
+        path = torch.cat([points, nxt["path_inside"] * points, nxt["path_mahalanobis"] * points], -1)
+        self.path += path.to(self.path)
+        self.length = nxt["n_via"].reshape(-1).cpu().float()
         done = nxt["done"].reshape(-1).cpu()
-        sums = self.sums[done]
-        episodes = {name: sums[:, i] for i, name in enumerate(("episode_return", *REWARD_TERMS))}
+        episodes = self._records(done, unfinished=False)
         episodes["success"] = nxt["success"].reshape(-1).cpu()[done].float()
-        episodes["collision"] = self.collided[done].float()
-        episodes["episode_length"] = nxt["n_via"].reshape(-1).cpu()[done].float()
-        episodes["via_inside"] = self.inside[done] / episodes["episode_length"]
-        episodes["env"] = done.nonzero().reshape(-1)
-        episodes["ordinal"] = self.finished[done]
         self.sums[done] = 0
         self.collided[done] = False
         self.inside[done] = 0
+        self.path[done] = 0
         self.finished += done
         return episodes
+
+    def _records(self, rows: torch.Tensor, *, unfinished: bool) -> dict[str, torch.Tensor]:
+        """The records of the episodes in ``rows [n_envs]`` (bool) as they stand now."""
+        sums, path = self.sums[rows], self.path[rows]
+        episodes = {name: sums[:, i] for i, name in enumerate(("episode_return", *REWARD_TERMS))}
+        episodes["success"] = torch.zeros(len(sums))
+        episodes["collision"] = self.collided[rows].float()
+        episodes["episode_length"] = self.length[rows]
+        episodes["via_inside"] = self.inside[rows] / episodes["episode_length"]
+        episodes["path_inside"] = path[:, 1] / path[:, 0]
+        episodes["path_mahalanobis"] = path[:, 2] / path[:, 0]
+        episodes["unfinished"] = torch.full((len(sums),), float(unfinished))
+        episodes["env"] = rows.nonzero().reshape(-1)
+        episodes["ordinal"] = self.finished[rows]
+        return episodes
+
+    def unfinished(self, rows: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Records of the episodes still running in ``rows [n_envs]`` (bool), as failures cut off now."""
+        return self._records(rows, unfinished=True)
 
 
 def _concat(records: list[dict[str, torch.Tensor]]) -> dict[str, torch.Tensor]:
@@ -78,33 +113,34 @@ def _concat(records: list[dict[str, torch.Tensor]]) -> dict[str, torch.Tensor]:
 
 
 @torch.no_grad()
-def run_episodes(
-    env: EnvBase, policy, *, seed: int, max_steps: int, first_episode_only: bool
-) -> dict[str, torch.Tensor]:
-    """Run the deterministic ``policy`` in ``env`` from seeded start states and collect finished episodes.
+def run_episodes(env: EnvBase, policy, *, seed: int, max_steps: int) -> dict[str, torch.Tensor]:
+    """Run the deterministic ``policy`` through the first episode of every environment of ``env``.
+
+    The scenes (start, obstacle) depend only on ``seed`` and the batch size, never on the policy: a trained
+    actor and the planner (:mod:`trainers.plan`) meet the same scenes, one per environment.
 
     Parameters
     ----------
     env : EnvBase
-        Batched environment, ``batch_size=[n_envs]``; finished environments restart automatically.
-    policy : TensorDictModule
-        Reads ``"observation"``, writes ``"action"``; run under ``ExplorationType.DETERMINISTIC``.
+        Batched environment, ``batch_size=[n_envs]``.
+    policy : callable
+        TensorDict in, TensorDict with ``"action"`` out (a TensorDictModule, or the planner's policy); run under
+        ``ExplorationType.DETERMINISTIC``.
     seed : int
-        Seeds ``env`` before its reset, so the same seed replays the same start states.
+        Seeds ``env`` before its reset, so the same seed replays the same scenes.
     max_steps : int
-        Macro steps per environment at most.
-    first_episode_only : bool
-        True: keep each environment's first episode and stop once all have one (the periodic evaluation:
-        ``n_envs`` episodes). False: keep every episode that ends within ``max_steps`` (the test protocol).
+        Macro steps per episode at most; an episode still running then is recorded as unfinished (a failure).
 
     Returns
     -------
     dict of str to tensor
-        As :meth:`EpisodeTracker.update`, concatenated, ``[n_episodes]`` each.
+        As :meth:`EpisodeTracker.update`, one record per environment ordered by ``"env"``, ``[n_envs]`` each.
     """
     num_envs = env.batch_size[0]
     tracker = EpisodeTracker(num_envs)
-    policy_device = next(policy.parameters()).device
+    parameters = getattr(policy, "parameters", None)
+    first = next(parameters(), None) if parameters is not None else None
+    policy_device = env.device if first is None else first.device
     env.set_seed(seed)
     records = []
     with set_exploration_type(ExplorationType.DETERMINISTIC):
@@ -113,12 +149,15 @@ def run_episodes(
             action = policy(state.to(policy_device)).get("action")
             transition, state = env.step_and_maybe_reset(state.set("action", action.to(env.device)))
             episodes = tracker.update(transition)
-            if first_episode_only:
-                episodes = {key: value[episodes["ordinal"] == 0] for key, value in episodes.items()}
-            records.append(episodes)
-            if first_episode_only and bool((tracker.finished > 0).all()):
+            records.append({key: value[episodes["ordinal"] == 0] for key, value in episodes.items()})
+            if bool((tracker.finished > 0).all()):
                 break
-    return _concat(records)
+    running = tracker.finished == 0
+    if bool(running.any()):
+        records.append(tracker.unfinished(running))
+    episodes = _concat(records)
+    order = episodes["env"].argsort()
+    return {key: value[order] for key, value in episodes.items()}
 
 
 def summarize(episodes: dict[str, torch.Tensor]) -> dict[str, tuple[float, float]]:
@@ -137,13 +176,14 @@ def episode_metrics(prefix: str, episodes: dict[str, torch.Tensor]) -> dict[str,
     """The logged episode curves ``<prefix>/<name>``: means over ``episodes`` (empty when none ended).
 
     Names: ``episode_return``, the four reward terms, ``success_rate``, ``collision_rate``, ``episode_length``
-    (via points), ``via_inside`` and ``episodes`` (how many episodes the means are over).
+    (via points), ``via_inside``, ``path_inside``, ``path_mahalanobis``, ``unfinished_rate`` and ``episodes``
+    (how many episodes the means are over).
     """
     count = episodes["episode_return"].numel()
     if count == 0:
         return {}
     mean = {name: value for name, (value, _) in summarize(episodes).items()}
-    renamed = {"success": "success_rate", "collision": "collision_rate"}
+    renamed = {"success": "success_rate", "collision": "collision_rate", "unfinished": "unfinished_rate"}
     metrics = {f"{prefix}/{renamed.get(name, name)}": value for name, value in mean.items()}
     metrics[f"{prefix}/episodes"] = float(count)
     return metrics

@@ -1,11 +1,15 @@
 """The thesis's test protocol and its tables: ``python -m trainers.evaluate run=<dir>`` or ``sweep=<dir>``.
 
-The test (thesis 4.1) runs the trained policy deterministically for ``eval.test_steps`` (1000) macro steps
-from a fixed seed and reports, as mean +/- std over the episodes that ended, the rows of Tables 4.1-4.4: the
-return r, the reward terms r_sim, r_speed, r_goal and r_col (each summed over the episode), the success rate
-and the number of via points per episode; then the fraction of via points inside the nominal 95 % ellipse
-(``EXTRA_ROWS``), which tells a negative r_sim from bad luck: outside via points are what make it negative.
-A sweep's summary adds what each run cost (``COST_ROWS``: env steps and wall-clock minutes).
+The test (thesis 4.1) runs the trained policy deterministically on ``eval.test_episodes`` (300) fixed scenes
+drawn from ``eval.test_seed``, one episode each, and reports, as mean +/- std over the episodes, the rows of
+Tables 4.1-4.4: the return r, the reward terms r_sim, r_speed, r_goal and r_col (each summed over the episode),
+the success rate and the number of via points per episode. Then ``EXTRA_ROWS``: the fraction of via points
+inside the nominal 95 % ellipse (outside via points are what make r_sim negative), the share of the executed
+path inside the demonstrations' 95 % band and its mean Mahalanobis distance to the nominal marginal at the
+same phase (how well the demonstrated style is kept), and the share of episodes cut off unfinished by
+``eval.max_episode_steps`` (failures). Then ``GAP_ROWS``: the reference planner's r on the same scenes
+(:mod:`trainers.plan`, cached), the policy's gap to it and the share of scenes where the policy is within 0.1
+of it. A sweep's summary adds what each run cost (``COST_ROWS``: env steps and wall-clock minutes).
 
 ::
 
@@ -14,8 +18,8 @@ A sweep's summary adds what each run cost (``COST_ROWS``: env steps and wall-clo
 
 ``sweep=`` tests every run of a sweep that has no test table yet and lays the results out like the thesis's
 tables: one table per dataset, a column per MP x phase cell, mean +/- std over seeds of the per-run means.
-Other keys: ``steps=`` and ``seed=`` replace the run's ``eval.test_steps`` / ``eval.seed``; ``retest=true``
-re-runs tests that already have a table.
+Other keys: ``episodes=`` and ``seed=`` replace the run's ``eval.test_episodes`` / ``eval.test_seed``;
+``retest=true`` re-runs tests that already have a table; ``planner=false`` leaves out the planner's rows.
 """
 
 from __future__ import annotations
@@ -32,12 +36,21 @@ from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import ConfigKeyError, ValidationError
 
 from trainers import checkpoint as ckpt
-from trainers.config import RUN_CONFIG, load_run_config, resolve_device, validate_config
+from trainers.config import (
+    CONFIG_DIR,
+    CONFIG_NAME,
+    RUN_CONFIG,
+    load_run_config,
+    resolve_device,
+    validate_config,
+)
 from trainers.episodes import REWARD_TERMS, run_episodes, summarize
 from trainers.factory import make_actor, make_env
+from trainers.plan import planner_test
 
 __all__ = [
     "EXTRA_ROWS",
+    "GAP_ROWS",
     "MP_LABELS",
     "PHASE_LABELS",
     "TEST_ROWS",
@@ -46,6 +59,8 @@ __all__ = [
     "load_policy",
     "main",
     "run_test_protocol",
+    "test_summary",
+    "test_table",
 ]
 
 #: table row label -> episode field, in the order of Tables 4.1-4.4
@@ -55,8 +70,18 @@ TEST_ROWS = {
     "success rate": "success",
     "number of via points": "episode_length",
 }
-#: rows after the thesis's in every test table: how the via points relate to the demonstrations
-EXTRA_ROWS = {"via points inside": "via_inside"}
+#: rows after the thesis's in every test table: how via points and executed paths relate to the demonstrations,
+#: and the episodes a step limit cut off
+EXTRA_ROWS = {
+    "via points inside": "via_inside",
+    "path inside band": "path_inside",
+    "path Mahalanobis": "path_mahalanobis",
+    "unfinished": "unfinished",
+}
+#: rows comparing the policy with the reference planner on the same scenes (per-scene differences)
+GAP_ROWS = ("planner r", "gap to planner", "within 0.1 of planner")
+#: a policy is "within" the planner on a scene when its return is at least the planner's minus this
+WITHIN = 0.1
 #: rows after the thesis's: what each run of a cell cost (a run that logged no wall clock shows n/a)
 COST_ROWS = {
     "env steps": lambda mean, std: f"{mean:,.0f}" if std == 0 else f"{mean:,.0f} ± {std:,.0f}",
@@ -77,25 +102,52 @@ def _markdown(header: list[str], rows: list[list[str]]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def run_test_protocol(cfg: DictConfig, actor, run_dir: Path) -> dict[str, torch.Tensor]:
+def test_summary(
+    episodes: dict[str, torch.Tensor], planner: dict[str, torch.Tensor] | None = None
+) -> dict[str, tuple[float, float]]:
+    """Every row of a test table as (mean, std) over episodes; with ``planner`` (the planner's episodes on the
+    same scenes, in the same order) also :data:`GAP_ROWS`."""
+    per_field = summarize(episodes)
+    summary = {label: per_field[field] for label, field in {**TEST_ROWS, **EXTRA_ROWS}.items()}
+    if planner is not None:
+        policy_r, planner_r = episodes["episode_return"].double(), planner["episode_return"].double()
+        if policy_r.shape != planner_r.shape:
+            raise ValueError(
+                f"the planner's episodes ({planner_r.numel()}) are not the policy's scenes ({policy_r.numel()})"
+            )
+        gap = policy_r - planner_r
+        within = (gap >= -WITHIN).double()
+        for label, values in zip(GAP_ROWS, (planner_r, gap, within)):
+            summary[label] = (values.mean().item(), values.std(correction=0).item())
+    return summary
+
+
+def test_table(
+    episodes: dict[str, torch.Tensor], title: str, planner: dict[str, torch.Tensor] | None = None
+) -> str:
+    """The markdown test table of ``episodes`` (one column, ``title``), with the gap rows given ``planner``."""
+    summary = test_summary(episodes, planner)
+    return _markdown(["metric", title], [[label, _pm(*value)] for label, value in summary.items()])
+
+
+def run_test_protocol(
+    cfg: DictConfig, actor, run_dir: Path, *, planner: bool = True
+) -> dict[str, torch.Tensor]:
     """Run the test protocol for ``actor`` and write its table to ``run_dir`` (``test.csv``, ``test.md``).
+
+    ``planner`` adds :data:`GAP_ROWS`, from the planner's cached episodes on the same scenes (planned now if
+    this cell's scenes have not been planned before).
 
     Returns
     -------
     dict of str to tensor
         The test episodes, as :func:`trainers.episodes.run_episodes` returns them.
     """
-    env = make_env(cfg, num_envs=cfg.eval.test_envs, seed=cfg.eval.seed)
-    episodes = run_episodes(
-        env,
-        actor,
-        seed=cfg.eval.seed,
-        max_steps=cfg.eval.test_steps // cfg.eval.test_envs,
-        first_episode_only=False,
-    )
+    env = make_env(cfg, num_envs=cfg.eval.test_episodes, seed=cfg.eval.test_seed)
+    episodes = run_episodes(env, actor, seed=cfg.eval.test_seed, max_steps=cfg.eval.max_episode_steps)
     env.close()
-    per_field = summarize(episodes)
-    summary = {label: per_field[field] for label, field in {**TEST_ROWS, **EXTRA_ROWS}.items()}
+    reference = planner_test(cfg) if planner else None
+    summary = test_summary(episodes, reference)
     n = episodes["episode_return"].numel()
     with open(run_dir / TEST_CSV, "w", newline="") as file:
         writer = csv.writer(file)
@@ -103,7 +155,10 @@ def run_test_protocol(cfg: DictConfig, actor, run_dir: Path) -> dict[str, torch.
         writer.writerows([label, mean, std, n] for label, (mean, std) in summary.items())
     title = f"{cfg.dataset.name}, {MP_LABELS[cfg.mp.name]} {PHASE_LABELS[cfg.phase.name]}, seed {cfg.seed}"
     table = _markdown(["metric", title], [[label, _pm(*value)] for label, value in summary.items()])
-    note = f"\n{n} episodes in {cfg.eval.test_steps} deterministic macro steps, seed {cfg.eval.seed}.\n"
+    note = (
+        f"\n{n} deterministic episodes on the scenes of seed {cfg.eval.test_seed} (at most "
+        f"{cfg.eval.max_episode_steps} macro steps each).\n"
+    )
     (run_dir / TEST_MD).write_text(table + note)
     return episodes
 
@@ -137,18 +192,35 @@ def load_policy(run_dir: str | Path, *, cfg: DictConfig | None = None, device=No
     return cfg, env, actor
 
 
-def evaluate_run(run_dir: str | Path, *, steps: int | None = None, seed: int | None = None) -> dict:
+def evaluate_run(
+    run_dir: str | Path, *, episodes: int | None = None, seed: int | None = None, planner: bool = True
+) -> dict:
     """Run :func:`run_test_protocol` on a run's policy as last checkpointed (the final one for a finished run)."""
     run_dir = Path(run_dir)
-    cfg = load_run_config(run_dir)
-    if steps is not None:
-        cfg.eval.test_steps = steps
+    cfg = _with_test_defaults(load_run_config(run_dir))
+    if episodes is not None:
+        cfg.eval.test_episodes = episodes
     if seed is not None:
-        cfg.eval.seed = seed
+        cfg.eval.test_seed = seed
     validate_config(cfg)
     cfg, env, actor = load_policy(run_dir, cfg=cfg)
     env.close()
-    return run_test_protocol(cfg, actor, run_dir)
+    return run_test_protocol(cfg, actor, run_dir, planner=planner)
+
+
+def _with_test_defaults(cfg: DictConfig) -> DictConfig:
+    """A run saved before ``eval.test_episodes``/``eval.test_seed`` existed gets today's defaults for them."""
+    defaults = OmegaConf.load(Path(CONFIG_DIR) / f"{CONFIG_NAME}.yaml")
+    for key in ("test_episodes", "test_seed"):
+        if key not in cfg.eval:
+            cfg.eval[key] = defaults.eval[key]
+    for key in ("eval.test_steps", "eval.test_envs"):
+        if OmegaConf.select(cfg, key, default=None) is not None:
+            cfg.eval.pop(key.split(".")[1])
+    for key in ("planner", "plan_cache_dir"):
+        if key not in cfg:
+            cfg[key] = defaults[key]
+    return cfg
 
 
 def _read_test(run_dir: Path) -> dict[str, float]:
@@ -196,7 +268,7 @@ def aggregate_sweep(sweep_dir: str | Path, *, retest: bool = False, **test_kwarg
         keys = sorted(by_cell, key=lambda cell: (phase_order.index(cell[1]), cell[0]))
         header = ["metric"] + [f"{MP_LABELS[mp]} {PHASE_LABELS[phase]}" for mp, phase in keys]
         rows = []
-        for label in [*TEST_ROWS, *EXTRA_ROWS, *COST_ROWS]:
+        for label in [*TEST_ROWS, *EXTRA_ROWS, *GAP_ROWS, *COST_ROWS]:
             row = [label]
             for key in keys:
                 # a row an older test.csv lacks is NaN: shown as n/a (python -m trainers.evaluate retest=true)
@@ -228,14 +300,18 @@ class EvaluateArgs:
 
     run: str | None = None  # one run directory
     sweep: str | None = None  # a directory of runs (a hydra multirun directory)
-    steps: int | None = None  # macro steps of the test; default: the run's eval.test_steps (1000)
-    seed: int | None = None  # seed of the test episodes; default: the run's eval.seed
+    episodes: int | None = None  # scenes of the test; default: the run's eval.test_episodes (300)
+    seed: int | None = None  # seed of the test scenes; default: the run's eval.test_seed
     retest: bool = False  # sweep: re-run tests that already wrote test.csv
+    planner: bool = True  # add the planner's r and the policy's gap to it (planned once per cell, cached)
 
 
 def main(argv: list[str] | None = None) -> None:
     """Entry point of ``python -m trainers.evaluate`` and ``hvmp-evaluate``."""
-    usage = "usage: python -m trainers.evaluate run=<run dir> | sweep=<sweep dir> [steps=N] [seed=S] [retest=true]"
+    usage = (
+        "usage: python -m trainers.evaluate run=<run dir> | sweep=<sweep dir> [episodes=N] [seed=S] "
+        "[retest=true] [planner=false]"
+    )
     try:
         given = OmegaConf.from_cli(sys.argv[1:] if argv is None else argv)
         args = OmegaConf.merge(OmegaConf.structured(EvaluateArgs), given)
@@ -243,16 +319,17 @@ def main(argv: list[str] | None = None) -> None:
         raise SystemExit(f"{err.msg}\n{usage}") from None
     if (args.run is None) == (args.sweep is None):
         raise SystemExit(usage)
-    if args.steps is not None and args.steps < 1:
-        raise SystemExit(f"steps ({args.steps}) must be a positive integer")
+    if args.episodes is not None and args.episodes < 1:
+        raise SystemExit(f"episodes ({args.episodes}) must be a positive integer")
     # a context, not torch.set_grad_enabled(False): main() also runs in-process (tests, notebooks)
     with torch.no_grad():
         if args.run is not None:
-            evaluate_run(args.run, steps=args.steps, seed=args.seed)
+            evaluate_run(args.run, episodes=args.episodes, seed=args.seed, planner=args.planner)
             print((Path(args.run) / TEST_MD).read_text())
             print(f"-> {Path(args.run) / TEST_CSV}, {Path(args.run) / TEST_MD}")
         else:
-            print(aggregate_sweep(args.sweep, retest=args.retest, steps=args.steps, seed=args.seed))
+            kwargs = {"episodes": args.episodes, "seed": args.seed, "planner": args.planner}
+            print(aggregate_sweep(args.sweep, retest=args.retest, **kwargs))
             print(f"-> {Path(args.sweep) / SUMMARY_CSV}, {Path(args.sweep) / SUMMARY_MD}")
 
 

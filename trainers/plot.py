@@ -10,7 +10,8 @@ file                               shows                                        
 ``<dir>/learning_curves.png``      episode length, episodic return and success rate over env        A.1, A.2
                                    steps from the ``train/`` rows: a column per dataset, a colour
                                    per cell (MP x phase and whatever else differs), mean ± std over
-                                   seeds
+                                   seeds; a dashed line per cell at the planner's r on the test
+                                   scenes (from the runs' test tables)
 ``<dir>/eval_curves.png``          the same from the deterministic ``eval/`` rows, when logged       --
 ``<dir>/cell_episodes.png``        one deterministic episode per cell (its first seed's policy) on   4.4-4.19
                                    the same scene, a row per dataset: path, via points, obstacle
@@ -34,6 +35,7 @@ The episode pictures need the run's ``checkpoint.pt``; a run without one gets it
 from __future__ import annotations
 
 import argparse
+import csv
 import sys
 from collections import defaultdict
 from collections.abc import Sequence
@@ -49,12 +51,13 @@ import hvmp.plot as hp
 from envs.render import Episode, plot_episode, plot_episode_path, run_episode, save_gif
 from trainers import checkpoint as ckpt
 from trainers.config import RUN_CONFIG, load_run_config
-from trainers.evaluate import MP_LABELS, PHASE_LABELS, load_policy
+from trainers.evaluate import MP_LABELS, PHASE_LABELS, TEST_CSV, load_policy
 
 __all__ = [
     "CURVES",
     "find_runs",
     "main",
+    "planner_reference",
     "plot_cell_episodes",
     "plot_learning_curves",
     "plot_run_episode",
@@ -209,6 +212,17 @@ def _cells(runs: Sequence[Path]) -> dict[str, dict[str, list[Path]]]:
     return cells
 
 
+def planner_reference(runs: Sequence[Path]) -> float | None:
+    """The planner's r on the test scenes of a cell, from its runs' test tables (None when none has it)."""
+    values = []
+    for run in runs:
+        table = Path(run) / TEST_CSV
+        if table.is_file():
+            with open(table, newline="") as file:
+                values += [float(row["mean"]) for row in csv.DictReader(file) if row["metric"] == "planner r"]
+    return float(np.mean(values)) if values else None
+
+
 # ---------------------------------------------------------------------------------------------------------
 # learning curves
 # ---------------------------------------------------------------------------------------------------------
@@ -268,6 +282,10 @@ def plot_learning_curves(
                 seeds = f"{len(curves)} seed{'s' * (len(curves) != 1)}"
                 hp.line_band(steps, mean, std, ax, color=colors[label],
                              label=f"{label} ({seeds}): mean ± std")  # fmt: skip
+                reference = planner_reference(cell_runs) if metric == "episode_return" else None
+                if reference is not None:
+                    ax.axhline(reference, color=colors[label], linestyle="--", linewidth=1.0,
+                               label=f"{label}: planner r on the test scenes")  # fmt: skip
             ax.set_ylabel(axis_label)
             ax.xaxis.set_major_formatter(EngFormatter(sep=""))
             ax.grid(alpha=0.3)
