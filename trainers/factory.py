@@ -28,6 +28,7 @@ import envs
 
 __all__ = [
     "LOSS_KEYS",
+    "batch_split",
     "make_actor",
     "make_collector",
     "make_critic",
@@ -42,7 +43,7 @@ __all__ = [
 
 ACTIVATIONS = {"relu": nn.ReLU, "tanh": nn.Tanh, "elu": nn.ELU}
 #: what one gradient step reports, in this order
-LOSS_KEYS = ("loss_actor", "loss_qvalue", "loss_alpha", "alpha", "entropy")
+LOSS_KEYS = ("loss_actor", "loss_qvalue", "loss_alpha", "alpha", "entropy", "loss_bc")
 
 
 def make_env(cfg: DictConfig, *, num_envs: int, seed: int) -> EnvBase:
@@ -142,22 +143,40 @@ def make_optimizer(cfg: DictConfig, loss: SACLoss) -> torch.optim.Optimizer:
 
 
 def make_update(
-    cfg: DictConfig, loss: SACLoss, optimizer: torch.optim.Optimizer, target_updater: SoftUpdate
+    cfg: DictConfig,
+    loss: SACLoss,
+    optimizer: torch.optim.Optimizer,
+    target_updater: SoftUpdate,
+    *,
+    planner_rows: int = 0,
 ) -> Callable[[TensorDictBase], torch.Tensor]:
-    """One SAC gradient step: batch of transitions -> :data:`LOSS_KEYS` values ``[5]`` (detached).
+    """One SAC gradient step: batch of transitions -> :data:`LOSS_KEYS` values ``[6]`` (detached).
 
     Actor, critics and entropy coefficient step together on the sum of their losses (their parameters are
-    disjoint), then the target Q networks move a fraction ``loss.tau`` towards the online ones.
-    ``compile.enabled`` wraps the step in ``torch.compile``.
+    disjoint), then the target Q networks move a fraction ``loss.tau`` towards the online ones. With
+    ``planner_rows`` (the last rows of every batch are planner data, see :mod:`trainers.planner_data`) and
+    ``planner_data.bc_weight > 0`` the actor loss adds that weight times the mean squared distance between the
+    policy's mode and the planner's action on those rows (``loss_bc``, logged; 0 without). ``compile.enabled``
+    wraps the step in ``torch.compile``.
     """
+    bc_weight = float(OmegaConf.select(cfg, "planner_data.bc_weight", default=0.0)) if planner_rows else 0.0
+    # the actor's first module maps observations to the pre-tanh location; tanh(loc) is the policy's mode
+    locate = loss.actor_network.module[0]
+
+    def behaviour_cloning(batch: TensorDictBase) -> torch.Tensor:
+        rows = batch[-planner_rows:]
+        loc = locate(rows.select("observation").clone())["loc"]
+        return (torch.tanh(loc) - rows["action"]).square().sum(-1).mean()
 
     def update(batch: TensorDictBase) -> torch.Tensor:
         losses = loss(batch)
-        (losses["loss_actor"] + losses["loss_qvalue"] + losses["loss_alpha"]).backward()
+        total = losses["loss_actor"] + losses["loss_qvalue"] + losses["loss_alpha"]
+        bc = behaviour_cloning(batch) if bc_weight > 0 else torch.zeros((), device=total.device)
+        (total + bc_weight * bc).backward()
         optimizer.step()
         optimizer.zero_grad(set_to_none=True)
         target_updater.step()
-        return torch.stack([losses[key].detach() for key in LOSS_KEYS])
+        return torch.stack([*(losses[key].detach() for key in LOSS_KEYS[:-1]), bc.detach()])
 
     return torch.compile(update, mode=cfg.compile.mode) if cfg.compile.enabled else update
 
@@ -177,10 +196,17 @@ def make_replay_buffer(cfg: DictConfig, device: torch.device, run_dir: Path | No
         storage = LazyMemmapStorage(size, scratch_dir=scratch, device="cpu")
     else:
         storage = LazyTensorStorage(size, device=device)
-    buffer = TensorDictReplayBuffer(storage=storage, batch_size=cfg.optim.batch_size)
+    buffer = TensorDictReplayBuffer(storage=storage, batch_size=batch_split(cfg)[0])
     if cfg.replay_buffer.storage == "memmap" and device.type != "cpu":
         buffer.append_transform(lambda batch: batch.to(device, non_blocking=True))
     return buffer
+
+
+def batch_split(cfg: DictConfig) -> tuple[int, int]:
+    """Rows of every gradient step's batch drawn from the online replay buffer and from planner data."""
+    scenes = OmegaConf.select(cfg, "planner_data.scenes", default=0)
+    planner = round(cfg.planner_data.ratio * cfg.optim.batch_size) if scenes else 0
+    return cfg.optim.batch_size - planner, planner
 
 
 def make_collector(

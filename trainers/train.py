@@ -52,6 +52,7 @@ from trainers.factory import (
     make_sac_agent,
     make_update,
 )
+from trainers.planner_data import make_batch_sampler
 
 __all__ = ["cli", "main", "quote_paths", "train"]
 
@@ -160,7 +161,8 @@ def train(cfg: DictConfig, run_dir: Path) -> dict[str, torch.Tensor] | None:
             f"trains {THESIS_STEPS:_} steps: collector.total_frames={THESIS_STEPS:_} or experiment=table4_*"
         )
 
-    update = make_update(cfg, loss, optimizer, target_updater)
+    sample, planner_rows = make_batch_sampler(cfg, replay_buffer, device)
+    update = make_update(cfg, loss, optimizer, target_updater, planner_rows=planner_rows)
 
     started = time.perf_counter()
 
@@ -206,7 +208,7 @@ def train(cfg: DictConfig, run_dir: Path) -> dict[str, torch.Tensor] | None:
 
         due = math.floor(max(frames - cfg.collector.init_random_frames, 0) * cfg.optim.utd_ratio) - updates
         for _ in range(due):
-            window.losses.append(update(replay_buffer.sample().to(device)))
+            window.losses.append(update(sample()))
         updates += due
         window.frames += frames - before
         window.updates += due
@@ -240,9 +242,7 @@ def train(cfg: DictConfig, run_dir: Path) -> dict[str, torch.Tensor] | None:
 
 def _evaluate(cfg: DictConfig, eval_env, actor) -> dict[str, float]:
     """``eval.episodes`` deterministic episodes from the same seeded start states, as ``eval/*`` metrics."""
-    episodes = run_episodes(
-        eval_env, actor, seed=cfg.eval.seed, max_steps=cfg.eval.max_episode_steps, first_episode_only=True
-    )
+    episodes = run_episodes(eval_env, actor, seed=cfg.eval.seed, max_steps=cfg.eval.max_episode_steps)
     return episode_metrics("eval", episodes)
 
 

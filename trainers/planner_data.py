@@ -1,0 +1,123 @@
+"""Planner episodes as prior data for SAC, the way RLPD uses offline data (Ball et al., ICML 2023).
+
+The planner (:mod:`trainers.plan`) solves ``planner_data.scenes`` training scenes before training starts; its
+transitions sit in a replay buffer of their own, and every gradient step draws the share
+``planner_data.ratio`` of its batch from it and the rest from the online buffer ("symmetric sampling": the
+critic always sees how high the task's returns go, however little the policy has found by itself).
+``planner_data.bc_weight`` adds a behaviour-cloning term on the planner rows to the actor loss, which pulls the
+policy's mode towards the planner's actions while the critic catches up. The scenes are drawn from their own
+seed (``seed + planner_data.seed_offset``), never the evaluation or test scenes, and their transitions are
+cached with the planner's results (``plan_cache_dir``), so a resumed run or a second seed of the same scenes
+does not plan again.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import time
+from pathlib import Path
+
+import torch
+from omegaconf import DictConfig, OmegaConf
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+
+from trainers.factory import batch_split, make_env
+from trainers.plan import CACHE_VERSION, PlannerConfig, PlannerPolicy
+
+__all__ = ["SAC_KEYS", "make_batch_sampler", "planner_transitions"]
+
+#: what SACLoss (and the optional semi-MDP discount) reads of a transition; both buffers are sampled as these
+SAC_KEYS = (
+    "observation",
+    "action",
+    ("next", "observation"),
+    ("next", "reward"),
+    ("next", "done"),
+    ("next", "terminated"),
+    ("next", "dt"),
+)
+
+
+def _cache_path(cfg: DictConfig, seed: int) -> Path | None:
+    if cfg.plan_cache_dir is None:
+        return None
+    key = {
+        "version": CACHE_VERSION,
+        "kind": "transitions",
+        "dataset": cfg.dataset.name,
+        "mp": cfg.mp.name,
+        "n_basis": cfg.mp.n_basis,
+        "phase": cfg.phase.name,
+        "env": OmegaConf.to_container(cfg.env.overrides, resolve=True),
+        "scenes": [seed, cfg.planner_data.scenes, cfg.eval.max_episode_steps],
+        "planner": dataclasses.asdict(PlannerConfig.from_config(cfg)),
+    }
+    digest = hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:16]
+    return Path(cfg.plan_cache_dir) / f"transitions-{digest}.pt"
+
+
+@torch.no_grad()
+def planner_transitions(cfg: DictConfig, *, seed: int) -> TensorDict:
+    """The planner's transitions on ``cfg.planner_data.scenes`` scenes drawn from ``seed``, batch ``[T]``.
+
+    One episode per scene, played to its end (at most ``eval.max_episode_steps`` macro steps), keys
+    :data:`SAC_KEYS` plus ``("next", "success")``; cached under ``plan_cache_dir``.
+    """
+    path = _cache_path(cfg, seed)
+    if path is not None and path.is_file():
+        saved = torch.load(path, weights_only=True)
+        return TensorDict(saved["data"], batch_size=[saved["length"]])
+    scenes = cfg.planner_data.scenes
+    env = make_env(cfg, num_envs=scenes, seed=seed)
+    policy = PlannerPolicy(env, PlannerConfig.from_config(cfg), first_episode_only=True)
+    env.set_seed(seed)
+    state = env.reset()
+    running = torch.ones(scenes, dtype=torch.bool, device=env.device)
+    steps = []
+    for _ in range(cfg.eval.max_episode_steps):
+        transition, state = env.step_and_maybe_reset(policy(state))
+        steps.append(transition[running].select(*SAC_KEYS, ("next", "success")).cpu())
+        running &= ~transition["next", "done"].reshape(-1)
+        if not bool(running.any()):
+            break
+    env.close()
+    data = torch.cat(steps)
+    if path is not None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        partial = path.with_suffix(f".{time.time_ns()}.tmp")
+        torch.save({"length": data.numel(), "data": data.to_dict()}, partial)
+        partial.replace(path)
+    return data
+
+
+def make_batch_sampler(cfg: DictConfig, replay_buffer: TensorDictReplayBuffer, device: torch.device):
+    """``sample() -> TensorDict [optim.batch_size]``: the online buffer alone, or mixed with planner data.
+
+    With ``planner_data.scenes > 0`` the last rows of every batch (:func:`trainers.factory.batch_split`) come
+    from the planner's transitions (they are the rows :func:`trainers.factory.make_update` clones behaviour on).
+
+    Returns
+    -------
+    sample : callable
+    planner_rows : int
+        How many rows of each batch are planner data.
+    """
+    online_rows, planner_rows = batch_split(cfg)
+    if planner_rows == 0:
+        return (lambda: replay_buffer.sample().to(device)), 0
+    data = planner_transitions(cfg, seed=cfg.seed + cfg.planner_data.seed_offset)
+    planner_buffer = TensorDictReplayBuffer(
+        storage=LazyTensorStorage(data.numel(), device=device), batch_size=planner_rows
+    )
+    planner_buffer.extend(data.select(*SAC_KEYS).to(device))
+
+    def sample() -> TensorDictBase:
+        planner = planner_buffer.sample().select(*SAC_KEYS)
+        if online_rows == 0:
+            return planner
+        return torch.cat([replay_buffer.sample().select(*SAC_KEYS).to(device), planner])
+
+    return sample, planner_rows
