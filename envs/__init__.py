@@ -6,8 +6,26 @@
 """
 
 from envs.gym import ENV_ID, ViaPointGymEnv, register
-from envs.viapoint import OBSERVATION_LAYOUT, ViaPointConfig, ViaPointEnv, make_env
+from envs.viapoint import (
+    OBSERVATION_LAYOUT,
+    PATH_KEYS,
+    SCENE_KEYS,
+    TERM_KEYS,
+    ViaPointConfig,
+    ViaPointEnv,
+    make_env,
+)
 
 register()
 
-__all__ = ["ENV_ID", "OBSERVATION_LAYOUT", "ViaPointConfig", "ViaPointEnv", "ViaPointGymEnv", "make_env"]
+__all__ = [
+    "ENV_ID",
+    "OBSERVATION_LAYOUT",
+    "PATH_KEYS",
+    "SCENE_KEYS",
+    "TERM_KEYS",
+    "ViaPointConfig",
+    "ViaPointEnv",
+    "ViaPointGymEnv",
+    "make_env",
+]

@@ -139,6 +139,13 @@ def test_run_directories_are_named_after_the_cell_and_resume_reuses_its_own():
         (["seed=-1"], r"seed"),
         (["+env.overrides.k_nope=1"], r"env\.overrides: unknown ViaPointConfig field\(s\) \['k_nope'\]"),
         (["+env.overrides.k_col=-inf"], r"env\.overrides: k_col must be a finite number"),
+        (["eval.test_episodes=0"], r"eval\.test_episodes"),
+        (["eval.test_seed=-1"], r"eval\.test_seed"),
+        (["planner.candidates=0"], r"planner\.candidates \(0\) must be an integer >= 1"),
+        (["planner.elites=200"], r"planner\.elites \(200\) must be <= planner\.candidates \(128\)"),
+        (["+planner.horizn=3"], r"unknown planner field\(s\) \['horizn'\]"),
+        (["planner_data.ratio=1.5"], r"planner_data\.ratio"),
+        (["planner_data.bc_weight=-1"], r"planner_data\.bc_weight"),
     ],
 )
 def test_bad_values_fail_naming_the_field(overrides, field):

@@ -7,8 +7,21 @@ from tensordict import TensorDict
 from trainers.episodes import EPISODE_FIELDS, EpisodeTracker, episode_metrics, summarize
 
 
-def transition(reward, r_sim, done, n_via, success=None, collision=None) -> TensorDict:
-    """One step of 2 environments, the ``("next", ...)`` entries the tracker reads, ``[2, 1]`` each."""
+def transition(
+    reward,
+    r_sim,
+    done,
+    n_via,
+    success=None,
+    collision=None,
+    path_inside=None,
+    path_mahalanobis=None,
+    points=None,
+) -> TensorDict:
+    """One step of 2 environments, the ``("next", ...)`` entries the tracker reads, ``[2, 1]`` each.
+
+    The path defaults: all 16 sample points executed, inside the band, at Mahalanobis distance 0.5.
+    """
     n = len(reward)
 
     def column(values, dtype=torch.float32):
@@ -24,6 +37,9 @@ def transition(reward, r_sim, done, n_via, success=None, collision=None) -> Tens
         "success": column(success or [False] * n, torch.bool),
         "collision": column(collision or [False] * n, torch.bool),
         "n_via": column(n_via, torch.int64),
+        "path_inside": column(path_inside or [1.0] * n),
+        "path_mahalanobis": column(path_mahalanobis or [0.5] * n),
+        "path_points": column(points or [16.0] * n),
     }
     return TensorDict({"next": TensorDict(nxt, [n])}, [n])
 
@@ -60,5 +76,37 @@ def test_summaries_and_logged_metrics_cover_every_field():
     assert summary["via_inside"] == pytest.approx((0.5, 0.5))
     metrics = episode_metrics("eval", episodes)
     assert metrics["eval/via_inside"] == pytest.approx(0.5)
+    assert metrics["eval/path_inside"] == pytest.approx(1.0) and metrics["eval/unfinished_rate"] == 0.0
     assert metrics["eval/success_rate"] == pytest.approx(0.5) and metrics["eval/episodes"] == 2.0
     assert episode_metrics("eval", {name: torch.zeros(0) for name in episodes}) == {}
+
+
+def test_path_similarity_is_averaged_over_every_executed_path_point():
+    tracker = EpisodeTracker(2)
+    # env 0: 16 points all inside at distance 1, then 4 points (a collision) none inside at distance 6
+    tracker.update(transition([0.0, 0.0], [0.5, 0.5], [False, False], [1, 1], path_mahalanobis=[1.0, 1.0]))
+    done = tracker.update(
+        transition(
+            [0.0, 0.0],
+            [0.5, 0.5],
+            [True, False],
+            [2, 2],
+            collision=[True, False],
+            path_inside=[0.0, 0.5],
+            path_mahalanobis=[6.0, 2.0],
+            points=[4.0, 16.0],
+        )
+    )
+    torch.testing.assert_close(done["path_inside"], torch.tensor([16.0 / 20.0]))
+    torch.testing.assert_close(done["path_mahalanobis"], torch.tensor([(16.0 * 1.0 + 4.0 * 6.0) / 20.0]))
+    assert done["unfinished"].tolist() == [0.0] and done["collision"].tolist() == [1.0]
+    # env 1 is still running: cut off now, it is a failure with the path so far (32 points, 24 inside)
+    cut = tracker.unfinished(torch.tensor([False, True]))
+    assert set(cut) == {*EPISODE_FIELDS, "env", "ordinal"}
+    assert cut["env"].tolist() == [1] and cut["ordinal"].tolist() == [0]
+    assert cut["unfinished"].tolist() == [1.0] and cut["success"].tolist() == [0.0]
+    assert cut["collision"].tolist() == [0.0] and cut["episode_length"].tolist() == [2.0]
+    torch.testing.assert_close(cut["path_inside"], torch.tensor([24.0 / 32.0]))
+    torch.testing.assert_close(cut["path_mahalanobis"], torch.tensor([1.5]))
+    torch.testing.assert_close(cut["episode_return"], torch.tensor([0.0]))
+    torch.testing.assert_close(cut["via_inside"], torch.tensor([1.0]))

@@ -11,12 +11,32 @@ from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
 from trainers.config import CONFIG_DIR, RUN_CONFIG
-from trainers.evaluate import SUMMARY_CSV, SUMMARY_MD, TEST_CSV, TEST_MD, TEST_ROWS, aggregate_sweep, main
+from trainers.evaluate import (
+    EXTRA_ROWS,
+    GAP_ROWS,
+    SUMMARY_CSV,
+    SUMMARY_MD,
+    TEST_CSV,
+    TEST_MD,
+    TEST_ROWS,
+    aggregate_sweep,
+    main,
+)
 from trainers.train import train
 
 ROOT = Path(__file__).resolve().parent.parent
 #: the rows of Tables 4.1-4.4, in the thesis's order
 THESIS_ROWS = ["r", "r_sim", "r_speed", "r_goal", "r_col", "success rate", "number of via points"]
+#: the rows after the thesis's: via points and paths against the demonstrations, cut-off episodes, the planner
+NEW_ROWS = [
+    "via points inside",
+    "path inside band",
+    "path Mahalanobis",
+    "unfinished",
+    "planner r",
+    "gap to planner",
+    "within 0.1 of planner",
+]
 
 
 @pytest.fixture(scope="module")
@@ -35,6 +55,13 @@ def trained_run(tmp_path_factory) -> Path:
         "checkpoint.interval": 20,
         "eval.interval": 0,
         "eval.test_at_end": "false",
+        "eval.test_episodes": 4,
+        "planner.candidates": 16,
+        "planner.iterations": 2,
+        "planner.replan_iterations": 1,
+        "planner.elites": 4,
+        "planner.kept_elites": 1,
+        "plan_cache_dir": tmp_path_factory.mktemp("plans"),
     }
     with initialize_config_dir(config_dir=CONFIG_DIR, version_base=None):
         cfg = compose("train", overrides=[f"{key}={value}" for key, value in tiny.items()])
@@ -50,28 +77,68 @@ def read_table(path: Path) -> dict[str, dict[str, str]]:
 
 def test_the_table_rows_are_the_thesis_rows():
     assert list(TEST_ROWS) == THESIS_ROWS
+    assert [*EXTRA_ROWS, *GAP_ROWS] == NEW_ROWS
 
 
 def test_evaluate_cli_writes_the_test_table_deterministically(trained_run):
-    command = [sys.executable, "-m", "trainers.evaluate", f"run={trained_run}", "steps=40"]
-    result = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=120)
+    # episodes= replaces the run's eval.test_episodes (4): 6 scenes of eval.test_seed, one episode each
+    command = [sys.executable, "-m", "trainers.evaluate", f"run={trained_run}", "episodes=6"]
+    result = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=180)
     assert result.returncode == 0, result.stderr[-3000:]
     table = read_table(trained_run / TEST_CSV)
-    assert list(table) == [*THESIS_ROWS, "via points inside"]
-    assert 0.0 <= float(table["via points inside"]["mean"]) <= 1.0
-    episodes = int(table["r"]["episodes"])
-    assert episodes >= 1
-    assert 0.0 <= float(table["success rate"]["mean"]) <= 1.0
-    assert float(table["number of via points"]["mean"]) >= 1.0
-    assert float(table["r_col"]["mean"]) <= 0.0
+    assert list(table) == [*THESIS_ROWS, *NEW_ROWS]
+    assert {row["episodes"] for row in table.values()} == {"6"}
+    mean = {label: float(row["mean"]) for label, row in table.items()}
+    for share in (
+        "via points inside",
+        "path inside band",
+        "unfinished",
+        "success rate",
+        "within 0.1 of planner",
+    ):
+        assert 0.0 <= mean[share] <= 1.0, share
+    assert mean["path Mahalanobis"] >= 0.0
+    assert mean["number of via points"] >= 1.0
+    assert mean["r_col"] <= 0.0
+    # the gap is per scene, so its mean is the difference of the means
+    assert mean["gap to planner"] == pytest.approx(mean["r"] - mean["planner r"], abs=1e-9)
     markdown = (trained_run / TEST_MD).read_text()
-    assert all(f"| {row} |" in markdown for row in THESIS_ROWS)
-    assert f"{episodes} episodes in 40 deterministic macro steps" in markdown
+    assert all(f"| {row} |" in markdown for row in [*THESIS_ROWS, *NEW_ROWS])
+    cfg = OmegaConf.load(trained_run / RUN_CONFIG)
+    assert f"6 deterministic episodes on the scenes of seed {cfg.eval.test_seed}" in markdown
     assert markdown in result.stdout
-    # fixed seed: the same policy gives the same table
+    # fixed scenes: the same policy gives the same table, the planner's rows from its cache
+    plans = sorted(Path(cfg.plan_cache_dir).glob("*.pt"))
+    assert len(plans) == 1
     first = (trained_run / TEST_CSV).read_text()
-    main([f"run={trained_run}", "steps=40"])
+    main([f"run={trained_run}", "episodes=6"])
     assert (trained_run / TEST_CSV).read_text() == first
+    assert sorted(Path(cfg.plan_cache_dir).glob("*.pt")) == plans
+    # planner=false leaves the planner's rows out and the others as they were
+    main([f"run={trained_run}", "episodes=6", "planner=false"])
+    without = read_table(trained_run / TEST_CSV)
+    assert list(without) == [*THESIS_ROWS, *EXTRA_ROWS]
+    assert all(without[label] == table[label] for label in without)
+
+
+def test_a_run_saved_before_the_scene_protocol_is_tested_with_todays_defaults(trained_run, tmp_path):
+    """A config with ``eval.test_steps``/``eval.test_envs`` and no ``planner``: the test still runs."""
+    run = tmp_path / "old"
+    run.mkdir()
+    shutil.copy(trained_run / "checkpoint.pt", run)
+    cfg = OmegaConf.load(trained_run / RUN_CONFIG)
+    for key in ("test_episodes", "test_seed"):
+        cfg.eval.pop(key)
+    cfg.eval.test_steps, cfg.eval.test_envs = 1000, 10
+    for key in ("planner", "planner_data", "plan_cache_dir"):
+        cfg.pop(key)
+    OmegaConf.save(cfg, run / RUN_CONFIG)
+    main([f"run={run}", "episodes=3", "planner=false"])
+    table = read_table(run / TEST_CSV)
+    assert list(table) == [*THESIS_ROWS, *EXTRA_ROWS]
+    assert {row["episodes"] for row in table.values()} == {"3"}
+    defaults = OmegaConf.load(Path(CONFIG_DIR) / "train.yaml")
+    assert f"on the scenes of seed {defaults.eval.test_seed}" in (run / TEST_MD).read_text()
 
 
 def test_sweep_aggregate_is_laid_out_like_the_thesis_tables(trained_run, tmp_path):
@@ -88,7 +155,9 @@ def test_sweep_aggregate_is_laid_out_like_the_thesis_tables(trained_run, tmp_pat
                 OmegaConf.save(cfg, run / RUN_CONFIG)
                 # r = 1 + 2 * seed (+ 10 for VMP): mean over seeds 2 (12), std 1
                 value = 1 + 2 * seed + (10 if mp == "vmp" else 0)
-                rows = "".join(f"{label},{value},0.5,7\n" for label in THESIS_ROWS)
+                # VMP ReLU's tables have today's rows; the others' predate the rows after the thesis's
+                labels = [*THESIS_ROWS, *NEW_ROWS] if (mp, phase) == ("vmp", "relu") else THESIS_ROWS
+                rows = "".join(f"{label},{value},0.5,7\n" for label in labels)
                 (run / TEST_CSV).write_text("metric,mean,std,episodes\n" + rows)
                 if mp == "vmp" and phase == "relu":  # the trainer's cumulative wall clock, last row counts
                     log = run / "logs" / "scalars" / "train"
@@ -100,7 +169,7 @@ def test_sweep_aggregate_is_laid_out_like_the_thesis_tables(trained_run, tmp_pat
     assert header == "| metric | ProMP linear | VMP linear | ProMP ReLU | VMP ReLU |"
     assert [row.split(" | ")[0].strip("| ") for row in rows] == [
         *THESIS_ROWS,
-        "via points inside",
+        *NEW_ROWS,
         "env steps",
         "wall-clock (min)",
     ]
@@ -108,10 +177,12 @@ def test_sweep_aggregate_is_laid_out_like_the_thesis_tables(trained_run, tmp_pat
     # what the runs cost: their budget, and minutes where the run logged its wall clock (2 and 3 min)
     assert rows[-2] == f"| env steps | {' | '.join(['40'] * 4)} |"
     assert rows[-1] == "| wall-clock (min) | n/a | n/a | n/a | 2.50 ± 0.50 |"
-    assert rows[-3] == "| via points inside | n/a | n/a | n/a | n/a |"  # these test.csv files predate the row
+    # rows an older test.csv lacks are n/a
+    for label, row in zip(NEW_ROWS, rows[len(THESIS_ROWS) : -2]):
+        assert row == f"| {label} | n/a | n/a | n/a | 12.00 ± 1.00 |"
     with open(sweep / SUMMARY_CSV, newline="") as file:
         summary = list(csv.DictReader(file))
-    assert len(summary) == 4 * (len(THESIS_ROWS) + 3)
+    assert len(summary) == 4 * (len(THESIS_ROWS) + len(NEW_ROWS) + 2)
     assert {row["seeds"] for row in summary} == {"2"}
 
 
@@ -122,7 +193,11 @@ def test_evaluate_refuses_bad_arguments(trained_run, tmp_path):
         main([f"run={tmp_path}", f"sweep={tmp_path}"])
     with pytest.raises(SystemExit, match="Key 'runs' not in 'EvaluateArgs'"):
         main(["runs=x"])
-    with pytest.raises(ValueError, match=r"eval\.test_steps \(3\) must be an integer >= 10"):
-        main([f"run={trained_run}", "steps=3"])  # fewer steps than test environments
+    with pytest.raises(SystemExit, match=r"episodes \(0\) must be a positive integer"):
+        main([f"run={trained_run}", "episodes=0"])
+    with pytest.raises(SystemExit, match="Key 'steps' not in 'EvaluateArgs'"):
+        main([f"run={trained_run}", "steps=40"])  # the old protocol's key
+    with pytest.raises(ValueError, match=r"eval\.test_seed \(-1\) must be an integer >= 0"):
+        main([f"run={trained_run}", "seed=-1"])
     with pytest.raises(FileNotFoundError, match="not a training run directory"):
         main([f"run={tmp_path}"])

@@ -23,7 +23,8 @@ from omegaconf import OmegaConf
 
 from trainers import checkpoint as ckpt
 from trainers.config import CONFIG_DIR
-from trainers.evaluate import EXTRA_ROWS, TEST_ROWS
+from trainers.evaluate import EXTRA_ROWS, GAP_ROWS, TEST_ROWS
+from trainers.factory import LOSS_KEYS
 from trainers.train import train
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -42,8 +43,14 @@ TINY = {
     "eval.interval": 60,
     "eval.episodes": 4,
     "eval.max_episode_steps": 10,
-    "eval.test_steps": 20,
-    "eval.test_envs": 4,
+    "eval.test_episodes": 4,
+    # the reference planner of the test's gap rows, shrunk; its cache goes under tmp_path where a test plans
+    "planner.candidates": 16,
+    "planner.iterations": 2,
+    "planner.replan_iterations": 1,
+    "planner.elites": 4,
+    "planner.kept_elites": 1,
+    "plan_cache_dir": "null",
 }
 
 
@@ -60,7 +67,9 @@ def tiny_preset(tmp_path_factory) -> str:
     root = tmp_path_factory.mktemp("configs")
     (root / "preset").mkdir()
     settings = OmegaConf.to_yaml(
-        OmegaConf.from_dotlist([o for o in overrides() if not o.startswith("dataset=")])
+        OmegaConf.from_dotlist(
+            [o for o in overrides(plan_cache_dir=root / "plans") if not o.startswith("dataset=")]
+        )
     )
     defaults = f"defaults:\n  - override /dataset: {TINY['dataset']}\n"
     (root / "preset" / "tiny.yaml").write_text(f"# @package _global_\n{defaults}{settings}")
@@ -138,7 +147,8 @@ def test_cli_sweep_trains_every_mp_phase_cell_and_logs_the_documented_metrics(tm
             if phase == "linear":  # the linear phase ignores the speed action: no speed penalty, ever
                 assert all(v == 0.0 for _, v in read_csv(scalars / "eval" / "r_speed.csv"))
             table = (run / "test.csv").read_text().splitlines()
-            assert [row.split(",")[0] for row in table[1:]] == [*TEST_ROWS, *EXTRA_ROWS]
+            assert [row.split(",")[0] for row in table[1:]] == [*TEST_ROWS, *EXTRA_ROWS, *GAP_ROWS]
+            assert {row.split(",")[-1] for row in table[1:]} == {"4"}  # eval.test_episodes scenes, one each
 
 
 @pytest.mark.parametrize(
@@ -210,7 +220,7 @@ def test_resume_after_sigkill_logs_every_step_exactly_once_and_ends_at_the_budge
 
 
 # -- reproducibility and checkpoints -------------------------------------------------------------------------
-LOSSES = ("loss_actor", "loss_qvalue", "loss_alpha", "alpha", "entropy")
+LOSSES = ("loss_actor", "loss_qvalue", "loss_alpha", "alpha", "entropy", "loss_bc")
 
 
 def first_losses(run: Path) -> list[float]:
@@ -221,8 +231,10 @@ def test_same_seed_gives_the_same_first_losses_and_another_seed_does_not(tmp_pat
     quick = {"collector.total_frames": 40, "eval.interval": 0, "eval.test_at_end": "false"}
     for name, seed in (("a", 0), ("b", 0), ("c", 1)):
         train(compose_tiny(seed=seed, **quick), tmp_path / name)
+    assert LOSSES == LOSS_KEYS  # every value a gradient step reports is logged
     assert first_losses(tmp_path / "a") == first_losses(tmp_path / "b")
     assert first_losses(tmp_path / "a") != first_losses(tmp_path / "c")
+    assert first_losses(tmp_path / "a")[-1] == 0.0  # no planner data, no behaviour cloning
 
 
 def test_memmap_replay_buffer_is_checkpointed_and_resumed(tmp_path):
@@ -279,13 +291,15 @@ def test_truncate_csv_drops_rows_after_the_checkpoint_and_torn_lines(tmp_path):
 
 def test_a_run_continued_to_a_larger_budget_is_tested_again_at_its_new_end(tmp_path):
     run = tmp_path / "run"
-    quick = {"eval.interval": 0, "checkpoint.interval": 40}
+    quick = {"eval.interval": 0, "checkpoint.interval": 40, "plan_cache_dir": tmp_path / "plans"}
     train(compose_tiny(**quick, **{"collector.total_frames": 40}), run)
     assert ckpt.load_checkpoint(run / ckpt.CHECKPOINT)["tested"]
     episodes = train(compose_tiny(**quick, **{"collector.total_frames": 80}), run)
     assert episodes is not None  # the test ran again, at step 80
     assert read_csv(run / "logs/scalars/test/success_rate.csv")[-1][0] == 80
     assert [step for step, _ in read_csv(run / "logs/scalars/test/success_rate.csv")] == [40, 80]
+    assert episodes["episode_return"].numel() == 4  # eval.test_episodes scenes, one episode each
+    assert len(list((tmp_path / "plans").glob("*.pt"))) == 1  # the planner's r: planned once, then cached
     # and a finished run resumed at the same budget is not tested twice
     assert train(compose_tiny(**quick, **{"collector.total_frames": 80}), run) is None
     assert [step for step, _ in read_csv(run / "logs/scalars/test/success_rate.csv")] == [40, 80]

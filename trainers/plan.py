@@ -75,11 +75,11 @@ class PlannerConfig:
     seed: int = 0
 
     def __post_init__(self):
-        for name in ("candidates", "iterations", "horizon", "elites"):
+        for name in ("candidates", "iterations", "replan_iterations", "horizon", "elites"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise ValueError(f"planner.{name} ({value!r}) must be an integer >= 1")
-        for name in ("replan_iterations", "kept_elites", "seed"):
+        for name in ("kept_elites", "seed"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 0:
                 raise ValueError(f"planner.{name} ({value!r}) must be an integer >= 0")
@@ -155,7 +155,9 @@ def plan(
     best = mean.clamp(-1.0, 1.0)
     best_return = torch.full((s,), -math.inf, dtype=dtype, device=device)
     kept = None
-    for _ in range(max(iterations, 1)):
+    if isinstance(iterations, bool) or not isinstance(iterations, int) or iterations < 1:
+        raise ValueError(f"iterations ({iterations!r}) must be an integer >= 1")
+    for _ in range(iterations):
         noise = torch.randn(c, h, 4, generator=generator, dtype=dtype, device=device)
         candidates = (mean[:, None] + std[:, None] * noise).clamp(-1.0, 1.0)  # [S, C, H, 4]
         candidates[:, 0] = mean.clamp(-1.0, 1.0)
@@ -206,15 +208,20 @@ class PlannerPolicy:
             due = fresh | (self.cursor >= self.config.horizon)
         rows = (due & ~self.retired).nonzero().reshape(-1)
         if rows.numel():
-            state = self.env.get_state()[rows]
-            # warm start: the rest of the current plan, then the nominal motion; fresh episodes start cold
-            shifted = torch.cat([self.plans[:, 1:], torch.zeros_like(self.plans[:, :1])], 1)[rows]
+            # warm start: the rest of the current plan, then the nominal motion; fresh episodes start cold.
+            # Warm and cold rows are planned apart so that a scene's plan never depends on its batch.
+            shifted = torch.cat([self.plans[:, 1:], torch.zeros_like(self.plans[:, :1])], 1)
             warm = ~fresh[rows] & self.config.receding  # an exhausted open-loop plan has nothing to shift
-            init = torch.where(warm[:, None, None], shifted, torch.zeros_like(shifted))
-            iterations = self.config.iterations
-            if self.config.receding and bool(warm.all()):
-                iterations = self.config.replan_iterations
-            self.plans[rows], _ = plan(self.env, state, self.config, init=init, iterations=iterations)
+            state = self.env.get_state()
+            for group, init, iterations in (
+                (rows[~warm], None, self.config.iterations),
+                (rows[warm], shifted, self.config.replan_iterations),
+            ):
+                if group.numel():
+                    start = None if init is None else init[group]
+                    self.plans[group], _ = plan(
+                        self.env, state[group], self.config, init=start, iterations=iterations
+                    )
             self.cursor[rows] = 0
         index = torch.arange(len(n_via), device=n_via.device)
         action = self.plans[index, self.cursor.clamp_max(self.config.horizon - 1)]
@@ -257,7 +264,7 @@ def planner_test(cfg: DictConfig, *, cache_dir: str | Path | None = None) -> dic
         A training config (a run's saved one will do): the cell, ``eval.test_*`` and ``planner``.
     cache_dir : path, optional
         Where plans are cached (``<key>.pt``, one per cell, scene seed and planner setting); default
-        ``planner.cache_dir`` of ``cfg``, or no cache when that is null.
+        ``plan_cache_dir`` of ``cfg`` (null there: no cache).
 
     Returns
     -------
