@@ -25,6 +25,7 @@ env:
 network:
   hidden_sizes: [256, 256]  # actor and each Q network (stable-baselines3's SAC default, used by the thesis)
   activation: relu          # relu | tanh | elu
+  critic_layer_norm: false  # LayerNorm after every hidden layer of the Q networks (RLPD); equal widths only
   scale_lb: 1.0e-4          # lower bound of the policy's std before tanh, keeps log-probabilities finite
 
 optim:
@@ -33,7 +34,8 @@ optim:
   utd_ratio: 1.0   # gradient steps per collected transition (Table A.1: train freq 1, gradient steps 1)
 
 loss:
-  gamma: 0.99            # discount per macro step (Table A.1)
+  gamma: 0.99            # discount per macro step (Table A.1), or per demonstration duration (discount: time)
+  discount: step         # step: gamma per macro step, as the thesis trains | time: gamma^dt, the semi-MDP discount
   tau: 0.005             # targets <- (1 - tau) targets + tau online, every gradient step (Table A.1)
   alpha_init: 1.0        # initial entropy coefficient, tuned automatically from there (Table A.1)
   target_entropy: 0.25   # 1 / dim(action) (Table A.1); "auto": TorchRL's -dim(action), see the note below

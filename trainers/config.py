@@ -89,6 +89,13 @@ def validate_config(cfg: DictConfig) -> None:
     ):
         _fail("network.hidden_sizes", list(cfg.network.hidden_sizes), "a non-empty list of positive integers")
     _check_choice(cfg, "network.activation", ACTIVATIONS)
+    if (
+        OmegaConf.select(cfg, "network.critic_layer_norm", default=False)
+        and len(set(cfg.network.hidden_sizes)) > 1
+    ):
+        _fail(
+            "network.hidden_sizes", list(cfg.network.hidden_sizes), "of equal widths with critic_layer_norm"
+        )
     if not cfg.network.scale_lb > 0:
         _fail("network.scale_lb", cfg.network.scale_lb, "> 0")
 
@@ -107,6 +114,8 @@ def validate_config(cfg: DictConfig) -> None:
     if cfg.loss.target_entropy != "auto" and not isinstance(cfg.loss.target_entropy, (int, float)):
         _fail("loss.target_entropy", cfg.loss.target_entropy, 'a number or "auto"')
     _check_choice(cfg, "loss.loss_function", LOSS_FUNCTIONS)
+    if "discount" in cfg.loss:
+        _check_choice(cfg, "loss.discount", ("step", "time"))
     _check_int(cfg, "loss.num_qvalue_nets", 1)
 
     _check_int(cfg, "collector.total_frames", 1)

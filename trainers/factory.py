@@ -60,12 +60,18 @@ def make_env(cfg: DictConfig, *, num_envs: int, seed: int) -> EnvBase:
     )
 
 
-def _mlp(cfg: DictConfig, in_features: int, out_features: int, device: torch.device) -> MLP:
+def _mlp(
+    cfg: DictConfig, in_features: int, out_features: int, device: torch.device, *, critic: bool = False
+) -> MLP:
+    # LayerNorm in the critic keeps Q bounded under many gradient steps per transition (RLPD)
+    layer_norm = critic and OmegaConf.select(cfg, "network.critic_layer_norm", default=False)
     return MLP(
         in_features=in_features,
         out_features=out_features,
         num_cells=list(cfg.network.hidden_sizes),
         activation_class=ACTIVATIONS[cfg.network.activation],
+        norm_class=nn.LayerNorm if layer_norm else None,
+        norm_kwargs={"normalized_shape": cfg.network.hidden_sizes[0]} if layer_norm else None,
         device=device,
     )
 
@@ -99,7 +105,9 @@ def make_critic(cfg: DictConfig, env: EnvBase, device: torch.device) -> ValueOpe
     """One Q network: (observation, action) -> ``"state_action_value"`` ``[*B, 1]``; SACLoss clones it per Q."""
     obs_dim = env.observation_spec["observation"].shape[-1]
     act_dim = env.action_spec_unbatched.shape[-1]
-    return ValueOperator(_mlp(cfg, obs_dim + act_dim, 1, device), in_keys=["observation", "action"])
+    return ValueOperator(
+        _mlp(cfg, obs_dim + act_dim, 1, device, critic=True), in_keys=["observation", "action"]
+    )
 
 
 def make_sac_agent(
@@ -129,16 +137,21 @@ def make_loss(
         delay_qvalue=True,
     )
     loss.make_value_estimator(gamma=cfg.loss.gamma)
+    if OmegaConf.select(cfg, "loss.discount", default="step") == "time":
+        # the semi-MDP discount gamma^dt: TorchRL's TD(0) raises gamma to the power of this key per transition
+        loss.value_estimator.set_keys(steps_to_next_obs=("next", "dt"))
     return loss, SoftUpdate(loss, tau=cfg.loss.tau)
 
 
 def make_optimizer(cfg: DictConfig, loss: SACLoss) -> torch.optim.Optimizer:
     """One Adam over actor, critics and log-alpha, all at ``optim.lr`` (as stable-baselines3 does)."""
     lr = cfg.optim.lr
+    # fused: one kernel per parameter group instead of a handful of ops per tensor (the networks are small, so
+    # per-op overhead dominates an update; same arithmetic up to float rounding)
     return group_optimizers(
-        torch.optim.Adam(loss.actor_network_params.flatten_keys().values(), lr=lr),
-        torch.optim.Adam(loss.qvalue_network_params.flatten_keys().values(), lr=lr),
-        torch.optim.Adam([loss.log_alpha], lr=lr),
+        torch.optim.Adam(loss.actor_network_params.flatten_keys().values(), lr=lr, fused=True),
+        torch.optim.Adam(loss.qvalue_network_params.flatten_keys().values(), lr=lr, fused=True),
+        torch.optim.Adam([loss.log_alpha], lr=lr, fused=True),
     )
 
 
