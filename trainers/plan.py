@@ -193,15 +193,15 @@ class PlannerPolicy:
         self.plans = torch.zeros(n, config.horizon, 4, dtype=env.mp.dtype, device=env.device)
         self.cursor = torch.zeros(n, dtype=torch.long, device=env.device)  # next action of each plan
         self.retired = torch.zeros(n, dtype=torch.bool, device=env.device)  # first episode over
-        self.started = torch.zeros(n, dtype=torch.bool, device=env.device)
+        self.called = False
 
     def __call__(self, tensordict: TensorDictBase) -> TensorDictBase:
         n_via = tensordict.get("n_via").reshape(-1).to(self.env.device)
         fresh = n_via == 0
-        if self.first_episode_only:
-            self.retired |= fresh & self.started
+        if self.first_episode_only and self.called:
+            self.retired |= fresh  # a fresh episode after the first call: that environment was reset
             self.plans[self.retired] = 0.0
-        self.started |= True
+        self.called = True
         if self.config.receding:
             due = torch.ones_like(fresh)
         else:
