@@ -235,6 +235,15 @@ class VMP:
             With ``inside`` (*B,) and ``via_d2`` (*B, n_via) set.
         """
         z_via, y_via, cov_via = self.shape._via(z_via, y_via, cov_via)
+        # via points that share a phase: the newest (the last) wins, in both branches
+        n_via = z_via.shape[-1]
+        if n_via > 1:
+            same = z_via[..., :, None] == z_via[..., None, :]  # [*B, V, V]
+            newest = torch.where(same, torch.arange(n_via, device=z_via.device), -1).amax(-1)  # [*B, V]
+            y_via = torch.gather(y_via, -2, newest[..., None].expand(*newest.shape, y_via.shape[-1]))
+            if cov_via is not None:
+                index = newest[..., None, None].expand(*newest.shape, *cov_via.shape[-2:])
+                cov_via = torch.gather(cov_via.expand(*newest.shape, *cov_via.shape[-2:]), -3, index)
         terms = self.shape._gain_terms(z_via)
         f_mean = terms.via_mean()  # [*B, V, D]
         h_via = _interp(self.knot_z, self.knot_y, z_via)
@@ -277,9 +286,16 @@ def _interp_t(knot_z: torch.Tensor, knot_y: torch.Tensor, z: torch.Tensor, base=
         x.requires_grad for x in (knot_z, knot_y, z, base) if x is not None
     )
     if grad:
-        ramp = (ramp * inv).clamp(0.0, 1.0)
+        x = ramp * inv
+        # One-sided derivatives at the knots: clamp passes gradient on [0, 1], so at a knot both the segment
+        # that ends there (x = 1) and the one that starts there (x = 0) would count. A ramp passes gradient
+        # on (0, 1] only, so a knot takes the slope of the segment that ends there (the left derivative: the
+        # environment decodes a segment up to its via point), and z = 0 that of the first segment.
+        starts_here = x == 0
+        starts_here[..., 1:, :] = False
+        x = torch.where((x > 0) | starts_here, x, x.detach())
         base = start if base is None else base + start
-        return base + steps @ ramp
+        return base + steps @ x.clamp(0.0, 1.0)
     # Without autograd, work in place: at thousands of trajectories every fresh [B, D, n_z] buffer is
     # megabytes of new pages the kernel has to fault in, which costs more than the arithmetic.
     ramp.mul_(inv).clamp_(0.0, 1.0)
@@ -300,27 +316,29 @@ def _interp(knot_z: torch.Tensor, knot_y: torch.Tensor, z: torch.Tensor) -> torc
 
 
 def _merge_knots(knot_z, knot_y, z_via, y_via):
-    """Insert via knots into ``h``'s knots, keeping the goal knot last; the newest knot wins at equal phases."""
+    """Insert via knots into ``h``'s knots; at equal phases the newest knot wins.
+
+    Knots that share a phase (a via point at 0 or 1 and the start or goal, two via points at one phase, chained
+    conditioning) all take the value of the newest among them, so ``h`` passes through the newest via point
+    at that phase and has no step there.
+    """
     batch = torch.broadcast_shapes(knot_z.shape[:-1], knot_y.shape[:-2], z_via.shape[:-1], y_via.shape[:-2])
     d = knot_y.shape[-1]
 
     def ex(x, tail):
         return x.expand(*batch, *x.shape[x.dim() - tail :])
 
-    kz, ky, vz, vy = ex(knot_z, 1), ex(knot_y, 2), ex(z_via, 1), ex(y_via, 2)
-    # order [existing knots but the goal, new vias, goal]: a stable sort keeps that order among equal phases
-    all_z = torch.cat([kz[..., :-1], vz, kz[..., -1:]], dim=-1)
-    all_y = torch.cat([ky[..., :-1, :], vy, ky[..., -1:, :]], dim=-2)
+    # order [existing knots, new vias in their order]: a stable sort keeps that age order among equal phases,
+    # so the newest knot of every group of equal phases comes last in it
+    all_z = torch.cat([ex(knot_z, 1), ex(z_via, 1)], dim=-1)
+    all_y = torch.cat([ex(knot_y, 2), ex(y_via, 2)], dim=-2)
     all_z, order = torch.sort(all_z, dim=-1, stable=True)
     all_y = torch.gather(all_y, -2, order.unsqueeze(-1).expand(*order.shape, d))
     m = all_z.shape[-1]
-    # a via point at phase 0 (1) replaces the start (goal): give the whole group the newest value
-    at0 = all_z <= 0
-    at1 = all_z >= 1
-    i0 = (at0.sum(-1, keepdim=True) - 1).clamp_min(0)  # last knot at 0: the newest
-    i1 = torch.where(at1.sum(-1, keepdim=True) >= 2, m - 2, m - 1)  # last non-goal knot at 1: the newest
-    y0 = torch.gather(all_y, -2, i0.unsqueeze(-1).expand(*i0.shape, d))
-    y1 = torch.gather(all_y, -2, i1.unsqueeze(-1).expand(*i1.shape, d))
-    all_y = torch.where(at0.unsqueeze(-1), y0, all_y)
-    all_y = torch.where(at1.unsqueeze(-1), y1, all_y)
-    return all_z, all_y
+    # the last index of each knot's group: where the next phase differs, then a reversed running minimum
+    index = torch.arange(m, device=all_z.device).expand_as(all_z)
+    ends = torch.cat(
+        [all_z[..., 1:] != all_z[..., :-1], torch.ones_like(all_z[..., :1], dtype=torch.bool)], -1
+    )
+    last = torch.where(ends, index, m).flip(-1).cummin(-1).values.flip(-1)
+    return all_z, torch.gather(all_y, -2, last.unsqueeze(-1).expand(*last.shape, d))

@@ -274,3 +274,63 @@ def test_to_and_repr(vmp):
     cond = moved.condition(torch.tensor([0.5]), torch.zeros(1, 2))
     assert cond.inside.dtype == torch.bool and cond.to(dtype=F64).inside.dtype == torch.bool
     assert "n_knots=3" in repr(cond)
+
+
+# -- derivatives at knots and the newest via point (issue 12) -------------------------------------------------
+def one_sided(fn, z, side, eps=1e-6):
+    """The left (side 0) or right (side 1) finite difference of ``fn`` (a scalar function of a phase) at ``z``."""
+    return (fn(z) - fn(z - eps)) / eps if side == 0 else (fn(z + eps) - fn(z)) / eps
+
+
+@pytest.mark.parametrize("d2", [0.5, 40.0], ids=["inside", "outside"])
+def test_derivative_at_a_via_phase_is_the_left_one_sided_one(vmp, d2):
+    """At a knot of h the derivative in phase is the slope of the segment that ends there (the left one);
+    between knots it is the ordinary one. Finite differences of 1e-6 in float64: agreement to 1e-4."""
+    z_via = torch.tensor([0.4], dtype=F64)
+    cond = vmp.condition(z_via, via_at(vmp, z_via, torch.tensor([d2])))
+
+    def mean_x(z):
+        return float(cond.mean(torch.tensor([z], dtype=F64))[0, 0])
+
+    for z, side in ((0.4, 0), (0.0, 1), (0.25, 0), (0.25, 1)):  # the knot, the start (right), and between
+        phase = torch.tensor([z], dtype=F64, requires_grad=True)
+        (grad,) = torch.autograd.grad(cond.mean(phase)[0, 0], phase)
+        expected = one_sided(mean_x, z, side)
+        assert abs(float(grad) - expected) < 1e-4 * max(1.0, abs(expected)), (z, float(grad), expected)
+    if d2 > 1:  # h bends at the via point: the two one-sided slopes differ, so the test above could fail
+        assert abs(one_sided(mean_x, 0.4, 0) - one_sided(mean_x, 0.4, 1)) > 0.1
+
+
+def test_jacobian_wrt_the_via_phase_on_a_grid_that_contains_it(vmp):
+    """d mean(grid) / d z_via, with the via phase itself on the grid, against one-sided differences of the via
+    phase. h depends on z - z_via, so the left derivative in z at the knot is the right one in z_via: moving
+    the via phase up leaves the grid point on the segment that ends at the via point."""
+    grid = torch.linspace(0.0, 1.0, 11, dtype=F64)  # holds 0.4
+    y_via = via_at(vmp, torch.tensor([0.4], dtype=F64), torch.tensor([40.0]))
+
+    def mean_at(z):
+        return vmp.condition(z, y_via).mean(grid)
+
+    z = torch.tensor([0.4], dtype=F64, requires_grad=True)
+    jac = torch.autograd.functional.jacobian(mean_at, z)[..., 0]  # [11, 2]
+    eps = 1e-7
+    right = (mean_at(z.detach() + eps) - mean_at(z.detach())) / eps
+    torch.testing.assert_close(jac, right, atol=1e-4, rtol=1e-4)
+    left = (mean_at(z.detach()) - mean_at(z.detach() - eps)) / eps
+    assert (left - right).abs().max() > 0.1  # a kink: the convention is what is tested
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, F64])
+@pytest.mark.parametrize("first, second", [(0.5, 0.5), (40.0, 40.0), (0.5, 40.0), (40.0, 0.5)])
+def test_the_newest_via_point_wins_at_a_shared_phase(vmp, dtype, first, second):
+    """Two via points at one interior phase, chained or in one call, inside or outside: the conditioned mean
+    passes through the newer one."""
+    model = vmp.to(dtype=dtype)
+    z = torch.tensor([0.4], dtype=F64)
+    older = via_at(vmp, z, torch.tensor([first])).to(dtype)
+    newer = (2 * vmp.mean(z) - via_at(vmp, z, torch.tensor([second]))).to(dtype)  # on the other side
+    zz = z.to(dtype)
+    chained = model.condition(zz, older).condition(zz, newer)
+    at_once = model.condition(torch.cat([zz, zz]), torch.cat([older, newer]))
+    for cond in (chained, at_once):
+        torch.testing.assert_close(cond.mean(zz), newer, atol=VIA_TOL[dtype] * 10, rtol=0)
