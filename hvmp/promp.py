@@ -22,6 +22,16 @@ from hvmp.basis import NormalizedRBF
 __all__ = ["ProMP"]
 
 
+def _check_dtype(dtype: torch.dtype) -> None:
+    """The phase clip, the conditioning jitter and the pivot floors lie below half precision's resolution:
+    results would be silently wrong, so half precision is refused."""
+    if dtype not in (torch.float32, torch.float64):
+        raise TypeError(
+            f"hvmp primitives compute in float32 or float64, got {dtype}; convert the demonstrations or use "
+            ".to(dtype=torch.float32)"
+        )
+
+
 def _check_demos(demos) -> torch.Tensor:
     if hasattr(demos, "positions"):  # hvmp.data.Demonstrations
         demos = demos.positions
@@ -36,6 +46,7 @@ def _check_demos(demos) -> torch.Tensor:
     demos = V.as_tensor(demos, "demos")
     if demos.dim() != 3:
         raise ValueError(f"demos must have shape [n_demos, n_steps, n_dof], got {tuple(demos.shape)}")
+    _check_dtype(demos.dtype)
     n_demos = demos.shape[0]
     if n_demos < 2:
         raise ValueError(
@@ -90,6 +101,7 @@ class ProMP:
         if not isinstance(basis, NormalizedRBF):
             raise TypeError(f"basis must be a NormalizedRBF, got {type(basis).__name__}")
         mean_w = V.as_tensor(mean_w, "mean_w")
+        _check_dtype(mean_w.dtype)
         cov_w = V.as_tensor(cov_w, "cov_w", like=mean_w)
         if mean_w.dim() < 2 or mean_w.shape[-1] != basis.n_basis:
             raise ValueError(

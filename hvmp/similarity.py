@@ -71,15 +71,18 @@ def mahalanobis(
         )
     diff = y - mean
     batch = torch.broadcast_shapes(diff.shape[:-1], cov.shape[:-2])
-    if _validation.enabled() or d > _linalg.UNROLL_MAX_N:
-        # checked LAPACK factorization: an indefinite covariance raises instead of giving a number
+    # The arithmetic never depends on hvmp.validation (a check must only check): the few-DoF path is always
+    # the unrolled, batch-last factorization; validation adds a checked LAPACK factorization that raises for
+    # an indefinite covariance instead of returning a number.
+    if d > _linalg.UNROLL_MAX_N:
         chol = _jittered_cholesky(cov)
         sol = torch.linalg.solve_triangular(
             chol.expand(*batch, d, d), diff.unsqueeze(-1).expand(*batch, d, 1), upper=False
         )
         d2 = sol.squeeze(-1).square().sum(-1)
     else:
-        # inside hot loops: unrolled over the few DoFs, batch-last, no LAPACK calls and no device syncs
+        if _validation.enabled():
+            _jittered_cholesky(cov)  # raises when cov is not positive semi-definite
         cov_bl = cov.expand(*batch, d, d).movedim((-2, -1), (0, 1))
         chol = _linalg.cholesky_bl(cov_bl)
         d2 = _linalg.squared_norm_after_solve_bl(chol, diff.expand(*batch, d).movedim(-1, 0))

@@ -4,7 +4,7 @@ import pytest
 import torch
 
 import hvmp
-from hvmp import ProMP
+from hvmp import VMP, ProMP
 
 F64 = torch.float64
 Z = torch.linspace(0.0, 1.0, 41, dtype=F64)
@@ -355,3 +355,16 @@ def test_far_via_point_float32_is_finite(promp, batch):
 def test_repr_names_batch_and_dtype(promp):
     text = repr(promp.condition(torch.rand(3, 1, dtype=F64), torch.zeros(3, 1, 2, dtype=F64)))
     assert "batch_shape=(3,)" in text and "float64" in text and isinstance(promp, hvmp.ProMP)
+
+
+@pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16])
+def test_half_precision_is_refused_naming_the_dtype(demos, dtype):
+    """Half precision cannot hold the primitives' constants (phase clip 1 - 1e-4, jitter): a clear error, for
+    learning, converting and the VMP built on top alike."""
+    promp = ProMP.from_demos(demos, n_basis=10)
+    with pytest.raises(TypeError, match=rf"float32 or float64, got {dtype}"):
+        promp.to(dtype=dtype)
+    with pytest.raises(TypeError, match=rf"float32 or float64, got {dtype}"):
+        ProMP.from_demos(demos.positions.to(dtype), n_basis=10)
+    with pytest.raises(TypeError, match=rf"float32 or float64, got {dtype}"):
+        VMP.from_demos(demos.positions.to(dtype), n_basis=10)

@@ -101,3 +101,20 @@ def test_chi2_quantile_two_dof_closed_form():
     # chi-square with 2 dof is exponential with mean 2: the quantile is -2 ln(1 - p); 5.991 for 0.95
     for p in (0.1, 0.95, 0.999):
         assert chi2_quantile(p, 2) == pytest.approx(-2 * math.log(1 - p), rel=1e-10)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_the_validation_switch_only_checks(dtype):
+    """hvmp.validation(False) skips checks but computes the same numbers: positive-definite and
+    semi-definite (rank-deficient) covariances alike, where jittered LAPACK and the unrolled factorization
+    used to disagree."""
+    gen = torch.Generator().manual_seed(0)
+    a = torch.randn(64, 2, 1, generator=gen, dtype=dtype)
+    semi = a @ a.transpose(-1, -2)  # rank one
+    full = semi + 0.5 * torch.eye(2, dtype=dtype)
+    y, mean = torch.randn(64, 2, generator=gen, dtype=dtype), torch.zeros(2, dtype=dtype)
+    for cov in (full, semi):
+        checked = hvmp.mahalanobis(y, mean, cov, squared=True)
+        with hvmp.validation(False):
+            unchecked = hvmp.mahalanobis(y, mean, cov, squared=True)
+        torch.testing.assert_close(checked, unchecked, rtol=0, atol=0)
