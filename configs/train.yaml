@@ -105,7 +105,8 @@ hydra:
     dir: runs/sweeps/${now:%Y-%m-%d_%H-%M-%S}
     subdir: ${hydra.job.override_dirname}
   # `resume=<run dir>` continues in that directory; keep hydra's record of the original launch there.
-  output_subdir: ${hvmp_resumed:${resume},.hydra/resumed,.hydra}
+  # A fresh launch into a directory holding a checkpoint is refused; it must not overwrite the record either.
+  output_subdir: ${hvmp_launch_record:${resume},${hydra.runtime.output_dir},.hydra/resumed,.hydra}
   job:
     config:
       override_dirname:

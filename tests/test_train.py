@@ -333,3 +333,22 @@ def test_cli_resumes_a_sweep_run_directory_typed_as_is(tmp_path):
     result = cli(f"resume={run}", "collector.total_frames=20")
     assert result.returncode == 0, result.stderr[-3000:]
     assert f"{run} had already finished at step 20" in result.stdout
+
+
+def test_a_fresh_launch_into_a_run_directory_is_refused_and_changes_nothing(tmp_path):
+    """Re-running a command into a directory that holds a checkpoint (a fixed hydra.run.dir, here with a
+    changed learning rate) must not continue that run under the new config: it is refused, naming the
+    directory, resume= and the differing key, and no file in the directory changes."""
+    run = tmp_path / "run"
+    quick = overrides(**{"collector.total_frames": 20, "eval.interval": 0, "eval.test_at_end": "false"})
+    assert cli(*quick, f"hydra.run.dir={run}").returncode == 0
+    before = {path: path.read_bytes() for path in run.rglob("*") if path.is_file()}
+    refused = cli(*quick, "optim.lr=1e-3", f"hydra.run.dir={run}")
+    assert refused.returncode != 0
+    assert f"{run} already holds a training run" in refused.stderr
+    assert "optim.lr (0.0003 -> 0.001)" in refused.stderr and f"resume={run}" in refused.stderr
+    after = {path: path.read_bytes() for path in run.rglob("*") if path.is_file()}
+    assert after == before
+    # the same command without a change is refused too: only resume= continues a run
+    assert cli(*quick, f"hydra.run.dir={run}").returncode != 0
+    assert cli(f"resume={run}", "collector.total_frames=40").returncode == 0

@@ -36,6 +36,18 @@ OmegaConf.register_new_resolver(
 )
 
 
+def _launch_record(resume, output_dir, resumed: str, fresh: str):
+    """Where hydra keeps its record of a launch inside the run directory (``hydra.output_subdir``): ``resumed``
+    for ``resume=``, ``fresh`` for a new run, and nowhere (null) for a fresh launch into a directory that holds a
+    checkpoint: the trainer refuses that launch, and the directory's own record must survive it."""
+    if resume is not None:
+        return resumed
+    return None if (Path(output_dir) / "checkpoint.pt").exists() else fresh
+
+
+OmegaConf.register_new_resolver("hvmp_launch_record", _launch_record, replace=True)
+
+
 def _fail(field: str, value, requirement: str) -> None:
     raise ValueError(f"{field} ({value!r}) must be {requirement}")
 

@@ -296,10 +296,51 @@ def cli() -> None:
     main()
 
 
+def _flat(node, prefix: str = "") -> dict[str, object]:
+    if isinstance(node, dict):
+        out = {}
+        for key, value in node.items():
+            out.update(_flat(value, f"{prefix}{key}."))
+        return out
+    return {prefix[:-1]: node}
+
+
+def refuse_existing_run(cfg: DictConfig, run_dir: Path) -> None:
+    """Refuse to start a fresh run in a directory that holds a checkpoint: continuing it silently under another
+    config would mix two runs in one directory and overwrite its checkpoint.
+
+    Raises
+    ------
+    SystemExit
+        Naming the directory, how to continue it, and the keys whose values differ from its saved config.
+    """
+    if cfg.resume is not None or not (run_dir / ckpt.CHECKPOINT).exists():
+        return
+    message = f"{run_dir} already holds a training run (its {ckpt.CHECKPOINT})"
+    try:
+        saved = _flat(OmegaConf.to_container(load_run_config(run_dir), resolve=True))
+        wanted = _flat(OmegaConf.to_container(cfg, resolve=True))
+        changed = sorted(
+            key
+            for key in saved.keys() | wanted.keys()
+            if key != "resume" and saved.get(key) != wanted.get(key)
+        )
+    except (FileNotFoundError, ValueError):
+        changed = None
+    if changed:
+        shown = ", ".join(f"{key} ({saved.get(key)!r} -> {wanted.get(key)!r})" for key in changed[:8])
+        message += f" with a different config: {shown}" + (" ..." if len(changed) > 8 else "")
+    raise SystemExit(
+        f"{message}. Nothing was changed. Continue it with `resume={run_dir}` (plain values such as "
+        "collector.total_frames may be overridden), or start the new run in another directory."
+    )
+
+
 @hydra.main(version_base=None, config_path=CONFIG_DIR, config_name=CONFIG_NAME)
 def main(cfg: DictConfig) -> None:
     """The hydra entry point (:func:`cli` is the command line's)."""
     run_dir = Path(HydraConfig.get().runtime.output_dir)
+    refuse_existing_run(cfg, run_dir)
     if cfg.resume is not None:
         cfg = _resume_config(cfg, run_dir)
     validate_config(cfg)
