@@ -9,6 +9,11 @@ planning) is the floor. A second table times a batch of 100 scenes, the issue's 
     python benchmarks/bench_plan.py                       # all 16 cells (~10 min on 2 cores)
     python benchmarks/bench_plan.py --cells angle:vmp:relu --scenes 100
     python benchmarks/bench_plan.py --cache runs/plans    # also fill the cache sweeps read the planner r from
+    python benchmarks/bench_plan.py --robustness --cells angle:vmp:relu   # how brittle exact plans are
+
+``--robustness`` replays open-loop plans with Gaussian action noise (sigma 0, 0.01, 0.02, 0.05; 4 draws) in the
+true environment, for plans made against the true obstacle and against one inflated by 10-30 % (planning
+only), once with canonical via offsets and once in covariance units (docs/quality.md).
 
 Runs with ``torch.set_num_threads(--threads)`` (1 by default: the planner is one process among the sweep's).
 """
@@ -24,10 +29,11 @@ import torch
 from hydra import compose, initialize_config_dir
 from omegaconf import open_dict
 
+import envs
 from trainers.config import CONFIG_DIR, CONFIG_NAME
 from trainers.episodes import summarize
 from trainers.factory import make_env
-from trainers.plan import PlannerConfig, plan_episodes, planner_test
+from trainers.plan import PlannerConfig, plan, plan_episodes, planner_test
 
 #: the cells of Tables 4.1-4.4: dataset -> the phase function beside the linear phase
 TABLES = {"lshape": "relu", "bendedline": "sigmoid", "angle": "relu", "sine": "exp"}
@@ -44,6 +50,38 @@ def config(dataset: str, mp: str, phase: str, overrides: list[str]):
         )
 
 
+def robustness(dataset: str, mp: str, phase: str, scenes: int, **overrides) -> None:
+    """r / success of open-loop plans replayed with action noise, for several planning margins."""
+    cfg = config(dataset, mp, phase, [])
+    true = envs.make_env(dataset, mp=mp, phase=phase, num_envs=scenes, seed=cfg.eval.test_seed, **overrides)
+    true.set_seed(cfg.eval.test_seed)
+    true.reset()
+    state = true.get_state()
+    radii = true.config.obstacle_radii
+    sigmas = (0.0, 0.01, 0.02, 0.05)
+    print(f"\n# {dataset} {mp} {phase} {overrides or ''}: open-loop plans replayed with action noise "
+          f"(r / success over {scenes} test scenes, 4 noise draws)\n")  # fmt: skip
+    print("| obstacle inflated for planning | " + " | ".join(f"sigma {s}" for s in sigmas) + " |")
+    print("|---|" + "---|" * len(sigmas))
+    generator = torch.Generator().manual_seed(0)
+    for margin in (0.0, 0.1, 0.2, 0.3):
+        inflated = tuple(r * (1 + margin) for r in radii)
+        planner_env = envs.make_env(
+            dataset, mp=mp, phase=phase, num_envs=1, obstacle_radii=inflated, **overrides
+        )
+        actions, _ = plan(planner_env, state, PlannerConfig.from_config(cfg))
+        cells = []
+        for sigma in sigmas:
+            results = []
+            for _ in range(1 if sigma == 0 else 4):
+                noise = sigma * torch.randn(actions.shape, generator=generator, dtype=actions.dtype)
+                replay = true.simulate(state, (actions + noise).clamp(-1.0, 1.0))
+                results.append(torch.stack([replay["return"].mean(), replay["success"].double().mean()]))
+            r, success = torch.stack(results).mean(0).tolist()
+            cells.append(f"{r:.2f} / {success:.3f}")
+        print(f"| {margin:.0%} | " + " | ".join(cells) + " |", flush=True)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -55,9 +93,15 @@ def main() -> None:
         "--cache", default=None, help="plan_cache_dir to fill (default: no cache, always plan)"
     )
     parser.add_argument("--timing-scenes", type=int, default=100)
+    parser.add_argument("--robustness", action="store_true", help="the action-noise study instead")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     chosen = [tuple(c.split(":")) for c in args.cells] if args.cells else cells()
+    if args.robustness:
+        for dataset, mp, phase in chosen:
+            robustness(dataset, mp, phase, args.scenes)
+            robustness(dataset, mp, phase, args.scenes, dp_units="covariance", dp_scale=3.0, dp_floor=0.5)
+        return
     print(f"# planner on the test scenes ({platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
           f"{args.threads} torch thread(s), torch {torch.__version__})\n")  # fmt: skip
     print("| cell | zero action r / success | open loop r | open loop success | receding r | receding success "
