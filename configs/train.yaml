@@ -106,7 +106,7 @@ hydra:
     subdir: ${hydra.job.override_dirname}
   # `resume=<run dir>` continues in that directory; keep hydra's record of the original launch there.
   # A fresh launch into a directory holding a checkpoint is refused; it must not overwrite the record either.
-  output_subdir: ${hvmp_launch_record:${resume},${hydra.runtime.output_dir},.hydra/resumed,.hydra}
+  output_subdir: ${hvmp_launch_record:${resume},${oc.select:hydra.runtime.output_dir,null},.hydra/resumed,.hydra}
   job:
     config:
       override_dirname:

@@ -16,7 +16,7 @@ GROUPS = {
     "phase": ["linear", "relu", "sigmoid", "exp"],
     "dataset": ["lshape", "angle", "sine", "bendedline"],
     "logger": ["csv", "wandb", "none"],
-    "preset": ["fast"],
+    "preset": ["fast", "quality"],
     "experiment": ["table4_1_lshape", "table4_2_bendedline", "table4_3_angle", "table4_4_sine"],
 }
 #: thesis tables: dataset and the phase function compared against the linear phase
@@ -157,3 +157,13 @@ def test_unknown_group_options_are_refused_naming_the_group():
     for group in ("mp", "phase", "dataset"):
         with pytest.raises(Exception, match=f"Could not find '{group}/nope'"):
             _compose(f"{group}=nope")
+
+
+def test_quality_preset_trains_with_planner_data_and_keeps_table_a1_elsewhere():
+    cfg = _compose("preset=quality")
+    validate_config(cfg)
+    assert cfg.planner_data.scenes > 0 and 0 < cfg.planner_data.ratio < 1
+    assert cfg.network.critic_layer_norm and cfg.optim.utd_ratio == 1.0 and cfg.loss.target_entropy == "auto"
+    default = _compose()
+    for key in ("optim.lr", "optim.batch_size", "loss.gamma", "loss.tau", "loss.alpha_init"):
+        assert OmegaConf.select(cfg, key) == OmegaConf.select(default, key), key

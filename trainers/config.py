@@ -42,7 +42,8 @@ def _launch_record(resume, output_dir, resumed: str, fresh: str):
     checkpoint: the trainer refuses that launch, and the directory's own record must survive it."""
     if resume is not None:
         return resumed
-    return None if (Path(output_dir) / "checkpoint.pt").exists() else fresh
+    taken = output_dir is not None and (Path(output_dir) / "checkpoint.pt").exists()
+    return None if taken else fresh
 
 
 OmegaConf.register_new_resolver("hvmp_launch_record", _launch_record, replace=True)
