@@ -1,0 +1,55 @@
+#!/usr/bin/env bash
+# Regenerates the runs behind docs/quality.md: the lever ablation on LASA Angle, VMP + ReLU (3 seeds per
+# variant, 20k env steps), preset=quality continued to 60k steps, and preset=quality on the other cells of
+# Table 4.3.
+#
+#   bash docs/make_quality.sh [out dir, default runs/quality]     # about 3.5 hours on a 2-core CPU
+#
+# Two runs side by side (one torch thread each). Every run is a plain `python -m trainers.train` into its own
+# directory; the tables are `python -m trainers.evaluate sweep=<out>/<variant>` (test tables exist already,
+# so nothing is re-run; the planner's r comes from the shared cache).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+OUT=${1:-runs/quality}
+PY=${PYTHON:-.venv/bin/python}
+export OMP_WAIT_POLICY=PASSIVE
+mkdir -p "$OUT"
+COV="+env.overrides.dp_units=covariance +env.overrides.dp_scale=3.0 +env.overrides.dp_floor=0.5"
+
+run() { # variant seed dataset mp phase overrides...
+  local variant=$1 seed=$2 dataset=$3 mp=$4 phase=$5
+  shift 5
+  "$PY" -m trainers.train "seed=$seed" "dataset=$dataset" "mp=$mp" "phase=$phase" \
+    "hydra.run.dir=$OUT/$variant/$dataset-$mp-$phase/seed=$seed" "plan_cache_dir=$OUT/plans" \
+    logger.progress_bar=false "$@" >"$OUT/$variant-$dataset-$mp-$phase-$seed.log" 2>&1
+}
+
+jobs_list() {
+  for seed in 0 1 2; do
+    echo "fast $seed angle vmp relu preset=fast"
+    echo "fast_auto $seed angle vmp relu preset=fast loss.target_entropy=auto"
+    echo "quality $seed angle vmp relu preset=quality"
+    echo "quality_nobc $seed angle vmp relu preset=quality planner_data.bc_weight=0.0"
+    echo "quality_noplan $seed angle vmp relu preset=quality planner_data.scenes=0"
+    echo "quality_cov $seed angle vmp relu preset=quality $COV"
+    for cell in "promp linear" "promp relu" "vmp linear"; do
+      echo "quality $seed angle $cell preset=quality"
+    done
+  done
+}
+export -f run
+export OUT PY
+jobs_list | xargs -P 2 -L 1 bash -c 'run "$@"' _
+
+# preset=quality continued from 20k to 60k env steps (the budget lever)
+for seed in 0 1 2; do
+  "$PY" -m trainers.train "resume=$OUT/quality/angle-vmp-relu/seed=$seed" collector.total_frames=60000 \
+    logger.progress_bar=false >"$OUT/quality-60k-$seed.log" 2>&1 &
+  if [ "$seed" = 1 ]; then wait; fi
+done
+wait
+
+for variant in "$OUT"/*/; do
+  [ "$(basename "$variant")" = plans ] && continue
+  "$PY" -m trainers.evaluate "sweep=$variant"
+done
