@@ -13,6 +13,14 @@ from hvmp.data import make_lshape
 
 #: basis functions per DoF: enough to fit the l-shape's corner, small enough for fast gradchecks
 N_BASIS = 10
+#: the smallest reference planner that still exercises every part of it (test tables' gap rows, the CLI)
+TINY_PLANNER = {
+    "planner.candidates": 16,
+    "planner.iterations": 2,
+    "planner.replan_iterations": 1,
+    "planner.elites": 4,
+    "planner.kept_elites": 1,
+}
 
 
 @pytest.fixture

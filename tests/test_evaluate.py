@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from conftest import TINY_PLANNER
 from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
@@ -56,11 +57,7 @@ def trained_run(tmp_path_factory) -> Path:
         "eval.interval": 0,
         "eval.test_at_end": "false",
         "eval.test_episodes": 4,
-        "planner.candidates": 16,
-        "planner.iterations": 2,
-        "planner.replan_iterations": 1,
-        "planner.elites": 4,
-        "planner.kept_elites": 1,
+        **TINY_PLANNER,
         "plan_cache_dir": tmp_path_factory.mktemp("plans"),
     }
     with initialize_config_dir(config_dir=CONFIG_DIR, version_base=None):

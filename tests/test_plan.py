@@ -13,6 +13,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from conftest import TINY_PLANNER
 from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 from tensordict import TensorDict
@@ -40,14 +41,6 @@ ROOT = Path(__file__).resolve().parent.parent
 ATOL = 1e-4
 #: a moderate planner: solves every scene of the cell below, a fraction of a second for 16 scenes
 MODERATE = {"candidates": 32, "iterations": 4, "replan_iterations": 2, "elites": 6, "kept_elites": 2}
-#: the smallest settings that still exercise every part of the planner (configs and the CLI)
-TINY_PLANNER = {
-    "planner.candidates": 16,
-    "planner.iterations": 2,
-    "planner.replan_iterations": 1,
-    "planner.elites": 4,
-    "planner.kept_elites": 1,
-}
 #: the action with the shortest segment (dt_min): too short to finish the motion in a few macro steps, and
 #: (in the scenes used here) to reach the obstacle
 SLOW = torch.tensor([0.0, 0.0, -1.0, 0.0])

@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from conftest import TINY_PLANNER
 from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
@@ -45,11 +46,7 @@ TINY = {
     "eval.max_episode_steps": 10,
     "eval.test_episodes": 4,
     # the reference planner of the test's gap rows, shrunk; its cache goes under tmp_path where a test plans
-    "planner.candidates": 16,
-    "planner.iterations": 2,
-    "planner.replan_iterations": 1,
-    "planner.elites": 4,
-    "planner.kept_elites": 1,
+    **TINY_PLANNER,
     "plan_cache_dir": "null",
 }
 
