@@ -17,6 +17,7 @@ only (plus the LASA data package for :mod:`hvmp.data`); the environments in ``en
 from hvmp import data, phase, similarity
 from hvmp._validation import validation
 from hvmp.basis import NormalizedRBF
+from hvmp.module import ProMPModule
 from hvmp.phase import ExponentialPhase, LinearPhase, Phase, ReLUPhase, SigmoidPhase, make_phase
 from hvmp.promp import ProMP
 from hvmp.similarity import chi2_quantile, mahalanobis
@@ -31,6 +32,7 @@ __all__ = [
     "NormalizedRBF",
     "Phase",
     "ProMP",
+    "ProMPModule",
     "ReLUPhase",
     "SigmoidPhase",
     "chi2_quantile",

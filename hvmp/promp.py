@@ -239,6 +239,40 @@ class ProMP:
             prior_factor=factor,
         )
 
+    def state_dict(self) -> dict:
+        """Everything that defines this ProMP, as plain tensors and numbers (``torch.save`` it; load with
+        ``ProMP.from_state_dict(torch.load(path, weights_only=True))``). Conditioned ones keep their
+        posterior factor, so a loaded one decodes and conditions exactly like the original."""
+        factor = self._prior_factor
+        return {
+            "basis": {"n_basis": self.basis.n_basis, "width": self.basis.width, "margin": self.basis.margin},
+            "mean_w": self.mean_w,
+            "prior_cov_w": self.prior_cov_w,
+            "obs_cov": self.obs_cov,
+            "downdate": self.downdate,
+            "prior_factor": None if factor is None else factor[0],
+            "prior_lam": None if factor is None else factor[1],
+        }
+
+    @classmethod
+    def from_state_dict(cls, state: dict) -> ProMP:
+        """The ProMP that :meth:`state_dict` described; a missing entry raises ``KeyError`` naming it."""
+        missing = [key for key in ("basis", "mean_w", "prior_cov_w", "obs_cov") if key not in state]
+        if missing:
+            raise KeyError(f"not a ProMP state_dict: missing {missing}")
+        basis = NormalizedRBF(
+            state["basis"]["n_basis"], width=state["basis"]["width"], margin=state["basis"]["margin"]
+        )
+        factor = state.get("prior_factor")
+        return cls(
+            basis,
+            state["mean_w"],
+            state["prior_cov_w"],
+            state["obs_cov"],
+            state.get("downdate"),
+            prior_factor=None if factor is None else (factor, state["prior_lam"]),
+        )
+
     def __getitem__(self, index) -> ProMP:
         """Index the batch dimensions, e.g. ``promp[3]`` or ``promp[mask]``."""
         batch = self.batch_shape

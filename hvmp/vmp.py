@@ -155,6 +155,33 @@ class VMP:
             move(self.via_d2),
         )
 
+    def state_dict(self) -> dict:
+        """Everything that defines this VMP (its shape term's :meth:`ProMP.state_dict`, the knots of ``h``, the
+        confidence and, when conditioned, ``inside`` and ``via_d2``); load with :meth:`from_state_dict`."""
+        return {
+            "shape": self.shape.state_dict(),
+            "knot_z": self.knot_z,
+            "knot_y": self.knot_y,
+            "confidence": self.confidence,
+            "inside": self.inside,
+            "via_d2": self.via_d2,
+        }
+
+    @classmethod
+    def from_state_dict(cls, state: dict) -> VMP:
+        """The VMP that :meth:`state_dict` described; a missing entry raises ``KeyError`` naming it."""
+        missing = [key for key in ("shape", "knot_z", "knot_y", "confidence") if key not in state]
+        if missing:
+            raise KeyError(f"not a VMP state_dict: missing {missing}")
+        return cls(
+            ProMP.from_state_dict(state["shape"]),
+            state["knot_z"],
+            state["knot_y"],
+            state["confidence"],
+            inside=state.get("inside"),
+            via_d2=state.get("via_d2"),
+        )
+
     def __getitem__(self, index) -> VMP:
         batch = self.batch_shape
         if not batch:
