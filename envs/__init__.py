@@ -7,19 +7,23 @@
 
 from envs.gym import ENV_ID, ViaPointGymEnv, register
 from envs.viapoint import (
+    LOWER_LAYERS,
     OBSERVATION_LAYOUT,
     PATH_KEYS,
     SCENE_KEYS,
     TERM_KEYS,
     ViaPointConfig,
     ViaPointEnv,
+    lower_layer_label,
     make_env,
+    register_lower_layer,
 )
 
 register()
 
 __all__ = [
     "ENV_ID",
+    "LOWER_LAYERS",
     "OBSERVATION_LAYOUT",
     "PATH_KEYS",
     "SCENE_KEYS",
@@ -27,5 +31,7 @@ __all__ = [
     "ViaPointConfig",
     "ViaPointEnv",
     "ViaPointGymEnv",
+    "lower_layer_label",
     "make_env",
+    "register_lower_layer",
 ]

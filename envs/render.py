@@ -96,10 +96,10 @@ def _status(env: ViaPointEnv, snapshot: dict[str, torch.Tensor], at_end: bool, c
         return "before the first via point"
     z_next, y_next = snapshot["via_z"][1:].to(env.mp.dtype), snapshot["via_y"][1:].to(env.mp.dtype)
     with torch.no_grad():
-        d2 = float(env.mp.mahalanobis(z_next, y_next)[0])
+        d2 = float(hvmp.mahalanobis(y_next, env.mp.mean(z_next), env.mp.cov(z_next), squared=True)[0])
     where = "inside" if d2 <= env.threshold else "outside"
     text = f"target d² = {d2:.1f} ({where})"
-    if isinstance(cond, hvmp.VMP):
+    if getattr(cond, "inside", None) is not None:  # a VMP says which modulation it took
         text += ", f conditioned" if bool(cond.inside) else ", h bent"
     if at_end and bool(snapshot["collision"]):
         position = _numpy(snapshot["position"])
@@ -537,7 +537,9 @@ def plot_episode_path(
     targets = torch.stack([snap["via_y"][1] for snap in episode.snapshots[1:]])  # [n_steps, 2]
     phases = torch.stack([snap["via_z"][1] for snap in episode.snapshots[1:]])  # [n_steps]
     with torch.no_grad():
-        inside = env.mp.mahalanobis(phases.to(env.mp.dtype), targets.to(env.mp.dtype)) <= env.threshold
+        phases, targets = phases.to(env.mp.dtype), targets.to(env.mp.dtype)
+        d2 = hvmp.mahalanobis(targets, env.mp.mean(phases), env.mp.cov(phases), squared=True)
+        inside = d2 <= env.threshold
     for mask, face, edge, where in (
         (inside, None, "white", "inside"),
         (~inside, "white", C["via"], "outside"),

@@ -9,14 +9,16 @@ ProMP or VMP learned from the demonstrations, is conditioned on the particle's p
 the particle follows the conditioned mean through ``n_samples`` points of the segment, each checked for
 collisions against the arena and against the obstacle at that instant.
 
-The lower layer (:class:`hvmp.ProMP` or :class:`hvmp.VMP`) and the phase (:mod:`hvmp.phase`) are injected:
-every MP x phase combination of the thesis is this one class with different parts. :func:`make_env` builds
-them by name. docs/environment.md describes the task, the reward and the calibration of the defaults.
+The lower layer (any :class:`hvmp.LowerLayer`: :class:`hvmp.ProMP`, :class:`hvmp.VMP` or your own) and the
+phase (:mod:`hvmp.phase`) are injected: every MP x phase combination of the thesis is this one class with
+different parts. :func:`make_env` builds them by name (:func:`register_lower_layer` adds names).
+docs/environment.md describes the task, the reward and the calibration of the defaults.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import inspect
 import math
 from collections.abc import Sequence
 
@@ -30,13 +32,16 @@ from hvmp.data import Demonstrations
 from hvmp.phase import Phase
 
 __all__ = [
+    "LOWER_LAYERS",
     "OBSERVATION_LAYOUT",
     "PATH_KEYS",
     "SCENE_KEYS",
     "TERM_KEYS",
     "ViaPointConfig",
     "ViaPointEnv",
+    "lower_layer_label",
     "make_env",
+    "register_lower_layer",
 ]
 
 #: what each column of ``"observation"`` holds (positions in canonical units, times in demo durations)
@@ -218,8 +223,8 @@ class ViaPointEnv(EnvBase):
 
     Parameters
     ----------
-    mp : hvmp.ProMP or hvmp.VMP
-        The nominal lower layer, learned from ``demos``; the environment conditions it on two via points
+    mp : hvmp.LowerLayer
+        The nominal lower layer (hvmp.ProMP, hvmp.VMP or any object with the protocol), learned from ``demos``; the environment conditions it on two via points
         (the particle and the next via point) every step. Its dtype is the dtype of the dynamics.
     phase : hvmp.phase.Phase or str
         Time-to-phase map; ``"linear"`` fixes the speed (z = t) and ignores the action's alpha.
@@ -261,7 +266,7 @@ class ViaPointEnv(EnvBase):
 
     def __init__(
         self,
-        mp: hvmp.ProMP | hvmp.VMP,
+        mp: hvmp.LowerLayer,
         phase: Phase | str,
         demos: Demonstrations,
         config: ViaPointConfig | None = None,
@@ -269,8 +274,12 @@ class ViaPointEnv(EnvBase):
         device: torch.device | str | None = None,
         seed: int | None = None,
     ):
-        if not isinstance(mp, (hvmp.ProMP, hvmp.VMP)):
-            raise TypeError(f"mp must be an hvmp.ProMP or hvmp.VMP, got {type(mp).__name__}")
+        if not isinstance(mp, hvmp.LowerLayer):
+            missing = [name for name in _LOWER_LAYER_MEMBERS if not hasattr(mp, name)]
+            raise TypeError(
+                f"mp must be a lower layer (hvmp.LowerLayer: ProMP, VMP or your own), got {type(mp).__name__} "
+                f"without {missing}"
+            )
         if mp.batch_shape != torch.Size():
             raise ValueError(
                 f"mp must be a nominal (unbatched) primitive, got batch_shape {tuple(mp.batch_shape)}"
@@ -835,13 +844,53 @@ class ViaPointEnv(EnvBase):
         )
 
 
-#: lower layers by config name
-MPS = {"promp": hvmp.ProMP, "vmp": hvmp.VMP}
+#: the members :class:`hvmp.LowerLayer` asks for, named in the error for an object that lacks some
+_LOWER_LAYER_MEMBERS = (
+    "from_demos",
+    "mean",
+    "cov",
+    "condition",
+    "to",
+    "n_dof",
+    "batch_shape",
+    "dtype",
+    "device",
+)
+
+#: lower layers by config name -> (class, label in tables and figures)
+LOWER_LAYERS: dict[str, tuple[type, str]] = {"promp": (hvmp.ProMP, "ProMP"), "vmp": (hvmp.VMP, "VMP")}
+
+
+def register_lower_layer(name: str, cls: type, label: str | None = None) -> None:
+    """Make ``cls`` (a class with the :class:`hvmp.LowerLayer` protocol) available as ``mp=name`` to
+    :func:`make_env` and so to training (``mp.name=name``), evaluation, sweep tables and plots.
+
+    Parameters
+    ----------
+    name : str
+        The config name, lower case.
+    cls : type
+        Its ``from_demos(demos, n_basis=...)`` learns the nominal lower layer (a ``confidence`` argument, if it
+        takes one, receives the environment's).
+    label : str, optional
+        How tables and figures name it; default ``name``.
+    """
+    if not isinstance(name, str) or not name or name != name.lower():
+        raise ValueError(f"name must be a non-empty lower-case string, got {name!r}")
+    missing = [member for member in _LOWER_LAYER_MEMBERS if not hasattr(cls, member)]
+    if missing:
+        raise TypeError(f"{getattr(cls, '__name__', cls)!r} is not a lower layer: it lacks {missing}")
+    LOWER_LAYERS[name] = (cls, label or name)
+
+
+def lower_layer_label(name: str) -> str:
+    """The label of a registered lower layer (its name when not registered)."""
+    return LOWER_LAYERS.get(name, (None, name))[1]
 
 
 def make_env(
     dataset: str | Demonstrations = "angle",
-    mp: str | hvmp.ProMP | hvmp.VMP = "vmp",
+    mp: str | hvmp.LowerLayer = "vmp",
     phase: str | Phase = "relu",
     num_envs: int = 1,
     device: torch.device | str = "cpu",
@@ -856,7 +905,7 @@ def make_env(
     dataset : str or Demonstrations
         ``"lshape"``, ``"angle"``, ``"sine"``, ``"bendedline"`` or any LASA shape name (loaded and standardized to
         canonical space); or your own demonstrations, used as given.
-    mp : {"promp", "vmp"} or hvmp.ProMP or hvmp.VMP
+    mp : {"promp", "vmp"}, a name given to :func:`register_lower_layer`, or an hvmp.LowerLayer
         The lower layer, learned from ``dataset`` with ``n_basis`` basis functions per dof, or your own
         primitive (then it must live in the space of ``dataset``).
     phase : {"linear", "relu", "sigmoid", "exp"} or Phase
@@ -874,8 +923,10 @@ def make_env(
     else:
         demos = hvmp.data.load_dataset(dataset).standardize()
     if isinstance(mp, str):
-        if mp.lower() not in MPS:
-            raise ValueError(f"unknown mp {mp!r}; choose one of {sorted(MPS)}")
-        kwargs = {"confidence": config.confidence} if mp.lower() == "vmp" else {}
-        mp = MPS[mp.lower()].from_demos(demos, n_basis=n_basis, **kwargs)
+        if mp.lower() not in LOWER_LAYERS:
+            raise ValueError(f"unknown mp {mp!r}; choose one of {sorted(LOWER_LAYERS)}")
+        cls = LOWER_LAYERS[mp.lower()][0]
+        takes_confidence = "confidence" in inspect.signature(cls.from_demos).parameters
+        kwargs = {"confidence": config.confidence} if takes_confidence else {}
+        mp = cls.from_demos(demos, n_basis=n_basis, **kwargs)
     return ViaPointEnv(mp, phase, demos, config=config, batch_size=num_envs, device=device, seed=seed)

@@ -20,6 +20,7 @@ from hvmp.basis import NormalizedRBF
 from hvmp.module import ProMPModule
 from hvmp.phase import ExponentialPhase, LinearPhase, Phase, ReLUPhase, SigmoidPhase, make_phase
 from hvmp.promp import ProMP
+from hvmp.protocols import LowerLayer
 from hvmp.similarity import chi2_quantile, mahalanobis
 from hvmp.vmp import VMP
 
@@ -29,6 +30,7 @@ __all__ = [
     "VMP",
     "ExponentialPhase",
     "LinearPhase",
+    "LowerLayer",
     "NormalizedRBF",
     "Phase",
     "ProMP",

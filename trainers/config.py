@@ -23,7 +23,6 @@ CONFIG_NAME = "train"
 #: every run directory holds its fully resolved training config under this name (resume and evaluate read it)
 RUN_CONFIG = "config.yaml"
 
-MPS = ("promp", "vmp")
 STORAGES = ("tensor", "memmap")
 LOGGERS = ("csv", "wandb", "none")
 ACTIVATIONS = ("relu", "tanh", "elu")
@@ -79,7 +78,7 @@ def validate_config(cfg: DictConfig) -> None:
     also fails now, with OmegaConf's message naming the key.
     """
     OmegaConf.to_container(cfg, resolve=True, throw_on_missing=True)
-    _check_choice(cfg, "mp.name", MPS)
+    _check_choice(cfg, "mp.name", tuple(envs.LOWER_LAYERS))
     _check_int(cfg, "mp.n_basis", 2)
     for field, check in (("phase.name", hvmp.make_phase), ("dataset.name", hvmp.data.load_dataset)):
         try:

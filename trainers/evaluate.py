@@ -35,6 +35,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import ConfigKeyError, ValidationError
 
+from envs import lower_layer_label
 from trainers import checkpoint as ckpt
 from trainers.config import (
     CONFIG_DIR,
@@ -51,7 +52,6 @@ from trainers.plan import planner_test
 __all__ = [
     "EXTRA_ROWS",
     "GAP_ROWS",
-    "MP_LABELS",
     "PHASE_LABELS",
     "TEST_ROWS",
     "aggregate_sweep",
@@ -88,7 +88,6 @@ COST_ROWS = {
     "wall-clock (min)": lambda mean, std: "n/a" if math.isnan(mean) else _pm(mean, std),
 }
 TEST_CSV, TEST_MD, SUMMARY_CSV, SUMMARY_MD = "test.csv", "test.md", "summary.csv", "summary.md"
-MP_LABELS = {"promp": "ProMP", "vmp": "VMP"}
 PHASE_LABELS = {"linear": "linear", "relu": "ReLU", "sigmoid": "sig", "exp": "exp"}
 
 
@@ -153,7 +152,7 @@ def run_test_protocol(
         writer = csv.writer(file)
         writer.writerow(["metric", "mean", "std", "episodes"])
         writer.writerows([label, mean, std, n] for label, (mean, std) in summary.items())
-    title = f"{cfg.dataset.name}, {MP_LABELS[cfg.mp.name]} {PHASE_LABELS[cfg.phase.name]}, seed {cfg.seed}"
+    title = f"{cfg.dataset.name}, {lower_layer_label(cfg.mp.name)} {PHASE_LABELS[cfg.phase.name]}, seed {cfg.seed}"
     table = _markdown(["metric", title], [[label, _pm(*value)] for label, value in summary.items()])
     note = (
         f"\n{n} deterministic episodes on the scenes of seed {cfg.eval.test_seed} (at most "
@@ -266,7 +265,7 @@ def aggregate_sweep(sweep_dir: str | Path, *, retest: bool = False, **test_kwarg
     for dataset, by_cell in sorted(cells.items()):
         # thesis order: linear first, then the phase function; ProMP before VMP within a phase
         keys = sorted(by_cell, key=lambda cell: (phase_order.index(cell[1]), cell[0]))
-        header = ["metric"] + [f"{MP_LABELS[mp]} {PHASE_LABELS[phase]}" for mp, phase in keys]
+        header = ["metric"] + [f"{lower_layer_label(mp)} {PHASE_LABELS[phase]}" for mp, phase in keys]
         rows = []
         for label in [*TEST_ROWS, *EXTRA_ROWS, *GAP_ROWS, *COST_ROWS]:
             row = [label]
@@ -282,7 +281,8 @@ def aggregate_sweep(sweep_dir: str | Path, *, retest: bool = False, **test_kwarg
                 csv_rows.append([dataset, key[0], key[1], label, mean, std, len(values)])
             rows.append(row)
         seeds = {
-            MP_LABELS[mp] + " " + PHASE_LABELS[phase]: len(runs) for (mp, phase), runs in by_cell.items()
+            lower_layer_label(mp) + " " + PHASE_LABELS[phase]: len(runs)
+            for (mp, phase), runs in by_cell.items()
         }
         markdown.append(f"### {dataset}\n\n" + _markdown(header, rows) + f"\nseeds per cell: {seeds}\n")
     with open(sweep_dir / SUMMARY_CSV, "w", newline="") as file:

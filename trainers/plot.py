@@ -48,10 +48,11 @@ from matplotlib.ticker import EngFormatter
 from omegaconf import DictConfig, OmegaConf
 
 import hvmp.plot as hp
+from envs import lower_layer_label
 from envs.render import Episode, plot_episode, plot_episode_path, run_episode, save_gif
 from trainers import checkpoint as ckpt
 from trainers.config import RUN_CONFIG, load_run_config
-from trainers.evaluate import MP_LABELS, PHASE_LABELS, TEST_CSV, load_policy
+from trainers.evaluate import PHASE_LABELS, TEST_CSV, load_policy
 
 __all__ = [
     "CURVES",
@@ -207,7 +208,7 @@ def _cells(runs: Sequence[Path]) -> dict[str, dict[str, list[Path]]]:
         cells[dataset] = {}
         for key in sorted(grouped[dataset]):
             _, phase, mp, extras = key
-            label = f"{MP_LABELS.get(mp, mp)} {PHASE_LABELS.get(phase, phase)}"
+            label = f"{lower_layer_label(mp)} {PHASE_LABELS.get(phase, phase)}"
             cells[dataset][", ".join([label, *extras])] = grouped[dataset][key]
     return cells
 

@@ -1,0 +1,138 @@
+"""Lower layers by protocol: a lower layer written here, in the test, is an environment's lower layer, trains,
+is tested and appears in tables, with no change to envs or trainers (nothing there checks for ProMP or VMP).
+
+``Polyline`` is the simplest lower layer there is: its mean is the straight polyline from the demonstrations'
+mean start through the via points to their mean goal, its covariance the demonstrations' average spread,
+the same at every phase.
+"""
+
+import pytest
+import torch
+from conftest import TINY_PLANNER
+from hydra import compose, initialize_config_dir
+from torchrl.envs.utils import check_env_specs
+
+import envs
+import hvmp
+from trainers.config import CONFIG_DIR
+from trainers.evaluate import TEST_MD
+from trainers.train import train
+
+
+class Polyline:
+    def __init__(self, knot_z, knot_y, cov):
+        self.knot_z, self.knot_y, self._cov = knot_z, knot_y, cov  # [*B, M], [*B, M, D], [D, D]
+
+    @classmethod
+    def from_demos(cls, demos, n_basis: int = 20):
+        positions = demos.positions if hasattr(demos, "positions") else torch.as_tensor(demos)
+        start, goal = positions[:, 0].mean(0), positions[:, -1].mean(0)
+        spread = positions - positions.mean(0)
+        cov = torch.einsum("nsd,nse->de", spread, spread) / spread.shape[0] / spread.shape[1]
+        knot_z = torch.tensor([0.0, 1.0], dtype=positions.dtype, device=positions.device)
+        return cls(knot_z, torch.stack([start, goal]), cov + 1e-3 * torch.eye(2, dtype=positions.dtype))
+
+    @property
+    def n_dof(self):
+        return self.knot_y.shape[-1]
+
+    @property
+    def batch_shape(self):
+        return self.knot_z.shape[:-1]
+
+    @property
+    def dtype(self):
+        return self.knot_y.dtype
+
+    @property
+    def device(self):
+        return self.knot_y.device
+
+    def to(self, device=None, dtype=None):
+        return Polyline(
+            self.knot_z.to(device, dtype), self.knot_y.to(device, dtype), self._cov.to(device, dtype)
+        )
+
+    def condition(self, z_via, y_via):
+        z_via, y_via = torch.as_tensor(z_via, dtype=self.dtype), torch.as_tensor(y_via, dtype=self.dtype)
+        batch = z_via.shape[:-1]
+        z = torch.cat([self.knot_z.expand(*batch, -1), z_via], -1)
+        y = torch.cat([self.knot_y.expand(*batch, -1, -1), y_via], -2)
+        z, order = z.sort(dim=-1, stable=True)
+        return Polyline(z, y.gather(-2, order[..., None].expand_as(y)), self._cov)
+
+    def mean(self, z):
+        z = torch.as_tensor(z, dtype=self.dtype, device=self.device)
+        knot_z = self.knot_z.expand(*z.shape[:-1], -1) if z.dim() > self.knot_z.dim() else self.knot_z
+        z_b = z.expand(*knot_z.shape[:-1], z.shape[-1])
+        right = torch.searchsorted(knot_z.contiguous(), z_b.contiguous(), right=True)
+        right = right.clamp(1, knot_z.shape[-1] - 1)
+        z0, z1 = knot_z.gather(-1, right - 1), knot_z.gather(-1, right)
+        knot_y = self.knot_y.expand(*knot_z.shape, self.n_dof)
+        index = right[..., None].expand(*right.shape, self.n_dof)
+        y0, y1 = knot_y.gather(-2, index - 1), knot_y.gather(-2, index)
+        w = ((z_b - z0) / (z1 - z0).clamp_min(1e-9)).clamp(0, 1)[..., None]
+        return y0 + w * (y1 - y0)
+
+    def cov(self, z):
+        z = torch.as_tensor(z, dtype=self.dtype, device=self.device)
+        return self._cov.expand(*self.mean(z).shape[:-1], 2, 2)
+
+
+@pytest.fixture
+def polyline():
+    envs.register_lower_layer("polyline", Polyline, label="Polyline")
+    yield
+    envs.LOWER_LAYERS.pop("polyline")
+
+
+def test_a_custom_lower_layer_satisfies_the_protocol_and_drives_the_env(polyline):
+    demos = hvmp.data.load_dataset("angle").standardize()
+    assert isinstance(Polyline.from_demos(demos), hvmp.LowerLayer)
+    env = envs.make_env("angle", mp="polyline", phase="relu", num_envs=8, seed=0)
+    check_env_specs(env)
+    rollout = env.rollout(5, break_when_any_done=False)
+    assert rollout["next", "reward"].shape == (8, 5, 1)
+    # the particle follows the polyline: after one zero-action step from the start it stands on the nominal
+    # polyline between start and goal (the via point is its mean at the via phase)
+    single = envs.make_env("angle", mp="polyline", phase="linear", num_envs=1, seed=0, start_radius=0.0)
+    td = single.reset()
+    td = single.step(td.set("action", torch.tensor([[0.0, 0.0, -1.0, 0.0]])))
+    z = td["next", "observation"][0, 3]
+    nominal = single.mp.mean(z.to(single.mp.dtype)[None])[0]
+    torch.testing.assert_close(td["next", "observation"][0, :2], nominal.float(), atol=1e-5, rtol=0)
+
+
+def test_a_custom_lower_layer_trains_tests_and_labels_its_tables(polyline, tmp_path):
+    overrides = {
+        "mp.name": "polyline",
+        "collector.total_frames": 32,
+        "env.num_envs": 4,
+        "collector.init_random_frames": 8,
+        "optim.batch_size": 8,
+        "network.hidden_sizes": "[16]",
+        "logger.interval": 16,
+        "checkpoint.interval": 16,
+        "eval.interval": 16,
+        "eval.episodes": 4,
+        "eval.max_episode_steps": 10,
+        "eval.test_episodes": 4,
+        "logger.progress_bar": "false",
+        "plan_cache_dir": "null",
+        **TINY_PLANNER,
+    }
+    with initialize_config_dir(config_dir=CONFIG_DIR, version_base=None):
+        cfg = compose("train", overrides=[f"{key}={value}" for key, value in overrides.items()])
+    episodes = train(cfg, tmp_path / "run")
+    assert episodes["episode_return"].numel() == 4
+    assert "Polyline ReLU" in (tmp_path / "run" / TEST_MD).read_text()
+
+
+def test_an_object_without_the_protocol_is_refused_naming_what_it_lacks():
+    demos = hvmp.data.load_dataset("angle").standardize()
+    with pytest.raises(TypeError, match=r"mp must be a lower layer .* without \[.*'condition'"):
+        envs.ViaPointEnv(object(), "relu", demos)
+    with pytest.raises(TypeError, match=r"is not a lower layer: it lacks"):
+        envs.register_lower_layer("nothing", object)
+    with pytest.raises(ValueError, match="lower-case"):
+        envs.register_lower_layer("Polyline", Polyline)
