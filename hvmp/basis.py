@@ -98,6 +98,24 @@ class NormalizedRBF:
         b.square_().mul_(-0.5 / self.width).clamp_min_(-80.0).exp_()
         return b.div_(b.sum(-1, keepdim=True))
 
+    def derivatives(self, z, order: int = 1) -> torch.Tensor:
+        """Phase derivatives of the activations, ``d^order phi / dz^order``, shape (*S, n_basis).
+
+        With ``g_i = -(z - c_i) / h``: ``phi_i' = phi_i (g_i - sum_j phi_j g_j)`` and
+        ``phi_i'' = phi_i' (g_i - sum_j phi_j g_j) - phi_i sum_j phi_j' g_j`` (each row of ``phi'``, ``phi''``
+        sums to 0, as the rows of ``phi`` sum to 1).
+        """
+        if order not in (1, 2):
+            raise ValueError(f"order must be 1 or 2, got {order!r}")
+        z = as_tensor(z, "z")
+        g = (z.unsqueeze(-1) - self.centers(z)) * (-1.0 / self.width)  # [*S, K]
+        phi = torch.softmax(0.5 * self.width * g.square() * (-1.0), dim=-1)
+        centred = g - (phi * g).sum(-1, keepdim=True)
+        first = phi * centred
+        if order == 1:
+            return first
+        return first * centred - phi * (first * g).sum(-1, keepdim=True)
+
     def batch_last(self, z: torch.Tensor) -> torch.Tensor:
         """Activations with the basis index first and the phases' shape after it: ``z [*S] -> [n_basis, *S]``.
 

@@ -339,7 +339,11 @@ class ProMP:
         -------
         cov : tensor, shape (*B, n_z, n_dof, n_dof)
         """
-        phi = self.basis(self._phases(z))  # [*Bz, n_z, K]
+        cov = self._cov_of(self.basis(self._phases(z)))
+        return cov + self.obs_cov if observation_noise else cov
+
+    def _cov_of(self, phi: torch.Tensor) -> torch.Tensor:
+        """Per-phase covariance of ``phi w`` for a basis-like map ``phi [*Bz, n_z, K]``: [*B, n_z, D, D]."""
         d, k = self.n_dof, self.basis.n_basis
         sig = self.prior_cov_w.reshape(*self.prior_cov_w.shape[:-2], d, k, d, k)
         cov = torch.einsum("...zk,...dkel,...zl->...zde", phi, sig, phi)
@@ -347,8 +351,43 @@ class ProMP:
             w = self.downdate.reshape(*self.downdate.shape[:-2], d, k, -1)
             pw = torch.einsum("...zk,...dkm->...zdm", phi, w)
             cov = cov - pw @ pw.transpose(-1, -2)
-        cov = 0.5 * (cov + cov.transpose(-1, -2))
-        return cov + self.obs_cov if observation_noise else cov
+        return 0.5 * (cov + cov.transpose(-1, -2))
+
+    def _derivative_map(self, z, order: int, rate, rate_derivative) -> torch.Tensor:
+        """The basis map of the ``order``-th time derivative, ``[*Bz, n_z, K]``: ``rate phi'`` (velocity) or
+        ``rate^2 phi'' + rate_derivative phi'`` (acceleration), for phases ``z`` moving at ``rate = dz/dt``."""
+        z = self._phases(z)
+        rate = V.as_tensor(rate, "rate", like=z)
+        rate_derivative = V.as_tensor(rate_derivative, "rate_derivative", like=z)
+        first = self.basis.derivatives(z, 1)
+        if order == 1:
+            return rate.unsqueeze(-1) * first
+        if order == 2:
+            second = self.basis.derivatives(z, 2)
+            return rate.square().unsqueeze(-1) * second + rate_derivative.unsqueeze(-1) * first
+        raise ValueError(f"order must be 1 (velocity) or 2 (acceleration), got {order!r}")
+
+    def time_derivative(self, z, order: int = 1, rate=1.0, rate_derivative=0.0):
+        """Mean and covariance of the trajectory's velocity (``order=1``) or acceleration (``order=2``) in time.
+
+        The trajectory is linear in the weights (eq. 2.5): ``dy/dt = rate phi'(z) w`` with ``rate = dz/dt`` of
+        the phase function, and ``d2y/dt2 = (rate^2 phi''(z) + rate_derivative phi'(z)) w``, so both are
+        Gaussian with mean ``A mu_w`` and covariance ``A Sigma_w A^T`` (eq. 2.12; without observation noise).
+
+        Parameters
+        ----------
+        z : tensor, shape (*Bz, n_z)
+        order : {1, 2}
+        rate, rate_derivative : float or tensor broadcastable to ``z``
+            ``dz/dt`` and ``d2z/dt2`` at each phase (1 and 0: time is phase).
+
+        Returns
+        -------
+        mean : tensor, shape (*B, n_z, n_dof)
+        cov : tensor, shape (*B, n_z, n_dof, n_dof)
+        """
+        a = self._derivative_map(z, order, rate, rate_derivative)
+        return self._decode(a, self.mean_w), self._cov_of(a)
 
     def sample(self, n: int, z, generator: torch.Generator | None = None) -> torch.Tensor:
         """Draw ``n`` trajectories (noise-free mean functions of sampled weights).

@@ -233,6 +233,20 @@ class VMP:
         """Covariance at phases ``z`` (all of it from ``f``; ``h`` is deterministic), (*B, n_z, n_dof, n_dof)."""
         return self.shape.cov(z, observation_noise=observation_noise)
 
+    def time_derivative(self, z, order: int = 1, rate=1.0, rate_derivative=0.0):
+        """Mean and covariance of the velocity (``order=1``) or acceleration (``order=2``) in time.
+
+        ``h`` is piecewise linear in phase, so it adds ``rate h'(z)`` to the mean velocity and
+        ``rate_derivative h'(z)`` to the mean acceleration (its second derivative is zero between knots; at a
+        knot ``h'`` is the slope of the segment that ends there, as autograd's derivative is). The covariance
+        is all ``f``'s (:meth:`ProMP.time_derivative`).
+        """
+        mean, cov = self.shape.time_derivative(z, order, rate, rate_derivative)
+        z = self.shape._phases(z)
+        slope = _slope(self.knot_z, self.knot_y, z)  # [*B', n_z, D]
+        factor = V.as_tensor(rate if order == 1 else rate_derivative, "rate", like=z)
+        return mean + factor.unsqueeze(-1) * slope, cov
+
     def sample(self, n: int, z, generator: torch.Generator | None = None) -> torch.Tensor:
         """Draw ``n`` trajectories, shape (n, *B, n_z, n_dof)."""
         return self.elementary(z) + self.shape.sample(n, z, generator=generator)
@@ -335,6 +349,18 @@ def _interp_t(knot_z: torch.Tensor, knot_y: torch.Tensor, z: torch.Tensor, base=
         return base + steps @ ramp
     n = base.shape[0]
     return base.add_(start).baddbmm_(steps.expand(n, -1, -1), ramp.expand(n, -1, -1))
+
+
+def _slope(knot_z: torch.Tensor, knot_y: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
+    """``h'(z)``: the slope of the segment each phase lies in, ``(z_j, z_j+1]`` (the first segment at 0), [*B', n_z, D]."""
+    z0, z1 = knot_z[..., :-1, None], knot_z[..., 1:, None]  # [*B, M-1, 1]
+    inside = (z.unsqueeze(-2) > z0) & (z.unsqueeze(-2) <= z1)  # [*B', M-1, n_z]
+    first = torch.zeros_like(inside)
+    first[..., 0, :] = True
+    inside = inside | (first & (z.unsqueeze(-2) <= z0))
+    steps = knot_y[..., 1:, :] - knot_y[..., :-1, :]  # [*B, M-1, D]
+    slopes = steps / (z1 - z0).clamp_min(torch.finfo(knot_z.dtype).tiny ** 0.5)
+    return inside.transpose(-1, -2).to(slopes.dtype) @ slopes
 
 
 def _interp(knot_z: torch.Tensor, knot_y: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
