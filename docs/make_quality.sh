@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Regenerates the runs behind docs/quality.md: the lever ablation on LASA Angle, VMP + ReLU (3 seeds per
-# variant, 20k env steps), preset=quality continued to 60k steps, and preset=quality on the other cells of
+# variant, 20k env steps), the BC variant continued to 60k steps, and preset=quality on the other cells of
 # Table 4.3.
 #
 #   bash docs/make_quality.sh [out dir, default runs/quality]     # about 3.5 hours on a 2-core CPU
@@ -29,7 +29,7 @@ jobs_list() {
     echo "fast $seed angle vmp relu preset=fast"
     echo "fast_auto $seed angle vmp relu preset=fast loss.target_entropy=auto"
     echo "quality $seed angle vmp relu preset=quality"
-    echo "quality_nobc $seed angle vmp relu preset=quality planner_data.bc_weight=0.0"
+    echo "quality_bc1 $seed angle vmp relu preset=quality planner_data.bc_weight=1.0"
     echo "quality_noplan $seed angle vmp relu preset=quality planner_data.scenes=0"
     echo "quality_cov $seed angle vmp relu preset=quality $COV"
     for cell in "promp linear" "promp relu" "vmp linear"; do
@@ -41,9 +41,9 @@ export -f run
 export OUT PY
 jobs_list | xargs -P 2 -L 1 bash -c 'run "$@"' _
 
-# preset=quality continued from 20k to 60k env steps (the budget lever)
+# the BC variant continued from 20k to 60k env steps (the budget lever, measured on it)
 for seed in 0 1 2; do
-  "$PY" -m trainers.train "resume=$OUT/quality/angle-vmp-relu/seed=$seed" collector.total_frames=60000 \
+  "$PY" -m trainers.train "resume=$OUT/quality_bc1/angle-vmp-relu/seed=$seed" collector.total_frames=60000 \
     logger.progress_bar=false >"$OUT/quality-60k-$seed.log" 2>&1 &
   if [ "$seed" = 1 ]; then wait; fi
 done
