@@ -292,3 +292,22 @@ def test_command_draws_several_sweeps_together_into_out(tmp_path, capsys):
     with pytest.raises(SystemExit):
         tp.main([str(a), str(b)])
     assert "--out is required with several directories" in capsys.readouterr().err
+
+
+def test_return_curves_draw_the_planners_r_from_the_test_tables_as_a_reference(tmp_path):
+    """A cell whose runs' test tables hold the planner's r gets a dashed line at their mean on the return
+    panel only, in the cell's colour; a cell without test tables gets none."""
+    for seed, planner_r in ((0, 2.5), (1, 3.5)):
+        run = make_run(tmp_path, "angle", "vmp", seed)
+        (run / "test.csv").write_text(f"metric,mean,std,episodes\nr,1.0,0.1,4\nplanner r,{planner_r},0.5,4\n")
+    make_run(tmp_path, "angle", "promp", 0)
+    axes = tp.plot_learning_curves(tmp_path)
+    returns = axes[list(tp.CURVES).index("episode_return"), 0]
+    references = [line for line in returns.lines if "planner r" in line.get_label()]
+    assert len(references) == 1 and references[0].get_linestyle() == "--"
+    np.testing.assert_allclose(references[0].get_ydata(), [3.0, 3.0])
+    vmp_curve = next(line for line in returns.lines if line.get_label().startswith("VMP ReLU (2 seeds)"))
+    assert to_rgba(references[0].get_color()) == to_rgba(vmp_curve.get_color())
+    for row, metric in enumerate(tp.CURVES):
+        if metric != "episode_return":
+            assert not [line for line in axes[row, 0].lines if "planner r" in line.get_label()]
