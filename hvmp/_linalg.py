@@ -72,9 +72,7 @@ def squared_norm_after_solve_bl(chol: torch.Tensor, b: torch.Tensor) -> torch.Te
 def cholesky(s: torch.Tensor) -> torch.Tensor:
     """Lower Cholesky factor of batch-first ``s [*B, n, n]``."""
     if s.shape[-1] > UNROLL_MAX_N:
-        from hvmp.similarity import _jittered_cholesky
-
-        return _jittered_cholesky(s)
+        return jittered_cholesky(s)
     return cholesky_bl(s.movedim((-2, -1), (0, 1))).movedim((0, 1), (-2, -1))
 
 
@@ -86,3 +84,25 @@ def cholesky_solve(b: torch.Tensor, chol: torch.Tensor) -> torch.Tensor:
     b = b.expand(*batch, *b.shape[-2:]).movedim(-2, 0)  # [n, *B, m]
     chol = chol.movedim((-2, -1), (0, 1)).unsqueeze(-1)  # [n, n, *B, 1]
     return cholesky_solve_bl(b, chol).movedim(0, -2)
+
+
+def jittered_cholesky(cov: torch.Tensor) -> torch.Tensor:
+    """Cholesky factor of a (nearly) positive-definite batch, adding diagonal jitter only where needed.
+
+    The jitter grows to at most 1e-6 (float64) / 1e-3 (float32) of the mean diagonal: enough for round-off in
+    a semi-definite matrix, too little to make an indefinite one factor. Reads the LAPACK status, so it
+    synchronizes a GPU; hot loops use the unrolled factorization in ``hvmp._linalg`` instead.
+    """
+    chol, info = torch.linalg.cholesky_ex(cov)
+    if bool((info == 0).all()):
+        return chol
+    n = cov.shape[-1]
+    eye = torch.eye(n, dtype=cov.dtype, device=cov.device)
+    scale = cov.diagonal(dim1=-2, dim2=-1).abs().mean(-1, keepdim=True).unsqueeze(-1).clamp_min(1e-30)
+    eps, eps_max = (1e-12, 1e-6) if cov.dtype == torch.float64 else (1e-7, 1e-3)
+    while eps <= eps_max:
+        chol, info = torch.linalg.cholesky_ex(cov + eps * scale * eye)
+        if bool((info == 0).all()):
+            return chol
+        eps *= 10.0
+    raise ValueError("cov is not positive semi-definite (Cholesky failed even with jitter)")

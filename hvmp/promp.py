@@ -18,6 +18,7 @@ import torch
 from hvmp import _linalg
 from hvmp import _validation as V
 from hvmp.basis import NormalizedRBF
+from hvmp.similarity import mahalanobis
 
 __all__ = ["ProMP"]
 
@@ -424,8 +425,6 @@ class ProMP:
         -------
         d2 : tensor, shape (*B, n)
         """
-        from hvmp.similarity import mahalanobis
-
         cov = self.cov(z)
         if cov_extra is not None:
             cov = cov + cov_extra

@@ -15,28 +15,6 @@ from hvmp import _linalg, _validation
 __all__ = ["chi2_quantile", "mahalanobis"]
 
 
-def _jittered_cholesky(cov: torch.Tensor) -> torch.Tensor:
-    """Cholesky factor of a (nearly) positive-definite batch, adding diagonal jitter only where needed.
-
-    The jitter grows to at most 1e-6 (float64) / 1e-3 (float32) of the mean diagonal: enough for round-off in
-    a semi-definite matrix, too little to make an indefinite one factor. Reads the LAPACK status, so it
-    synchronizes a GPU; hot loops use the unrolled factorization in ``hvmp._linalg`` instead.
-    """
-    chol, info = torch.linalg.cholesky_ex(cov)
-    if bool((info == 0).all()):
-        return chol
-    n = cov.shape[-1]
-    eye = torch.eye(n, dtype=cov.dtype, device=cov.device)
-    scale = cov.diagonal(dim1=-2, dim2=-1).abs().mean(-1, keepdim=True).unsqueeze(-1).clamp_min(1e-30)
-    eps, eps_max = (1e-12, 1e-6) if cov.dtype == torch.float64 else (1e-7, 1e-3)
-    while eps <= eps_max:
-        chol, info = torch.linalg.cholesky_ex(cov + eps * scale * eye)
-        if bool((info == 0).all()):
-            return chol
-        eps *= 10.0
-    raise ValueError("cov is not positive semi-definite (Cholesky failed even with jitter)")
-
-
 def mahalanobis(
     y: torch.Tensor, mean: torch.Tensor, cov: torch.Tensor, squared: bool = False
 ) -> torch.Tensor:
@@ -75,14 +53,14 @@ def mahalanobis(
     # the unrolled, batch-last factorization; validation adds a checked LAPACK factorization that raises for
     # an indefinite covariance instead of returning a number.
     if d > _linalg.UNROLL_MAX_N:
-        chol = _jittered_cholesky(cov)
+        chol = _linalg.jittered_cholesky(cov)
         sol = torch.linalg.solve_triangular(
             chol.expand(*batch, d, d), diff.unsqueeze(-1).expand(*batch, d, 1), upper=False
         )
         d2 = sol.squeeze(-1).square().sum(-1)
     else:
         if _validation.enabled():
-            _jittered_cholesky(cov)  # raises when cov is not positive semi-definite
+            _linalg.jittered_cholesky(cov)  # raises when cov is not positive semi-definite
         cov_bl = cov.expand(*batch, d, d).movedim((-2, -1), (0, 1))
         chol = _linalg.cholesky_bl(cov_bl)
         d2 = _linalg.squared_norm_after_solve_bl(chol, diff.expand(*batch, d).movedim(-1, 0))
