@@ -43,12 +43,16 @@ from hvmp._validation import check_positive, promote
 
 __all__ = [
     "PHASES",
+    "PHASE_LABELS",
     "ExponentialPhase",
     "LinearPhase",
     "Phase",
     "ReLUPhase",
     "SigmoidPhase",
     "make_phase",
+    "phase_label",
+    "phase_rank",
+    "register_phase",
 ]
 
 
@@ -204,6 +208,31 @@ PHASES: dict[str, type[Phase]] = {
     "exp": ExponentialPhase,
 }
 _ALIASES = {"exponential": "exp", "sig": "sigmoid"}
+#: how tables and figures name each phase (the thesis's table headers)
+PHASE_LABELS: dict[str, str] = {"linear": "linear", "relu": "ReLU", "sigmoid": "sig", "exp": "exp"}
+
+
+def register_phase(name: str, cls: type[Phase], label: str | None = None) -> None:
+    """Make a :class:`Phase` subclass available by name everywhere a phase is chosen by name: ``make_phase``,
+    the environments (``envs.make_env(phase=name)``), training (``phase.name=name``), test tables, sweep
+    summaries and plots (registration order is their column order)."""
+    if not isinstance(name, str) or not name or name != name.lower():
+        raise ValueError(f"name must be a non-empty lower-case string, got {name!r}")
+    if not (isinstance(cls, type) and issubclass(cls, Phase)):
+        raise TypeError(f"cls must be a subclass of hvmp.phase.Phase, got {cls!r}")
+    PHASES[name] = cls
+    PHASE_LABELS[name] = label or name
+
+
+def phase_label(name: str) -> str:
+    """The label of a phase in tables and figures (its name when it has none)."""
+    return PHASE_LABELS.get(name, name)
+
+
+def phase_rank(name: str) -> int:
+    """Where a phase's column goes in tables: the thesis's order, then registration order."""
+    order = list(PHASES)
+    return order.index(name) if name in order else len(order)
 
 
 def make_phase(name: str | Phase) -> Phase:

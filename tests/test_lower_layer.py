@@ -1,4 +1,4 @@
-"""Lower layers by protocol: a lower layer written here, in the test, is an environment's lower layer, trains,
+"""Lower layers by protocol and phases by registration: a lower layer written here, in the test, is an environment's lower layer, trains,
 is tested and appears in tables, with no change to envs or trainers (nothing there checks for ProMP or VMP).
 
 ``Polyline`` is the simplest lower layer there is: its mean is the straight polyline from the demonstrations'
@@ -136,3 +136,67 @@ def test_an_object_without_the_protocol_is_refused_naming_what_it_lacks():
         envs.register_lower_layer("nothing", object)
     with pytest.raises(ValueError, match="lower-case"):
         envs.register_lower_layer("Polyline", Polyline)
+
+
+# -- a phase registered by a user -----------------------------------------------------------------------------
+class SquarePhase(hvmp.phase.Phase):
+    """z = 1 - (1 - x)^2 for x < 1: fast at the start, slowing to zero speed at the goal."""
+
+    name = "square"
+    alpha_standard = 1.0
+
+    def _psi(self, x):
+        return 1.0 - (1.0 - x.clamp(0.0, 1.0)).square()
+
+    def _psi_inv(self, z):
+        return 1.0 - (1.0 - z.clamp(0.0, 1.0 - 1e-4)).sqrt()
+
+    def _dpsi(self, x, z):
+        return 2.0 * (1.0 - x).clamp_min(0.0)
+
+
+@pytest.fixture
+def square_phase():
+    hvmp.phase.register_phase("square", SquarePhase, label="square")
+    yield
+    hvmp.phase.PHASES.pop("square")
+    hvmp.phase.PHASE_LABELS.pop("square")
+
+
+def test_a_registered_phase_trains_tests_and_fills_sweep_tables_and_plots(square_phase, tmp_path):
+    """The failure the registries prevent: a new phase that passed validation and trained, then crashed in the
+    test protocol's label tables before the final checkpoint."""
+    from trainers.evaluate import aggregate_sweep
+    from trainers.plot import plot_learning_curves
+
+    overrides = {
+        "phase.name": "square",
+        "collector.total_frames": 32,
+        "env.num_envs": 4,
+        "collector.init_random_frames": 8,
+        "optim.batch_size": 8,
+        "network.hidden_sizes": "[16]",
+        "logger.interval": 16,
+        "checkpoint.interval": 16,
+        "eval.interval": 16,
+        "eval.episodes": 4,
+        "eval.max_episode_steps": 10,
+        "eval.test_episodes": 4,
+        "logger.progress_bar": "false",
+        "plan_cache_dir": "null",
+        **TINY_PLANNER,
+    }
+    with initialize_config_dir(config_dir=CONFIG_DIR, version_base=None):
+        cfg = compose("train", overrides=[f"{key}={value}" for key, value in overrides.items()])
+    assert train(cfg, tmp_path / "sweep" / "run") is not None
+    assert "VMP square" in (tmp_path / "sweep" / "run" / TEST_MD).read_text()
+    assert "VMP square" in aggregate_sweep(tmp_path / "sweep", planner=False)
+    axes = plot_learning_curves(tmp_path / "sweep")
+    assert any("VMP square" in line.get_label() for line in axes[0, 0].lines)
+
+
+def test_register_phase_refuses_what_is_not_a_phase():
+    with pytest.raises(TypeError, match=r"subclass of hvmp\.phase\.Phase"):
+        hvmp.phase.register_phase("nothing", object)
+    with pytest.raises(ValueError, match="lower-case"):
+        hvmp.phase.register_phase("Square", SquarePhase)

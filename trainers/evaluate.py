@@ -36,6 +36,7 @@ from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import ConfigKeyError, ValidationError
 
 from envs import lower_layer_label
+from hvmp.phase import phase_label, phase_rank
 from trainers import checkpoint as ckpt
 from trainers.config import (
     CONFIG_DIR,
@@ -52,7 +53,6 @@ from trainers.plan import planner_test
 __all__ = [
     "EXTRA_ROWS",
     "GAP_ROWS",
-    "PHASE_LABELS",
     "TEST_ROWS",
     "aggregate_sweep",
     "evaluate_run",
@@ -88,7 +88,6 @@ COST_ROWS = {
     "wall-clock (min)": lambda mean, std: "n/a" if math.isnan(mean) else _pm(mean, std),
 }
 TEST_CSV, TEST_MD, SUMMARY_CSV, SUMMARY_MD = "test.csv", "test.md", "summary.csv", "summary.md"
-PHASE_LABELS = {"linear": "linear", "relu": "ReLU", "sigmoid": "sig", "exp": "exp"}
 
 
 def _pm(mean: float, std: float) -> str:
@@ -152,7 +151,9 @@ def run_test_protocol(
         writer = csv.writer(file)
         writer.writerow(["metric", "mean", "std", "episodes"])
         writer.writerows([label, mean, std, n] for label, (mean, std) in summary.items())
-    title = f"{cfg.dataset.name}, {lower_layer_label(cfg.mp.name)} {PHASE_LABELS[cfg.phase.name]}, seed {cfg.seed}"
+    title = (
+        f"{cfg.dataset.name}, {lower_layer_label(cfg.mp.name)} {phase_label(cfg.phase.name)}, seed {cfg.seed}"
+    )
     table = _markdown(["metric", title], [[label, _pm(*value)] for label, value in summary.items()])
     note = (
         f"\n{n} deterministic episodes on the scenes of seed {cfg.eval.test_seed} (at most "
@@ -261,11 +262,10 @@ def aggregate_sweep(sweep_dir: str | Path, *, retest: bool = False, **test_kwarg
         )
 
     markdown, csv_rows = [], []
-    phase_order = list(PHASE_LABELS)
     for dataset, by_cell in sorted(cells.items()):
         # thesis order: linear first, then the phase function; ProMP before VMP within a phase
-        keys = sorted(by_cell, key=lambda cell: (phase_order.index(cell[1]), cell[0]))
-        header = ["metric"] + [f"{lower_layer_label(mp)} {PHASE_LABELS[phase]}" for mp, phase in keys]
+        keys = sorted(by_cell, key=lambda cell: (phase_rank(cell[1]), cell[0]))
+        header = ["metric"] + [f"{lower_layer_label(mp)} {phase_label(phase)}" for mp, phase in keys]
         rows = []
         for label in [*TEST_ROWS, *EXTRA_ROWS, *GAP_ROWS, *COST_ROWS]:
             row = [label]
@@ -281,7 +281,7 @@ def aggregate_sweep(sweep_dir: str | Path, *, retest: bool = False, **test_kwarg
                 csv_rows.append([dataset, key[0], key[1], label, mean, std, len(values)])
             rows.append(row)
         seeds = {
-            lower_layer_label(mp) + " " + PHASE_LABELS[phase]: len(runs)
+            lower_layer_label(mp) + " " + phase_label(phase): len(runs)
             for (mp, phase), runs in by_cell.items()
         }
         markdown.append(f"### {dataset}\n\n" + _markdown(header, rows) + f"\nseeds per cell: {seeds}\n")

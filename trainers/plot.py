@@ -50,9 +50,10 @@ from omegaconf import DictConfig, OmegaConf
 import hvmp.plot as hp
 from envs import lower_layer_label
 from envs.render import Episode, plot_episode, plot_episode_path, run_episode, save_gif
+from hvmp.phase import phase_label, phase_rank
 from trainers import checkpoint as ckpt
 from trainers.config import RUN_CONFIG, load_run_config
-from trainers.evaluate import PHASE_LABELS, TEST_CSV, load_policy
+from trainers.evaluate import TEST_CSV, load_policy
 
 __all__ = [
     "CURVES",
@@ -192,11 +193,10 @@ def _cells(runs: Sequence[Path]) -> dict[str, dict[str, list[Path]]]:
         and key not in _NOT_A_CELL
         and key.split(".")[0] not in ("dataset", "mp", "phase")
     )
-    phase_order = list(PHASE_LABELS)
     grouped: dict[str, dict[tuple, list[Path]]] = defaultdict(lambda: defaultdict(list))
     for run, cfg in configs.items():
         key = (
-            phase_order.index(cfg.phase.name),
+            phase_rank(cfg.phase.name),
             cfg.phase.name,
             cfg.mp.name,
             # a key only some runs set (an env override) keeps the environment's default in the others
@@ -208,7 +208,7 @@ def _cells(runs: Sequence[Path]) -> dict[str, dict[str, list[Path]]]:
         cells[dataset] = {}
         for key in sorted(grouped[dataset]):
             _, phase, mp, extras = key
-            label = f"{lower_layer_label(mp)} {PHASE_LABELS.get(phase, phase)}"
+            label = f"{lower_layer_label(mp)} {phase_label(phase)}"
             cells[dataset][", ".join([label, *extras])] = grouped[dataset][key]
     return cells
 
