@@ -244,7 +244,8 @@ class ViaPointEnv(EnvBase):
     TensorDict keys, all with batch dims ``[N]`` (under ``"next"`` after a step):
 
     ``"observation"`` float32 ``[N, 10]``, columns :data:`OBSERVATION_LAYOUT`; ``"action"`` float32 ``[N, 4]``
-    in [-1, 1], mapped as documented in :class:`ViaPointConfig`; ``"reward"`` float32 ``[N, 1]``;
+    in [-1, 1], mapped as documented in :class:`ViaPointConfig`; reward keys (``reward_spec``, a Composite, so
+    TorchRL's ``RewardSum`` sums any of them): ``"reward"`` float32 ``[N, 1]`` and the unweighted terms below;
     ``"done"``/``"terminated"``/``"truncated"`` bool ``[N, 1]``; the unweighted reward terms ``"r_sim"`` in
     [-1, 1], ``"r_col"`` in {-1, 0}, ``"r_goal"`` in [-1, 1], ``"r_speed"`` in [-max |alpha - alpha_s|, 0],
     float32 ``[N, 1]``; ``"success"``/``"collision"`` bool ``[N, 1]``; ``"n_via"`` int64 ``[N, 1]``, macro steps
@@ -363,10 +364,6 @@ class ViaPointEnv(EnvBase):
         speed_low = -self._speed_bound if self.phase.uses_alpha else 0.0
         self.observation_spec = Composite(
             observation=Unbounded(shape=(n, len(OBSERVATION_LAYOUT)), dtype=torch.float32, device=dev),
-            r_sim=scalar(-1.0, 1.0),
-            r_col=scalar(-1.0, 0.0),
-            r_goal=scalar(-1.0, 1.0),
-            r_speed=scalar(speed_low, 0.0),
             success=flag(),
             collision=flag(),
             n_via=Unbounded(shape=(n, 1), dtype=torch.int64, device=dev),
@@ -378,7 +375,16 @@ class ViaPointEnv(EnvBase):
             device=dev,
         )
         self.action_spec = Bounded(low=-1.0, high=1.0, shape=(n, 4), dtype=torch.float32, device=dev)
-        self.reward_spec = Unbounded(shape=(n, 1), dtype=torch.float32, device=dev)
+        # the reward and its unweighted terms: reward keys, so TorchRL's RewardSum and friends accept the terms
+        self.reward_spec = Composite(
+            reward=Unbounded(shape=(n, 1), dtype=torch.float32, device=dev),
+            r_sim=scalar(-1.0, 1.0),
+            r_col=scalar(-1.0, 0.0),
+            r_goal=scalar(-1.0, 1.0),
+            r_speed=scalar(speed_low, 0.0),
+            shape=(n,),
+            device=dev,
+        )
         self.done_spec = Composite(done=flag(), terminated=flag(), truncated=flag(), shape=(n,), device=dev)
 
     def _allocate_state(self) -> None:
@@ -629,7 +635,7 @@ class ViaPointEnv(EnvBase):
         s = self._s
         out = {
             "observation": self._observation(),
-            **{key: s[key].to(torch.float32)[:, None] for key in (*TERM_KEYS, *PATH_KEYS, "dt")},
+            **{key: s[key].to(torch.float32)[:, None] for key in (*PATH_KEYS, "dt")},
             "success": s["success"][:, None],
             "collision": s["collision"][:, None],
             "n_via": s["n_via"][:, None],
@@ -647,7 +653,8 @@ class ViaPointEnv(EnvBase):
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         self._advance(self._check_action(tensordict.get("action")))
         out = self._outputs()
-        out.set("reward", self._s["reward"].to(torch.float32)[:, None])
+        for key in ("reward", *TERM_KEYS):
+            out.set(key, self._s[key].to(torch.float32)[:, None])
         return out
 
     def _set_seed(self, seed: int | None) -> None:

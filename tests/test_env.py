@@ -464,3 +464,26 @@ def test_runs_on_cuda(lshape, nominal):
     check_env_specs(env)
     moved = build(lshape, nominal, n=8).to("cuda")
     assert moved.mp.device.type == "cuda" and moved.rollout(3)["next", "reward"].device.type == "cuda"
+
+
+def test_reward_terms_are_reward_keys_so_torchrl_transforms_sum_them():
+    """The terms sit in the reward spec next to the reward: RewardSum accumulates each per episode, and the
+    transformed env still passes check_env_specs."""
+    env = make_env("angle", mp="vmp", phase="relu", num_envs=4, seed=0)
+    assert set(env.reward_keys) == {"reward", "r_sim", "r_col", "r_goal", "r_speed"}
+    keys = ["reward", "r_sim", "r_goal"]
+    summed = TransformedEnv(env, RewardSum(in_keys=keys, out_keys=[f"sum_{k}" for k in keys]))
+    check_env_specs(summed)
+    rollout = summed.rollout(6, break_when_any_done=False)
+    for key in keys:
+        running = rollout["next", key].cumsum(1)  # [4, 6, 1]; reset where an episode ended
+        done = rollout["next", "done"]
+        for env_i in range(4):
+            ends = done[env_i, :, 0].nonzero().reshape(-1).tolist()
+            if not ends:
+                torch.testing.assert_close(rollout["next", f"sum_{key}"][env_i], running[env_i])
+            else:  # up to the first episode end the sum is the plain running sum
+                first = ends[0]
+                torch.testing.assert_close(
+                    rollout["next", f"sum_{key}"][env_i, : first + 1], running[env_i, : first + 1]
+                )
