@@ -349,3 +349,28 @@ def test_a_fresh_launch_into_a_run_directory_is_refused_and_changes_nothing(tmp_
     # the same command without a change is refused too: only resume= continues a run
     assert cli(*quick, f"hydra.run.dir={run}").returncode != 0
     assert cli(f"resume={run}", "collector.total_frames=40").returncode == 0
+
+
+def test_the_semi_mdp_discount_and_layer_norm_critics_are_wired_as_configured():
+    """loss.discount=time discounts by gamma^dt through TorchRL's steps_to_next_obs key; the default keeps a
+    constant gamma per macro step. network.critic_layer_norm puts LayerNorm in the Q networks only."""
+    from torch import nn
+
+    from trainers.factory import make_env, make_loss, make_sac_agent
+
+    for discount, expected in (("step", "steps_to_next_obs"), ("time", ("next", "dt"))):
+        cfg = compose_tiny(**{"loss.discount": discount, "network.critic_layer_norm": "true"})
+        env = make_env(cfg, num_envs=2, seed=0)
+        actor, critic = make_sac_agent(cfg, env, torch.device("cpu"))
+        loss, _ = make_loss(cfg, actor, critic)
+        assert loss.value_estimator.tensor_keys.steps_to_next_obs == expected
+        assert any(isinstance(m, nn.LayerNorm) for m in critic.modules())
+        assert not any(isinstance(m, nn.LayerNorm) for m in actor.modules())
+        # the discount is applied: a batch with dt = 0.5 gives a target between gamma and gamma^0 bounds
+        batch = env.rand_step(env.reset())
+        batch["next", "dt"] = torch.full_like(batch["next", "dt"], 0.5)
+        with torch.no_grad():
+            values = loss.value_estimator.value_estimate(batch.set(("next", "state_value"), torch.ones(2, 1)))
+        gamma = cfg.loss.gamma ** (0.5 if discount == "time" else 1.0)
+        not_done = (~batch["next", "terminated"]).float()
+        torch.testing.assert_close(values, batch["next", "reward"] + gamma * not_done, atol=1e-6, rtol=0)
