@@ -84,6 +84,8 @@ planner:
   momentum: 0.3          # weight of the old mean and std in a refit
   receding: true         # re-plan at every macro step (false: one open-loop plan per episode)
   seed: 0                # seed of the sampling noise
+  dt_starts: [0.0]       # initial means of the duration action of a fresh plan (one CEM run each, best kept);
+                         # [0.0, -0.8] also searches many short segments (docs/quality.md: a stronger reference)
 # Planner episodes as prior data (trainers/planner_data.py, RLPD's symmetric sampling); off in the thesis's setup.
 planner_data:
   scenes: 0              # training scenes the planner solves before training; their transitions join every batch

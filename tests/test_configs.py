@@ -159,11 +159,11 @@ def test_unknown_group_options_are_refused_naming_the_group():
             _compose(f"{group}=nope")
 
 
-def test_quality_preset_trains_with_planner_data_and_keeps_table_a1_elsewhere():
+def test_quality_preset_changes_only_its_documented_levers():
     cfg = _compose("preset=quality")
     validate_config(cfg)
-    assert cfg.planner_data.scenes > 0 and 0 < cfg.planner_data.ratio < 1
     assert cfg.network.critic_layer_norm and cfg.optim.utd_ratio == 1.0 and cfg.loss.target_entropy == "auto"
+    assert cfg.planner_data.scenes == 0  # measured to anchor the policy to the planner's solutions
     default = _compose()
-    for key in ("optim.lr", "optim.batch_size", "loss.gamma", "loss.tau", "loss.alpha_init"):
+    for key in ("optim.lr", "optim.batch_size", "loss.gamma", "loss.tau", "loss.alpha_init", "loss.discount"):
         assert OmegaConf.select(cfg, key) == OmegaConf.select(default, key), key

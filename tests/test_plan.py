@@ -497,7 +497,8 @@ def test_receding_plans_do_not_depend_on_resets_elsewhere_in_the_batch():
     original = trainers.plan.plan
 
     def logged(env_, state, config_, *, init=None, iterations=None):
-        calls.append((state.batch_size[0], iterations, init is None))
+        # a fresh plan (plan_from_starts) runs the config's iterations, a warm re-plan says how many
+        calls.append((state.batch_size[0], iterations, iterations is None))
         return original(env_, state, config_, init=init, iterations=iterations)
 
     trainers.plan.plan = logged
@@ -506,10 +507,10 @@ def test_receding_plans_do_not_depend_on_resets_elsewhere_in_the_batch():
             _, td = env.step_and_maybe_reset(policy(td))
     finally:
         trainers.plan.plan = original
-    # every cold plan (no init) runs the full iterations, every warm re-plan replan_iterations
+    # every warm re-plan runs replan_iterations, whatever else was planned in the same call
     assert calls, "the policy never planned"
     for _, iterations, cold in calls:
-        assert iterations == (config.iterations if cold else config.replan_iterations)
+        assert cold or iterations == config.replan_iterations
     assert any(cold for *_, cold in calls[1:]), (
         "no environment reset during the rollout: the test proves nothing"
     )
@@ -521,3 +522,18 @@ def test_zero_iterations_are_rejected():
     env = cell(1)
     with pytest.raises(ValueError, match=r"iterations \(0\) must be an integer >= 1"):
         plan(env, scenes(env, 0), PlannerConfig(**MODERATE), iterations=0)
+
+
+def test_multi_start_plans_are_at_least_as_good_as_the_single_start_one():
+    """dt_starts runs one CEM per start and keeps the best per scene: never worse than its first start alone."""
+    env = cell(8)
+    state = scenes(env, 5)
+    single = PlannerConfig(**MODERATE, horizon=10)
+    multi = PlannerConfig(**MODERATE, horizon=10, dt_starts=(0.0, -0.8))
+    r_single = env.simulate(state, trainers.plan.plan_from_starts(env, state, single))["return"]
+    r_multi = env.simulate(state, trainers.plan.plan_from_starts(env, state, multi))["return"]
+    assert (r_multi >= r_single - ATOL).all()
+    with pytest.raises(ValueError, match=r"planner\.dt_starts .* numbers in \[-1, 1\]"):
+        PlannerConfig(dt_starts=(2.0,))
+    with pytest.raises(ValueError, match=r"planner\.dt_starts"):
+        PlannerConfig(dt_starts=())

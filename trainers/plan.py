@@ -35,7 +35,15 @@ from trainers.config import CONFIG_DIR, CONFIG_NAME, validate_config
 from trainers.episodes import EPISODE_FIELDS, run_episodes
 from trainers.factory import make_env
 
-__all__ = ["PlannerConfig", "PlannerPolicy", "main", "plan", "plan_episodes", "planner_test"]
+__all__ = [
+    "PlannerConfig",
+    "PlannerPolicy",
+    "main",
+    "plan",
+    "plan_episodes",
+    "plan_from_starts",
+    "planner_test",
+]
 
 #: the planner's version of the cache key: bump when a change alters what a cached plan would be
 CACHE_VERSION = 1
@@ -73,6 +81,9 @@ class PlannerConfig:
     receding: bool = True
     #: seed of the sampling noise (shared by all scenes, so a scene's plan does not depend on the batch)
     seed: int = 0
+    #: initial means of the duration action a[2] of a fresh plan, one CEM run each, the best kept: 0 starts from
+    #: mid-length segments (few via points), -0.8 from short ones (many via points, which the reward can pay)
+    dt_starts: tuple[float, ...] = (0.0,)
 
     def __post_init__(self):
         for name in ("candidates", "iterations", "replan_iterations", "horizon", "elites"):
@@ -100,6 +111,15 @@ class PlannerConfig:
             raise ValueError(f"planner.momentum ({self.momentum!r}) must lie in [0, 1)")
         if not isinstance(self.receding, bool):
             raise ValueError(f"planner.receding ({self.receding!r}) must be true or false")
+        try:
+            starts = tuple(float(v) for v in self.dt_starts)
+        except (TypeError, ValueError):
+            starts = ()
+        if not starts or not all(-1.0 <= v <= 1.0 for v in starts):
+            raise ValueError(
+                f"planner.dt_starts ({self.dt_starts!r}) must be a non-empty list of numbers in [-1, 1]"
+            )
+        object.__setattr__(self, "dt_starts", starts)
 
     @classmethod
     def from_config(cls, cfg: DictConfig) -> PlannerConfig:
@@ -177,6 +197,28 @@ def plan(
     return best, best_return
 
 
+def plan_from_starts(env, state: TensorDictBase, config: PlannerConfig) -> torch.Tensor:
+    """A fresh plan per scene: one CEM run from each of ``config.dt_starts``, the best sequence kept.
+
+    Returns
+    -------
+    actions : tensor, shape (S, H, 4)
+    """
+    s, h = state.batch_size[0], config.horizon
+    best, best_return = None, None
+    for dt_start in config.dt_starts:
+        init = torch.zeros(s, h, 4, dtype=env.mp.dtype, device=env.device)
+        init[..., 2] = dt_start
+        actions, returns = plan(env, state, config, init=init)
+        if best is None:
+            best, best_return = actions, returns
+        else:
+            better = returns > best_return
+            best = torch.where(better[:, None, None], actions, best)
+            best_return = torch.where(better, returns, best_return)
+    return best
+
+
 class PlannerPolicy:
     """The planner as a policy: TensorDict with ``"n_via"`` in, TensorDict with ``"action"`` out.
 
@@ -213,15 +255,17 @@ class PlannerPolicy:
             shifted = torch.cat([self.plans[:, 1:], torch.zeros_like(self.plans[:, :1])], 1)
             warm = ~fresh[rows] & self.config.receding  # an exhausted open-loop plan has nothing to shift
             state = self.env.get_state()
-            for group, init, iterations in (
-                (rows[~warm], None, self.config.iterations),
-                (rows[warm], shifted, self.config.replan_iterations),
-            ):
-                if group.numel():
-                    start = None if init is None else init[group]
-                    self.plans[group], _ = plan(
-                        self.env, state[group], self.config, init=start, iterations=iterations
-                    )
+            cold, hot = rows[~warm], rows[warm]
+            if cold.numel():
+                self.plans[cold] = plan_from_starts(self.env, state[cold], self.config)
+            if hot.numel():
+                self.plans[hot], _ = plan(
+                    self.env,
+                    state[hot],
+                    self.config,
+                    init=shifted[hot],
+                    iterations=self.config.replan_iterations,
+                )
             self.cursor[rows] = 0
         index = torch.arange(len(n_via), device=n_via.device)
         action = self.plans[index, self.cursor.clamp_max(self.config.horizon - 1)]

@@ -1,13 +1,13 @@
 # @package _global_
-# Settings that close part of the gap to the reference planner (docs/quality.md has the ablation behind each
-# line): fast's batched environments and 128 x 128 networks, plus
-#   - planner episodes in every batch (RLPD's symmetric sampling), without behaviour cloning on them (measured:
-#     a BC term of weight 1 lowers the test r by ~0.6 at 20k steps; squared-error cloning averages between
-#     the planner's alternative routes around the obstacle, the likely reason),
-#   - one gradient step per transition with LayerNorm critics (RLPD), and
+# Settings that close the gap to the reference planner on LASA Angle (docs/quality.md has the ablation behind
+# each line): fast's 16 batched environments and 128 x 128 networks, plus
+#   - one gradient step per transition with LayerNorm critics (as RLPD), and
 #   - TorchRL's target entropy -dim(action) ("auto") instead of Table A.1's 0.25.
+# Planner data in the batches (planner_data.scenes > 0, RLPD's symmetric sampling) is left out: measured, it
+# anchors the policy to the planner's few-via-point solutions (test r 1.46 +- 0.22 against 3.6 without it, 3
+# seeds, 20k steps, Angle VMP ReLU), and a behaviour-cloning term on it lowers r further.
 # Table A.1's learning rate, batch size, discount and target update are unchanged.
-#   python -m trainers.train preset=quality            # 20k steps, ~8 min on one core of a 2-core CPU
+#   python -m trainers.train preset=quality            # 20k steps, ~7 min on one core of a 2-core CPU
 env:
   num_envs: 16
 network:
@@ -17,10 +17,6 @@ optim:
   utd_ratio: 1.0
 loss:
   target_entropy: auto
-planner_data:
-  scenes: 1_000
-  ratio: 0.5
-  bc_weight: 0.0
 collector:
   total_frames: 20_000  # a multiple of env.num_envs
 logger:
