@@ -374,3 +374,17 @@ def test_the_semi_mdp_discount_and_layer_norm_critics_are_wired_as_configured():
         gamma = cfg.loss.gamma ** (0.5 if discount == "time" else 1.0)
         not_done = (~batch["next", "terminated"]).float()
         torch.testing.assert_close(values, batch["next", "reward"] + gamma * not_done, atol=1e-6, rtol=0)
+
+
+def test_resume_of_a_sweep_directory_continues_every_unfinished_run(tmp_path):
+    sweep = tmp_path / "sweep"
+    quick = {"collector.total_frames": 20, "eval.interval": 0, "eval.test_at_end": "false"}
+    for seed in (0, 1):
+        train(compose_tiny(**quick, seed=seed), sweep / f"seed={seed}")
+    result = cli(f"resume={sweep}", "collector.total_frames=40")
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert "continuing its 2 unfinished run(s)" in result.stdout
+    for seed in (0, 1):
+        assert ckpt.load_checkpoint(sweep / f"seed={seed}" / ckpt.CHECKPOINT)["frames"] == 40
+    again = cli(f"resume={sweep}", "collector.total_frames=40")
+    assert again.returncode == 0 and "continuing its 0 unfinished run(s)" in again.stdout

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import math
 import random
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -290,9 +291,42 @@ def quote_paths(args: list[str]) -> list[str]:
     return quoted
 
 
+def unfinished_runs(sweep_dir: Path, budget: int | None = None) -> list[Path]:
+    """The run directories under ``sweep_dir`` whose checkpoint has not reached ``budget`` (default: each run's
+    configured budget), or that have no checkpoint yet (killed before the first one)."""
+    runs = []
+    for config in sorted(sweep_dir.rglob(RUN_CONFIG)):
+        run = config.parent
+        if ".hydra" in run.relative_to(sweep_dir).parts:
+            continue
+        path = run / ckpt.CHECKPOINT
+        target = load_run_config(run).collector.total_frames if budget is None else budget
+        if not path.exists() or ckpt.load_checkpoint(path)["frames"] < target:
+            runs.append(run)
+    return runs
+
+
+def _resume_sweep(sweep_dir: Path, overrides: list[str]) -> None:
+    """``resume=<sweep dir>``: continue every unfinished run below it, one after the other, each with
+    ``resume=<run dir>`` and this command's other overrides."""
+    budgets = [arg.partition("=")[2] for arg in overrides if arg.startswith("collector.total_frames=")]
+    runs = unfinished_runs(sweep_dir, int(budgets[-1].replace("_", "")) if budgets else None)
+    print(f"hvmp-train: {sweep_dir} is a sweep: continuing its {len(runs)} unfinished run(s)")
+    for run in runs:
+        command = [sys.executable, "-m", "trainers.train", *quote_paths([f"resume={run}", *overrides])]
+        if subprocess.run(command).returncode:
+            raise SystemExit(f"hvmp-train: {run} failed; the sweep's other runs were not continued")
+
+
 def cli() -> None:
-    """``python -m trainers.train`` and ``hvmp-train``: hydra's command line, run directories as typed."""
-    sys.argv[1:] = quote_paths(sys.argv[1:])
+    """``python -m trainers.train`` and ``hvmp-train``: hydra's command line, run directories as typed;
+    ``resume=<sweep dir>`` continues every unfinished run of a sweep."""
+    args = sys.argv[1:]
+    resume = [arg.partition("=")[2].strip("'\"") for arg in args if arg.startswith("resume=")]
+    if resume and not (Path(resume[-1]) / RUN_CONFIG).is_file() and Path(resume[-1]).is_dir():
+        _resume_sweep(Path(resume[-1]), [arg for arg in args if not arg.startswith("resume=")])
+        return
+    sys.argv[1:] = quote_paths(args)
     main()
 
 
