@@ -1,8 +1,7 @@
 """A gymnasium view of the via-point task: one episode at a time, for stable-baselines3 and similar libraries.
 
-The view owns a :class:`~envs.viapoint.ViaPointEnv` with a batch of one and drives its dynamics directly
-(``_reset_state``, ``_advance``), skipping TensorDict construction: the task is the same code, only the
-calling convention differs. Registered as ``"hvmp/ViaPoint-v0"`` when :mod:`envs` is imported
+The view owns a :class:`~envs.viapoint.ViaPointEnv` with a batch of one and drives it through its public TorchRL
+interface (``reset``, ``step``): the task is the same code, only the calling convention differs. Registered as ``"hvmp/ViaPoint-v0"`` when :mod:`envs` is imported
 (``gymnasium.make("envs:hvmp/ViaPoint-v0")`` imports it first):
 
 >>> import gymnasium, envs
@@ -20,6 +19,7 @@ import gymnasium
 import numpy as np
 import torch
 from gymnasium import spaces
+from tensordict import TensorDict
 
 from envs.viapoint import OBSERVATION_LAYOUT, TERM_KEYS, make_env
 
@@ -75,27 +75,26 @@ class ViaPointGymEnv(gymnasium.Env):
         super().reset(seed=seed)
         if seed is not None:
             self.env.set_seed(seed)
-        self.env._reset_state(None)
-        return self._observation(), {}
+        return self._numpy(self.env.reset()["observation"]), {}
 
     def step(self, action):
         action = np.asarray(action, dtype=np.float32)
         if action.shape != (4,):
             raise ValueError(f"action must have shape (4,), got {action.shape}")
-        self.env._advance(self.env._check_action(torch.from_numpy(action)[None]))
-        s = self.env._s
+        td = TensorDict({"action": torch.from_numpy(action)[None]}, batch_size=[1], device=self.env.device)
+        out = self.env.step(td)["next"]
         # one transfer for every scalar; .tolist() gives fresh Python numbers, never views of the state
-        scalars = torch.stack([s[key][0].to(torch.float64) for key in ("reward", *TERM_KEYS, "dt")]).tolist()
-        flags = torch.stack(
-            [s[key][0] for key in ("terminated", "truncated", "success", "collision")]
-        ).tolist()
-        terminated, truncated, success, collision = flags
-        info = dict(zip(TERM_KEYS, scalars[1:5]))
-        info.update(success=success, collision=collision, n_via=int(s["n_via"][0]), dt=scalars[5])
-        return self._observation(), scalars[0], terminated, truncated, info
+        keys = ("reward", *TERM_KEYS, "dt", "terminated", "truncated", "success", "collision", "n_via")
+        values = torch.cat([out[key].reshape(1).to(torch.float64) for key in keys]).tolist()
+        reward, *terms = values[:5]
+        dt, terminated, truncated, success, collision, n_via = values[5:]
+        info = dict(zip(TERM_KEYS, terms))
+        info.update(success=bool(success), collision=bool(collision), n_via=int(n_via), dt=dt)
+        return self._numpy(out["observation"]), reward, bool(terminated), bool(truncated), info
 
-    def _observation(self) -> np.ndarray:
-        return self.env._observation()[0].cpu().numpy().copy()
+    @staticmethod
+    def _numpy(observation: torch.Tensor) -> np.ndarray:
+        return observation[0].cpu().numpy().copy()
 
 
 def register() -> None:

@@ -78,3 +78,15 @@ def test_bad_input():
         ViaPointGymEnv(dataset="lshape", num_envs=4)
     with pytest.raises(ValueError, match="dt_min"):
         gymnasium.make(ENV_ID, dataset="lshape", dt_min=0.0)
+
+
+def test_the_gymnasium_view_uses_the_public_environment_api_only():
+    """The view and the renderer are clients of ViaPointEnv like any other: no private member of it is used."""
+    import re
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parent.parent / "envs"
+    for name in ("gym.py", "render.py"):
+        source = (root / name).read_text()
+        assert not re.search(r"\benv\._[a-z]", source), name
+        assert not re.search(r"\._(s|advance|reset_state|check_action|observation)\b", source), name
