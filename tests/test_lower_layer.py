@@ -79,6 +79,29 @@ class Polyline:
         return self._cov.expand(*self.mean(z).shape[:-1], 2, 2)
 
 
+def tiny_training(**changes):
+    """A training config of a few seconds: 32 env steps, tiny networks, evaluation and test on 4 scenes."""
+    overrides = {
+        "collector.total_frames": 32,
+        "env.num_envs": 4,
+        "collector.init_random_frames": 8,
+        "optim.batch_size": 8,
+        "network.hidden_sizes": "[16]",
+        "logger.interval": 16,
+        "checkpoint.interval": 16,
+        "eval.interval": 16,
+        "eval.episodes": 4,
+        "eval.max_episode_steps": 10,
+        "eval.test_episodes": 4,
+        "logger.progress_bar": "false",
+        "plan_cache_dir": "null",
+        **TINY_PLANNER,
+        **changes,
+    }
+    with initialize_config_dir(config_dir=CONFIG_DIR, version_base=None):
+        return compose("train", overrides=[f"{key}={value}" for key, value in overrides.items()])
+
+
 @pytest.fixture
 def polyline():
     envs.register_lower_layer("polyline", Polyline, label="Polyline")
@@ -104,25 +127,7 @@ def test_a_custom_lower_layer_satisfies_the_protocol_and_drives_the_env(polyline
 
 
 def test_a_custom_lower_layer_trains_tests_and_labels_its_tables(polyline, tmp_path):
-    overrides = {
-        "mp.name": "polyline",
-        "collector.total_frames": 32,
-        "env.num_envs": 4,
-        "collector.init_random_frames": 8,
-        "optim.batch_size": 8,
-        "network.hidden_sizes": "[16]",
-        "logger.interval": 16,
-        "checkpoint.interval": 16,
-        "eval.interval": 16,
-        "eval.episodes": 4,
-        "eval.max_episode_steps": 10,
-        "eval.test_episodes": 4,
-        "logger.progress_bar": "false",
-        "plan_cache_dir": "null",
-        **TINY_PLANNER,
-    }
-    with initialize_config_dir(config_dir=CONFIG_DIR, version_base=None):
-        cfg = compose("train", overrides=[f"{key}={value}" for key, value in overrides.items()])
+    cfg = tiny_training(**{"mp.name": "polyline"})
     episodes = train(cfg, tmp_path / "run")
     assert episodes["episode_return"].numel() == 4
     assert "Polyline ReLU" in (tmp_path / "run" / TEST_MD).read_text()
@@ -169,25 +174,7 @@ def test_a_registered_phase_trains_tests_and_fills_sweep_tables_and_plots(square
     from trainers.evaluate import aggregate_sweep
     from trainers.plot import plot_learning_curves
 
-    overrides = {
-        "phase.name": "square",
-        "collector.total_frames": 32,
-        "env.num_envs": 4,
-        "collector.init_random_frames": 8,
-        "optim.batch_size": 8,
-        "network.hidden_sizes": "[16]",
-        "logger.interval": 16,
-        "checkpoint.interval": 16,
-        "eval.interval": 16,
-        "eval.episodes": 4,
-        "eval.max_episode_steps": 10,
-        "eval.test_episodes": 4,
-        "logger.progress_bar": "false",
-        "plan_cache_dir": "null",
-        **TINY_PLANNER,
-    }
-    with initialize_config_dir(config_dir=CONFIG_DIR, version_base=None):
-        cfg = compose("train", overrides=[f"{key}={value}" for key, value in overrides.items()])
+    cfg = tiny_training(**{"phase.name": "square"})
     assert train(cfg, tmp_path / "sweep" / "run") is not None
     assert "VMP square" in (tmp_path / "sweep" / "run" / TEST_MD).read_text()
     assert "VMP square" in aggregate_sweep(tmp_path / "sweep", planner=False)
