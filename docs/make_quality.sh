@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Regenerates the runs behind docs/quality.md: the lever ablation on LASA Angle, VMP + ReLU (3 seeds per
-# variant, 20k env steps), the BC variant continued to 60k steps, and preset=quality on the other cells of
-# Table 4.3.
+# variant, 20k env steps), the BC variant continued to 60k steps, preset=quality on the other cells of
+# Tables 4.3 and 4.2, and the multi-start planner on the Angle cells.
 #
 #   bash docs/make_quality.sh [out dir, default runs/quality]     # about 3.5 hours on a 2-core CPU
 #
@@ -35,6 +35,9 @@ jobs_list() {
     for cell in "promp linear" "promp relu" "vmp linear"; do
       echo "quality $seed angle $cell preset=quality"
     done
+    for cell in "promp linear" "vmp linear" "promp sigmoid" "vmp sigmoid"; do
+      echo "quality $seed bendedline $cell preset=quality"
+    done
   done
 }
 export -f run
@@ -49,7 +52,14 @@ for seed in 0 1 2; do
 done
 wait
 
+# the multi-start planner on the Angle cells (the stronger reference of docs/quality.md)
+for cell in "promp linear" "promp relu" "vmp linear" "vmp relu"; do
+  set -- $cell
+  "$PY" -m trainers.plan dataset=angle "mp=$1" "phase=$2" planner.horizon=20 "planner.dt_starts=[0.0,-0.8]" \
+    "plan_cache_dir=$OUT/plans" "hydra.run.dir=$OUT/plan-multistart-$1-$2" >"$OUT/plan-multistart-$1-$2.md"
+done
+
 for variant in "$OUT"/*/; do
-  [ "$(basename "$variant")" = plans ] && continue
+  case "$(basename "$variant")" in plans | plan-multistart-*) continue ;; esac
   "$PY" -m trainers.evaluate "sweep=$variant"
 done
