@@ -14,7 +14,6 @@ OUT=${1:-runs/quality}
 PY=${PYTHON:-.venv/bin/python}
 export OMP_WAIT_POLICY=PASSIVE
 mkdir -p "$OUT"
-COV="+env.overrides.dp_units=covariance +env.overrides.dp_scale=3.0 +env.overrides.dp_floor=0.5"
 
 run() { # variant seed dataset mp phase overrides...
   local variant=$1 seed=$2 dataset=$3 mp=$4 phase=$5
@@ -29,9 +28,8 @@ jobs_list() {
     echo "fast $seed angle vmp relu preset=fast"
     echo "fast_auto $seed angle vmp relu preset=fast loss.target_entropy=auto"
     echo "quality $seed angle vmp relu preset=quality"
-    echo "quality_bc1 $seed angle vmp relu preset=quality planner_data.bc_weight=1.0"
-    echo "quality_noplan $seed angle vmp relu preset=quality planner_data.scenes=0"
-    echo "quality_cov $seed angle vmp relu preset=quality $COV"
+    echo "quality_planner $seed angle vmp relu preset=quality planner_data.scenes=1000"
+    echo "quality_planner_bc $seed angle vmp relu preset=quality planner_data.scenes=1000 planner_data.bc_weight=1.0"
     for cell in "promp linear" "promp relu" "vmp linear"; do
       echo "quality $seed angle $cell preset=quality"
     done
@@ -46,7 +44,7 @@ jobs_list | xargs -P 2 -L 1 bash -c 'run "$@"' _
 
 # the BC variant continued from 20k to 60k env steps (the budget lever, measured on it)
 for seed in 0 1 2; do
-  "$PY" -m trainers.train "resume=$OUT/quality_bc1/angle-vmp-relu/seed=$seed" collector.total_frames=60000 \
+  "$PY" -m trainers.train "resume=$OUT/quality_planner_bc/angle-vmp-relu/seed=$seed" collector.total_frames=60000 \
     logger.progress_bar=false >"$OUT/quality-60k-$seed.log" 2>&1 &
   if [ "$seed" = 1 ]; then wait; fi
 done
