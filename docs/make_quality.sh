@@ -50,11 +50,12 @@ for seed in 0 1 2; do
 done
 wait
 
-# the multi-start planner on the Angle cells (the stronger reference of docs/quality.md)
-for cell in "promp linear" "promp relu" "vmp linear" "vmp relu"; do
+# the multi-start planner on the Angle and BendedLine cells (the stronger reference of docs/quality.md)
+for cell in "angle promp linear" "angle promp relu" "angle vmp linear" "angle vmp relu" \
+  "bendedline promp linear" "bendedline vmp linear" "bendedline promp sigmoid" "bendedline vmp sigmoid"; do
   set -- $cell
-  "$PY" -m trainers.plan dataset=angle "mp=$1" "phase=$2" planner.horizon=20 "planner.dt_starts=[0.0,-0.8]" \
-    "plan_cache_dir=$OUT/plans" "hydra.run.dir=$OUT/plan-multistart-$1-$2" >"$OUT/plan-multistart-$1-$2.md"
+  "$PY" -m trainers.plan "dataset=$1" "mp=$2" "phase=$3" planner.horizon=20 "planner.dt_starts=[0.0,-0.8]" \
+    "plan_cache_dir=$OUT/plans" "hydra.run.dir=$OUT/plan-multistart-$1-$2-$3" >"$OUT/plan-multistart-$1-$2-$3.md"
 done
 
 for variant in "$OUT"/*/; do
