@@ -3,7 +3,7 @@
 # variant, 20k env steps), the BC variant continued to 60k steps, preset=quality on the other cells of
 # Tables 4.3 and 4.2, and the multi-start planner on the Angle cells.
 #
-#   bash docs/make_quality.sh [out dir, default runs/quality]     # about 3.5 hours on a 2-core CPU
+#   bash docs/make_quality.sh [out dir, default runs/quality]     # about 3 hours on a 2-core CPU
 #
 # Two runs side by side (one torch thread each). Every run is a plain `python -m trainers.train` into its own
 # directory; the tables are `python -m trainers.evaluate sweep=<out>/<variant>` (test tables exist already,
