@@ -36,6 +36,9 @@ jobs_list() {
     for cell in "promp linear" "vmp linear" "promp sigmoid" "vmp sigmoid"; do
       echo "quality $seed bendedline $cell preset=quality"
     done
+    for cell in "promp linear" "vmp linear" "promp exp" "vmp exp"; do
+      echo "quality $seed sine $cell preset=quality"
+    done
   done
 }
 export -f run
