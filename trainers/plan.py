@@ -284,19 +284,32 @@ def plan_episodes(env, config: PlannerConfig, *, seed: int, max_steps: int) -> d
     return episodes
 
 
-def _cache_key(cfg: DictConfig, config: PlannerConfig) -> str:
-    """What a cached plan depends on: the cell, the scenes and the planner's settings."""
-    cell = {
+def cache_path(cfg: DictConfig, kind: str, scenes: list, cache_dir=None) -> Path | None:
+    """Where planner results of ``kind`` are cached: one file per cell, ``scenes`` description and planner
+    setting under ``cache_dir`` (default ``cfg.plan_cache_dir``); None when caching is off."""
+    cache_dir = OmegaConf.select(cfg, "plan_cache_dir", default=None) if cache_dir is None else cache_dir
+    if cache_dir is None:
+        return None
+    key = {
         "version": CACHE_VERSION,
         "dataset": cfg.dataset.name,
         "mp": cfg.mp.name,
         "n_basis": cfg.mp.n_basis,
         "phase": cfg.phase.name,
         "env": OmegaConf.to_container(cfg.env.overrides, resolve=True),
-        "scenes": [cfg.eval.test_seed, cfg.eval.test_episodes, cfg.eval.max_episode_steps],
-        "planner": dataclasses.asdict(config),
+        "scenes": scenes,
+        "planner": dataclasses.asdict(PlannerConfig.from_config(_planner_section(cfg))),
     }
-    return hashlib.sha256(json.dumps(cell, sort_keys=True).encode()).hexdigest()[:16]
+    digest = hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:16]
+    return Path(cache_dir) / (f"{digest}.pt" if kind == "test" else f"{kind}-{digest}.pt")
+
+
+def save_atomically(payload, path: Path) -> None:
+    """``torch.save`` through a temporary file and a rename: parallel readers never see half a file."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    partial = path.with_suffix(f".{time.time_ns()}.tmp")
+    torch.save(payload, partial)
+    partial.replace(path)
 
 
 def planner_test(cfg: DictConfig, *, cache_dir: str | Path | None = None) -> dict[str, torch.Tensor]:
@@ -316,9 +329,8 @@ def planner_test(cfg: DictConfig, *, cache_dir: str | Path | None = None) -> dic
         As :func:`plan_episodes`.
     """
     config = PlannerConfig.from_config(_planner_section(cfg))
-    if cache_dir is None:
-        cache_dir = OmegaConf.select(cfg, "plan_cache_dir", default=None)
-    path = None if cache_dir is None else Path(cache_dir) / f"{_cache_key(cfg, config)}.pt"
+    scenes = [cfg.eval.test_seed, cfg.eval.test_episodes, cfg.eval.max_episode_steps]
+    path = cache_path(cfg, "test", scenes, cache_dir)
     if path is not None and path.is_file():
         cached = torch.load(path, weights_only=True)
         if set(EPISODE_FIELDS) <= set(cached):
@@ -327,10 +339,7 @@ def planner_test(cfg: DictConfig, *, cache_dir: str | Path | None = None) -> dic
     episodes = plan_episodes(env, config, seed=cfg.eval.test_seed, max_steps=cfg.eval.max_episode_steps)
     env.close()
     if path is not None:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        partial = path.with_suffix(f".{time.time_ns()}.tmp")
-        torch.save(episodes, partial)
-        partial.replace(path)  # atomic: a sweep's parallel evaluations never read half a file
+        save_atomically(episodes, path)
     return episodes
 
 

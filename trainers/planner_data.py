@@ -13,19 +13,13 @@ does not plan again.
 
 from __future__ import annotations
 
-import dataclasses
-import hashlib
-import json
-import time
-from pathlib import Path
-
 import torch
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
 from trainers.factory import batch_split, make_env
-from trainers.plan import CACHE_VERSION, PlannerConfig, PlannerPolicy
+from trainers.plan import PlannerConfig, PlannerPolicy, cache_path, save_atomically
 
 __all__ = ["SAC_KEYS", "make_batch_sampler", "planner_transitions"]
 
@@ -41,24 +35,6 @@ SAC_KEYS = (
 )
 
 
-def _cache_path(cfg: DictConfig, seed: int) -> Path | None:
-    if cfg.plan_cache_dir is None:
-        return None
-    key = {
-        "version": CACHE_VERSION,
-        "kind": "transitions",
-        "dataset": cfg.dataset.name,
-        "mp": cfg.mp.name,
-        "n_basis": cfg.mp.n_basis,
-        "phase": cfg.phase.name,
-        "env": OmegaConf.to_container(cfg.env.overrides, resolve=True),
-        "scenes": [seed, cfg.planner_data.scenes, cfg.eval.max_episode_steps],
-        "planner": dataclasses.asdict(PlannerConfig.from_config(cfg)),
-    }
-    digest = hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:16]
-    return Path(cfg.plan_cache_dir) / f"transitions-{digest}.pt"
-
-
 @torch.no_grad()
 def planner_transitions(cfg: DictConfig, *, seed: int) -> TensorDict:
     """The planner's transitions on ``cfg.planner_data.scenes`` scenes drawn from ``seed``, batch ``[T]``.
@@ -66,7 +42,7 @@ def planner_transitions(cfg: DictConfig, *, seed: int) -> TensorDict:
     One episode per scene, played to its end (at most ``eval.max_episode_steps`` macro steps), keys
     :data:`SAC_KEYS` plus ``("next", "success")``; cached under ``plan_cache_dir``.
     """
-    path = _cache_path(cfg, seed)
+    path = cache_path(cfg, "transitions", [seed, cfg.planner_data.scenes, cfg.eval.max_episode_steps])
     if path is not None and path.is_file():
         saved = torch.load(path, weights_only=True)
         return TensorDict(saved["data"], batch_size=[saved["length"]])
@@ -86,10 +62,7 @@ def planner_transitions(cfg: DictConfig, *, seed: int) -> TensorDict:
     env.close()
     data = torch.cat(steps)
     if path is not None:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        partial = path.with_suffix(f".{time.time_ns()}.tmp")
-        torch.save({"length": data.numel(), "data": data.to_dict()}, partial)
-        partial.replace(path)
+        save_atomically({"length": data.numel(), "data": data.to_dict()}, path)
     return data
 
 
