@@ -17,6 +17,7 @@ The loop is TorchRL's SAC reference loop: collect a batch, add it to the replay 
 
 from __future__ import annotations
 
+import functools
 import math
 import random
 import subprocess
@@ -32,6 +33,7 @@ from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, ListConfig, OmegaConf
 
 from trainers import checkpoint as ckpt
+from trainers import launcher
 from trainers.config import (
     CONFIG_DIR,
     CONFIG_NAME,
@@ -53,9 +55,10 @@ from trainers.factory import (
     make_sac_agent,
     make_update,
 )
+from trainers.multirun import StackedSAC, check_batchable
 from trainers.planner_data import make_batch_sampler
 
-__all__ = ["cli", "main", "quote_paths", "train"]
+__all__ = ["cli", "main", "quote_paths", "train", "train_many"]
 
 #: Table A.1's number of training steps
 THESIS_STEPS = 500_000
@@ -89,6 +92,153 @@ def _crossed(before: int, after: int, interval: int) -> bool:
     return interval > 0 and after // interval > before // interval
 
 
+class _Run:
+    """One run's parts and bookkeeping: env, agent, loss, buffer, collector, logger, counters, checkpoint.
+
+    :func:`train_many` steps several of these in lockstep; everything here is per run, so a run trained beside
+    others writes the same directory, logs and checkpoints as one trained alone.
+    """
+
+    def __init__(self, cfg: DictConfig, run_dir: Path, device: torch.device):
+        self.cfg, self.run_dir = cfg, run_dir
+        run_dir.mkdir(parents=True, exist_ok=True)
+        self.checkpoint_path = run_dir / ckpt.CHECKPOINT
+        state = ckpt.load_checkpoint(self.checkpoint_path) if self.checkpoint_path.exists() else None
+        self.state = state
+
+        torch.manual_seed(cfg.seed)  # each run's networks start as they would in a process of their own
+        self.train_env = make_env(cfg, num_envs=cfg.env.num_envs, seed=cfg.seed)
+        self.eval_env = (
+            make_env(cfg, num_envs=cfg.eval.episodes, seed=cfg.eval.seed) if cfg.eval.interval else None
+        )
+        self.actor, critic = make_sac_agent(cfg, self.train_env, device)
+        self.loss, self.target_updater = make_loss(cfg, self.actor, critic)
+        self.optimizer = make_optimizer(cfg, self.loss)
+        self.replay_buffer = make_replay_buffer(cfg, device, run_dir)
+        self.collector = make_collector(cfg, self.train_env, self.actor, device)
+        self.frames = self.updates = 0
+        self.wall_clock_before = 0.0  # seconds of training before this process, summed over earlier resumes
+        self.tested = False
+        self.test_episodes = None
+        if state is not None:
+            try:
+                self.loss.load_state_dict(state["loss"])
+                self.optimizer.load_state_dict(state["optimizer"])
+                self.collector.load_state_dict(state["collector"])
+            except (RuntimeError, KeyError, ValueError) as err:
+                raise ckpt.CheckpointError(
+                    f"{self.checkpoint_path}: does not match this run's config ({err})"
+                ) from err
+            if "replay_buffer" in state:
+                ckpt.load_buffer(self.replay_buffer, state["replay_buffer"])
+            self.frames, self.updates = state["frames"], state["updates"]
+            self.wall_clock_before = state.get("wall_clock_s", 0.0)
+            # a run continued to a larger budget is tested again at its new end: test.csv must describe
+            # the policy the run ends with
+            self.tested = state["tested"] and self.frames >= cfg.collector.total_frames
+            # Episodes in flight do not survive a restart: the collector starts fresh ones, drawn from the
+            # environment's generator as it was at the checkpoint (older checkpoints: seeded by the step).
+            if "env_rng" in state:
+                self.train_env.set_rng_state(state["env_rng"])
+            else:
+                self.train_env.set_seed(cfg.seed + self.frames)
+            self.collector.reset()
+            if cfg.logger.backend == "csv":
+                ckpt.truncate_csv(run_dir / "logs", self.frames)
+        # written once the checkpoint is known to fit: resume and evaluate read the config from here
+        OmegaConf.save(cfg, run_dir / RUN_CONFIG, resolve=True)
+        self.logger = make_logger(cfg, run_dir, None if state is None else state.get("logger"))
+        print(
+            f"hvmp-train: {cfg.dataset.name} / {cfg.mp.name} / {cfg.phase.name} phase, seed {cfg.seed}: "
+            f"{'resuming at' if state else 'starting'} step {self.frames} of {cfg.collector.total_frames} "
+            f"-> {run_dir}"
+        )
+        self.sample, planner_rows = make_batch_sampler(cfg, self.replay_buffer, device)
+        self.update = make_update(
+            cfg, self.loss, self.optimizer, self.target_updater, planner_rows=planner_rows
+        )
+        self.optimizer_state = self.optimizer.state_dict  # replaced when the run's optimizer is shared
+        self.tracker = EpisodeTracker(cfg.env.num_envs)
+        self.window = _Window()
+        self.last_success: float | None = None  # the latest logged train/success_rate, for the progress bar
+        self.started = time.perf_counter()
+
+    def wall_clock(self) -> float:
+        return self.wall_clock_before + time.perf_counter() - self.started
+
+    def log(self, metrics: dict[str, float]) -> None:
+        if self.logger is not None and metrics:
+            self.logger.log_metrics(metrics, step=self.frames)
+
+    def save(self) -> None:
+        cfg = self.cfg
+        payload = {
+            "frames": self.frames,
+            "updates": self.updates,
+            "wall_clock_s": self.wall_clock(),
+            "tested": self.tested,
+            "config": OmegaConf.to_container(cfg, resolve=True),
+            "actor": self.actor.state_dict(),
+            "loss": self.loss.state_dict(),
+            "optimizer": self.optimizer_state(),
+            "collector": self.collector.state_dict(),
+            "rng": ckpt.get_rng_state(),
+            "env_rng": self.train_env.rng_state(),
+        }
+        if cfg.checkpoint.replay_buffer:
+            payload["replay_buffer"] = ckpt.state_of_buffer(self.replay_buffer)
+        if self.logger is not None and cfg.logger.backend == "wandb":
+            payload["logger"] = {"id": self.logger.experiment.id}
+        ckpt.save_checkpoint(payload, self.checkpoint_path)
+
+    def collect(self, batch) -> tuple[int, int]:
+        """Account for a collected batch and store it; returns the step counts before and after it."""
+        before, self.frames = self.frames, self.frames + batch.numel()
+        for t in range(batch.shape[-1]):
+            self.window.episodes.append(self.tracker.update(batch[..., t]))
+        # the policy's loc/scale are recomputed by the loss; storing them would only cost memory
+        self.replay_buffer.extend(batch.reshape(-1).exclude("loc", "scale"))
+        return before, self.frames
+
+    def updates_due(self) -> int:
+        cfg = self.cfg
+        return (
+            math.floor(max(self.frames - cfg.collector.init_random_frames, 0) * cfg.optim.utd_ratio)
+            - self.updates
+        )
+
+    def after_updates(self, before: int, due: int) -> None:
+        """Count ``due`` gradient steps, then log, evaluate, test and save as the intervals ask."""
+        cfg, frames, total = self.cfg, self.frames, self.cfg.collector.total_frames
+        self.updates += due
+        self.window.frames += frames - before
+        self.window.updates += due
+        row_due = _crossed(before, frames, cfg.logger.interval) or frames == total
+        if row_due:
+            row = self.window.row()
+            row["train/wall_clock_s"] = self.wall_clock()
+            self.log(row)
+            self.last_success = row.get("train/success_rate", self.last_success)
+        if self.eval_env is not None and (_crossed(before, frames, cfg.eval.interval) or frames == total):
+            self.log(_evaluate(cfg, self.eval_env, self.actor))
+        if frames == total and cfg.eval.test_at_end and not self.tested:
+            self.test_episodes = run_test_protocol(cfg, self.actor, self.run_dir)
+            self.log(episode_metrics("test", self.test_episodes))
+            self.tested = True
+        if _crossed(before, frames, cfg.checkpoint.interval) or frames == total:
+            self.save()
+        if row_due:  # the next row's rates start after this row's evaluation and checkpoint
+            self.window = _Window()
+
+    def close(self) -> None:
+        self.collector.shutdown()
+        if self.logger is not None:
+            self.logger.close()
+        total = self.cfg.collector.total_frames
+        if self.state is not None and self.state["frames"] == total:
+            print(f"hvmp-train: {self.run_dir} had already finished at step {total}")
+
+
 def train(cfg: DictConfig, run_dir: Path) -> dict[str, torch.Tensor] | None:
     """Train (or continue training) the run in ``run_dir`` to ``collector.total_frames`` env steps.
 
@@ -101,144 +251,89 @@ def train(cfg: DictConfig, run_dir: Path) -> dict[str, torch.Tensor] | None:
         The final test's episodes (see :func:`trainers.episodes.run_episodes`) when this call ran the test
         (``eval.test_at_end``), else None.
     """
-    run_dir.mkdir(parents=True, exist_ok=True)
-    checkpoint_path = run_dir / ckpt.CHECKPOINT
-    state = ckpt.load_checkpoint(checkpoint_path) if checkpoint_path.exists() else None
+    return train_many([(cfg, run_dir)])[0]
 
-    torch.manual_seed(cfg.seed)
+
+def train_many(jobs: list[tuple[DictConfig, Path]]) -> list[dict[str, torch.Tensor] | None]:
+    """Train K runs in one process, in lockstep: K collectors, K replay buffers, one gradient step for all.
+
+    With K = 1 this is the plain single-run trainer (its update may be compiled). With K > 1 the runs' networks
+    are stacked and updated by one vmapped step (:class:`trainers.multirun.StackedSAC`); the runs may differ in
+    cell, seed and scenes (:data:`trainers.multirun.SHARED_KEYS_FREE`), nothing else. Each run writes its own
+    directory exactly as :func:`train` does, so it can later be resumed alone.
+
+    Returns
+    -------
+    list
+        Per run, what :func:`train` returns.
+    """
+    cfgs = [cfg for cfg, _ in jobs]
+    if len(jobs) > 1:
+        check_batchable(cfgs)
+    cfg = cfgs[0]
     np.random.seed(cfg.seed)  # noqa: NPY002  (the legacy global RNG, for libraries that draw from it)
     random.seed(cfg.seed)
     if cfg.threads is not None:
         torch.set_num_threads(cfg.threads)
     device = resolve_device(cfg.device)
-
-    train_env = make_env(cfg, num_envs=cfg.env.num_envs, seed=cfg.seed)
-    eval_env = make_env(cfg, num_envs=cfg.eval.episodes, seed=cfg.eval.seed) if cfg.eval.interval else None
-    actor, critic = make_sac_agent(cfg, train_env, device)
-    loss, target_updater = make_loss(cfg, actor, critic)
-    optimizer = make_optimizer(cfg, loss)
-    replay_buffer = make_replay_buffer(cfg, device, run_dir)
-    collector = make_collector(cfg, train_env, actor, device)
-    frames = updates = 0
-    wall_clock_before = 0.0  # seconds of training before this process, summed over earlier resumes
-    tested = False
-    test_episodes = None
-    if state is not None:
-        try:
-            loss.load_state_dict(state["loss"])
-            optimizer.load_state_dict(state["optimizer"])
-            collector.load_state_dict(state["collector"])
-        except (RuntimeError, KeyError, ValueError) as err:
-            raise ckpt.CheckpointError(
-                f"{checkpoint_path}: does not match this run's config ({err})"
-            ) from err
-        if "replay_buffer" in state:
-            ckpt.load_buffer(replay_buffer, state["replay_buffer"])
-        frames, updates = state["frames"], state["updates"]
-        wall_clock_before = state.get("wall_clock_s", 0.0)
-        # a run continued to a larger budget is tested again at its new end: test.csv must describe
-        # the policy the run ends with
-        tested = state["tested"] and frames >= cfg.collector.total_frames
-        # Episodes in flight do not survive a restart: the collector starts fresh ones, drawn from the
-        # environment's generator as it was at the checkpoint (older checkpoints: seeded by the step).
-        if "env_rng" in state:
-            train_env.set_rng_state(state["env_rng"])
-        else:
-            train_env.set_seed(cfg.seed + frames)
-        collector.reset()
-        ckpt.set_rng_state(state["rng"])
-        if cfg.logger.backend == "csv":
-            ckpt.truncate_csv(run_dir / "logs", frames)
-    # written once the checkpoint is known to fit: resume and evaluate read the config from here
-    OmegaConf.save(cfg, run_dir / RUN_CONFIG, resolve=True)
-    logger = make_logger(cfg, run_dir, None if state is None else state.get("logger"))
-    print(
-        f"hvmp-train: {cfg.dataset.name} / {cfg.mp.name} / {cfg.phase.name} phase, seed {cfg.seed}: "
-        f"{'resuming at' if state else 'starting'} step {frames} of {cfg.collector.total_frames} -> {run_dir}"
-    )
+    runs = [_Run(run_cfg, run_dir, device) for run_cfg, run_dir in jobs]
+    if len({run.frames for run in runs}) > 1:
+        raise ckpt.CheckpointError(
+            "runs trained in one process continue from the same step; their checkpoints are at steps "
+            + ", ".join(f"{run.frames} ({run.run_dir})" for run in runs)
+            + ": resume them one at a time"
+        )
+    if len(runs) > 1:
+        torch.manual_seed(cfg.seed)  # the runs' shared stream: exploration noise and replay sampling
+    if runs[0].state is not None:
+        ckpt.set_rng_state(runs[0].state["rng"])
+    stacked = None
+    if len(runs) > 1:
+        stacked = StackedSAC(
+            [run.loss for run in runs], [run.actor for run in runs], lr=cfg.optim.lr, tau=cfg.loss.tau
+        )
+        if runs[0].state is not None:
+            stacked.load_optimizer_states([run.state["optimizer"] for run in runs])
+        for k, run in enumerate(runs):
+            run.optimizer_state = functools.partial(stacked.optimizer_state, k)
     if cfg.collector.total_frames < THESIS_STEPS:
         print(
             f"hvmp-train: a short budget, minutes on a laptop CPU (the progress bar shows the ETA); the thesis "
             f"trains {THESIS_STEPS:_} steps: collector.total_frames={THESIS_STEPS:_} or experiment=table4_*"
         )
-
-    sample, planner_rows = make_batch_sampler(cfg, replay_buffer, device)
-    update = make_update(cfg, loss, optimizer, target_updater, planner_rows=planner_rows)
-
-    started = time.perf_counter()
-
-    def wall_clock() -> float:
-        return wall_clock_before + time.perf_counter() - started
-
-    def log(metrics: dict[str, float]) -> None:
-        if logger is not None and metrics:
-            logger.log_metrics(metrics, step=frames)
-
-    def save() -> None:
-        payload = {
-            "frames": frames,
-            "updates": updates,
-            "wall_clock_s": wall_clock(),
-            "tested": tested,
-            "config": OmegaConf.to_container(cfg, resolve=True),
-            "actor": actor.state_dict(),
-            "loss": loss.state_dict(),
-            "optimizer": optimizer.state_dict(),
-            "collector": collector.state_dict(),
-            "rng": ckpt.get_rng_state(),
-            "env_rng": train_env.rng_state(),
-        }
-        if cfg.checkpoint.replay_buffer:
-            payload["replay_buffer"] = ckpt.state_of_buffer(replay_buffer)
-        if logger is not None and cfg.logger.backend == "wandb":
-            payload["logger"] = {"id": logger.experiment.id}
-        ckpt.save_checkpoint(payload, checkpoint_path)
+    for run in runs:
+        run.started = time.perf_counter()
 
     total = cfg.collector.total_frames
-    tracker = EpisodeTracker(cfg.env.num_envs)
-    window = _Window()
     progress = tqdm.tqdm(
-        total=total, initial=frames, unit="step", disable=not cfg.logger.progress_bar, dynamic_ncols=True
+        total=total * len(runs),
+        initial=runs[0].frames * len(runs),
+        unit="step",
+        disable=not cfg.logger.progress_bar,
+        dynamic_ncols=True,
     )
-    for batch in collector:
-        before, frames = frames, frames + batch.numel()
-        for t in range(batch.shape[-1]):
-            window.episodes.append(tracker.update(batch[..., t]))
-        # the policy's loc/scale are recomputed by the loss; storing them would only cost memory
-        replay_buffer.extend(batch.reshape(-1).exclude("loc", "scale"))
-
-        due = math.floor(max(frames - cfg.collector.init_random_frames, 0) * cfg.optim.utd_ratio) - updates
-        for _ in range(due):
-            window.losses.append(update(sample()))
-        updates += due
-        window.frames += frames - before
-        window.updates += due
-
-        row_due = _crossed(before, frames, cfg.logger.interval) or frames == total
-        if row_due:
-            row = window.row()
-            row["train/wall_clock_s"] = wall_clock()
-            log(row)
-            if "train/success_rate" in row:
-                progress.set_postfix(success=f"{row['train/success_rate']:.2f}", refresh=False)
-        if eval_env is not None and (_crossed(before, frames, cfg.eval.interval) or frames == total):
-            log(_evaluate(cfg, eval_env, actor))
-        if frames == total and cfg.eval.test_at_end and not tested:
-            test_episodes = run_test_protocol(cfg, actor, run_dir)
-            log(episode_metrics("test", test_episodes))
-            tested = True
-        if _crossed(before, frames, cfg.checkpoint.interval) or frames == total:
-            save()
-        if row_due:  # the next row's rates start after this row's evaluation and checkpoint
-            window = _Window()
-        progress.update(frames - before)
+    for batches in zip(*(run.collector for run in runs)):
+        spans = [run.collect(batch) for run, batch in zip(runs, batches)]
+        due = runs[0].updates_due()
+        if stacked is None:
+            run = runs[0]
+            for _ in range(due):
+                run.window.losses.append(run.update(run.sample()))
+        else:
+            for _ in range(due):
+                per_run = stacked.update(torch.stack([run.sample() for run in runs]))
+                for run, losses in zip(runs, per_run.unbind(0)):
+                    run.window.losses.append(losses)
+        for run, (before, _) in zip(runs, spans):
+            run.after_updates(before, due)
+        successes = [run.last_success for run in runs if run.last_success is not None]
+        if successes:
+            progress.set_postfix(success=f"{sum(successes) / len(successes):.2f}", refresh=False)
+        progress.update(sum(after - before for before, after in spans))
     progress.close()
-    collector.shutdown()
-    if logger is not None:
-        logger.close()
-    if state is not None and state["frames"] == total:
-        print(f"hvmp-train: {run_dir} had already finished at step {total}")
-    return test_episodes
+    for run in runs:
+        run.close()
+    return [run.test_episodes for run in runs]
 
 
 def _evaluate(cfg: DictConfig, eval_env, actor) -> dict[str, float]:
@@ -378,6 +473,9 @@ def main(cfg: DictConfig) -> None:
     if cfg.resume is not None:
         cfg = _resume_config(cfg, run_dir)
     validate_config(cfg)
+    if launcher.deferred is not None:  # hydra/launcher=batched trains the checked jobs together
+        launcher.deferred.append((cfg, run_dir))
+        return
     if train(cfg, run_dir) is not None:
         print((run_dir / TEST_MD).read_text())
 

@@ -1,0 +1,6 @@
+# Train a sweep's jobs K at a time in one process, one vmapped gradient step for K runs (trainers/launcher.py):
+#   python -m trainers.train -m experiment=table4_3_angle hydra/launcher=batched
+# The jobs of a group must share networks, optimizer and loop settings; they may differ in dataset, MP, phase,
+# seed and env overrides. docs/training.md says when it pays off.
+_target_: hydra_plugins.hvmp_launcher.BatchedLauncher
+runs_per_process: 12  # jobs trained together (the last group may be smaller); 1: one at a time, as hydra's basic launcher

@@ -1,0 +1,104 @@
+"""A hydra launcher that trains the jobs of a sweep K at a time in one process (``hydra/launcher=batched``).
+
+    python -m trainers.train -m experiment=table4_3_angle hydra/launcher=batched        # 12 runs, one process
+    python -m trainers.train -m experiment=table4_3_angle hydra/launcher=batched hydra.launcher.runs_per_process=4
+
+Every job is composed, checked and given its directory exactly as hydra's basic launcher does (all of them
+before any training starts, so a bad override fails at once); then each group of ``runs_per_process`` jobs is
+trained by :func:`trainers.train.train_many`, one vmapped gradient step for the group. The jobs of a group must
+share networks, optimizer and loop settings (:func:`trainers.multirun.check_batchable`); they may differ in
+dataset, MP, phase, seed and env overrides, which is what the thesis's tables sweep.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+from collections.abc import Iterator, Sequence
+from pathlib import Path
+
+from hydra.core.utils import JobReturn, JobStatus, configure_log, filter_overrides, run_job, setup_globals
+from hydra.plugins.launcher import Launcher
+from hydra.types import HydraContext, TaskFunction
+from omegaconf import DictConfig, open_dict
+
+__all__ = ["BatchedLauncher", "deferred", "deferred_training"]
+
+log = logging.getLogger(__name__)
+
+#: while :func:`deferred_training` is active, the jobs that ``trainers.train.main`` checked instead of training
+#: them. It lives here, not in trainers.train: under ``python -m trainers.train`` that module runs as
+#: ``__main__``, a second copy whose globals the launcher would not see.
+deferred: list[tuple[DictConfig, Path]] | None = None
+
+
+@contextlib.contextmanager
+def deferred_training() -> Iterator[list[tuple[DictConfig, Path]]]:
+    """Within this context ``trainers.train.main`` appends ``(config, run dir)`` of its checked job to the
+    yielded list instead of training it."""
+    global deferred
+    deferred = []
+    try:
+        yield deferred
+    finally:
+        deferred = None
+
+
+class BatchedLauncher(Launcher):
+    """Hydra's basic launcher, except that the task runs ``runs_per_process`` jobs at a time, together.
+
+    Configured by configs/hydra/launcher/batched.yaml (``runs_per_process``: jobs trained together, the last
+    group may be smaller; 1 trains them one at a time, as hydra's basic launcher does).
+    """
+
+    def __init__(self, runs_per_process: int = 12) -> None:
+        if (
+            isinstance(runs_per_process, bool)
+            or not isinstance(runs_per_process, int)
+            or runs_per_process < 1
+        ):
+            raise ValueError(f"hydra.launcher.runs_per_process: a positive integer, got {runs_per_process!r}")
+        self.runs_per_process = runs_per_process
+        self.config: DictConfig | None = None
+        self.task_function: TaskFunction | None = None
+        self.hydra_context: HydraContext | None = None
+
+    def setup(self, *, hydra_context: HydraContext, task_function: TaskFunction, config: DictConfig) -> None:
+        self.config, self.hydra_context, self.task_function = config, hydra_context, task_function
+
+    def launch(self, job_overrides: Sequence[Sequence[str]], initial_job_idx: int) -> Sequence[JobReturn]:
+        from trainers.train import train_many  # imports this module: import late
+
+        setup_globals()
+        assert self.config is not None and self.hydra_context is not None and self.task_function is not None
+        configure_log(self.config.hydra.hydra_logging, self.config.hydra.verbose)
+        Path(str(self.config.hydra.sweep.dir)).mkdir(parents=True, exist_ok=True)
+        log.info(f"Launching {len(job_overrides)} jobs, {self.runs_per_process} per process")
+        returns: list[JobReturn] = []
+        jobs = []
+        with deferred_training() as prepared:
+            for idx, overrides in enumerate(job_overrides, start=initial_job_idx):
+                log.info(f"\t#{idx} : {' '.join(filter_overrides(overrides))}")
+                sweep_config = self.hydra_context.config_loader.load_sweep_config(
+                    self.config, list(overrides)
+                )
+                with open_dict(sweep_config):
+                    sweep_config.hydra.job.id = idx
+                    sweep_config.hydra.job.num = idx
+                ret = run_job(
+                    hydra_context=self.hydra_context,
+                    task_function=self.task_function,
+                    config=sweep_config,
+                    job_dir_key="hydra.sweep.dir",
+                    job_subdir_key="hydra.sweep.subdir",
+                )
+                if ret.status == JobStatus.FAILED:
+                    _ = ret.return_value  # re-raises the job's error before any training starts
+                returns.append(ret)
+                configure_log(self.config.hydra.hydra_logging, self.config.hydra.verbose)
+            jobs = list(prepared)
+        for start in range(0, len(jobs), self.runs_per_process):
+            group = jobs[start : start + self.runs_per_process]
+            log.info(f"Training jobs {start}-{start + len(group) - 1} in one process")
+            train_many(group)
+        return returns
