@@ -391,7 +391,15 @@ class ProMP:
         return self._decode(a, self.mean_w), self._cov_of(a)
 
     def sample(self, n: int, z, generator: torch.Generator | None = None) -> torch.Tensor:
-        """Draw ``n`` trajectories (noise-free mean functions of sampled weights).
+        """Draw ``n`` trajectories (noise-free mean functions of sampled weights), by pathwise conditioning.
+
+        A prior sample of the weights is drawn through the prior's factor and then corrected by every
+        conditioning this primitive went through (Matheron's rule, ``w <- w + U S^-1 (y - H w - v)`` with
+        ``v`` the via points' noise), so a sample is a smooth function of ``z_via``, ``y_via`` and
+        ``cov_via`` for fixed random numbers: with a fixed ``generator`` samples are reparameterized, and
+        their gradients are exact. The distribution is exactly the conditioned one (eqs. 2.15-2.18).
+        A primitive built from an explicit ``downdate`` (a loaded state) has no record of its via points;
+        its samples use a root of its covariance instead (distributed alike, but not smooth in anything).
 
         Returns
         -------
@@ -400,16 +408,35 @@ class ProMP:
         if not isinstance(n, int) or n < 1:
             raise ValueError(f"n must be a positive integer, got {n!r}")
         phi = self.basis(self._phases(z))
-        cov = self.cov_w.expand(*self.batch_shape, self.n_weights, self.n_weights)
-        # eigh, not Cholesky: conditioned covariances are only semi-definite
-        evals, evecs = torch.linalg.eigh(cov)
-        root = evecs * evals.clamp_min(0).sqrt().unsqueeze(-2)
-        eps = torch.randn(
-            n, *self.batch_shape, self.n_weights, 1, dtype=self.dtype, device=self.device, generator=generator
-        )
-        w = self.mean_w.reshape(*self.mean_w.shape[:-2], -1, 1) + root @ eps
-        w = w.reshape(n, *self.batch_shape, self.n_dof, self.basis.n_basis)
+        steps = []  # the conditionings to replay, newest first
+        base = self._downdate
+        while isinstance(base, _Pending):
+            steps.append(base)
+            base = base.old
+        prior_cov = self.prior_cov_w if base is None else self.prior_cov_w - base @ base.transpose(-1, -2)
+        # every draw has the full batch shape: batch elements never share random numbers
+        draws = (n, *self.batch_shape)
+        dev = self._prior_deviation(draws, prior_cov, exact_prior=base is None, generator=generator)
+        for step in reversed(steps):
+            dev = step.correct(dev, draws, generator)
+        w = self.mean_w.reshape(*self.mean_w.shape[:-2], -1, 1) + dev
+        w = w.reshape(*w.shape[:-2], self.n_dof, self.basis.n_basis)
         return self._decode(phi, w)
+
+    def _prior_deviation(self, draws: tuple[int, ...], cov, *, exact_prior: bool, generator) -> torch.Tensor:
+        """Draws of ``N(0, cov)`` over the weights, ``[*draws, DK, 1]`` (``draws = (n, *B)``)."""
+        opts = {"dtype": self.dtype, "device": self.device, "generator": generator}
+        if exact_prior and self._prior_factor is not None:
+            factor, lam = self._prior_factor  # Sigma_w = F F^T + lam I: exact, no factorization
+            eps_f = torch.randn(*draws, factor.shape[-1], 1, **opts)
+            eps_n = torch.randn(*draws, factor.shape[0], 1, **opts)
+            return factor @ eps_f + lam**0.5 * eps_n
+        eps = torch.randn(*draws, self.n_weights, 1, **opts)
+        if exact_prior:
+            return _linalg.jittered_cholesky(cov) @ eps
+        # eigh, not Cholesky: a covariance downdated by exact via points is only semi-definite
+        evals, evecs = torch.linalg.eigh(0.5 * (cov + cov.transpose(-1, -2)))
+        return (evecs * evals.clamp_min(0).sqrt().unsqueeze(-2)) @ eps
 
     def mahalanobis(self, z, y, cov_extra=None) -> torch.Tensor:
         """Squared Mahalanobis distance of points ``y`` from the marginal at phases ``z``.
@@ -561,7 +588,7 @@ class ProMP:
             mean_w,
             self.prior_cov_w,
             self.obs_cov,
-            _Pending(self._downdate, gain, chol),
+            _Pending(self._downdate, gain, chol, cov_via),
             prior_factor=self._prior_factor,
         )
 
@@ -578,15 +605,20 @@ def _jitter(s: torch.Tensor, diag_mean: torch.Tensor) -> torch.Tensor:
     return rel * diag_mean.clamp_min(1e-12)
 
 
-def _regularized(s: torch.Tensor, cov_via, n_via: int, d: int) -> torch.Tensor:
-    """``S + jitter I + blockdiag(cov_via)``, batch-first [*B, V*D, V*D]."""
+def _via_noise(s: torch.Tensor, cov_via, n_via: int, d: int) -> torch.Tensor:
+    """The via points' noise added to ``S``: ``jitter I + blockdiag(cov_via)``, batch-first [*B, V*D, V*D]."""
     eye = torch.eye(n_via * d, dtype=s.dtype, device=s.device)
-    s = s + _jitter(s, s.diagonal(dim1=-2, dim2=-1).mean(-1))[..., None, None] * eye
+    noise = _jitter(s, s.diagonal(dim1=-2, dim2=-1).mean(-1))[..., None, None] * eye
     if cov_via is not None:
         eye_v = torch.eye(n_via, dtype=s.dtype, device=s.device)
         r = torch.einsum("...vde,vu->...vdue", cov_via.expand(*cov_via.shape[:-3], n_via, d, d), eye_v)
-        s = s + r.reshape(*r.shape[:-4], n_via * d, n_via * d)
-    return s
+        noise = noise + r.reshape(*r.shape[:-4], n_via * d, n_via * d)
+    return noise
+
+
+def _regularized(s: torch.Tensor, cov_via, n_via: int, d: int) -> torch.Tensor:
+    """``S + jitter I + blockdiag(cov_via)``, batch-first [*B, V*D, V*D]."""
+    return s + _via_noise(s, cov_via, n_via, d)
 
 
 class _FastGain:
@@ -732,10 +764,25 @@ class _Pending:
     cross-covariance against all weights nor the triangular solve.
     """
 
-    __slots__ = ("chol", "gain", "old")
+    __slots__ = ("chol", "cov_via", "gain", "old")
 
-    def __init__(self, old, gain: _Gain, chol):
-        self.old, self.gain, self.chol = old, gain, chol
+    def __init__(self, old, gain: _Gain, chol, cov_via=None):
+        self.old, self.gain, self.chol, self.cov_via = old, gain, chol, cov_via
+
+    def correct(self, dev: torch.Tensor, draws: tuple[int, ...], generator) -> torch.Tensor:
+        """Matheron's update of weight deviations ``dev [n, *B, DK, 1]`` drawn from the covariance before this
+        conditioning: ``dev - U S^-1 (H dev + v)``, ``v ~ N(0, noise)`` drawn ``[*draws, V*D, 1]``; the result
+        has the covariance after it."""
+        gain, chol = self.gain, self.chol
+        phi = gain.phi  # [*B, V, K]
+        n_via, k = phi.shape[-2:]
+        d = dev.shape[-2] // k
+        noise = _via_noise(gain.s, self.cov_via, n_via, d)
+        eps = torch.randn(*draws, noise.shape[-1], 1, dtype=dev.dtype, device=dev.device, generator=generator)
+        h_dev = ProMP._decode(phi, dev.reshape(*dev.shape[:-2], d, k))  # [n, *B, V, D]
+        innovation = h_dev.reshape(*h_dev.shape[:-2], n_via * d, 1) + torch.linalg.cholesky(noise) @ eps
+        c = _linalg.cholesky_solve(innovation, chol)  # [n, *B, V*D, 1]
+        return dev - (gain.ut() * c).sum(-2).unsqueeze(-1)
 
     @property
     def shape(self) -> torch.Size:

@@ -97,6 +97,61 @@ def test_sample_moments_match_mean_and_cov(promp):
     assert bool(((emp - var).abs() <= 0.05 * scale).all())
 
 
+def _moments_agree(samples, mean, cov):
+    """Monte-Carlo agreement: the sample mean within 5 standard errors, each (co)variance within 5 % of the
+    product of standard deviations (a variance estimate's relative standard error at n = 20000 is 1 %)."""
+    n = samples.shape[0]
+    std = cov.diagonal(dim1=-2, dim2=-1).clamp_min(0).sqrt()
+    assert bool(((samples.mean(0) - mean).abs() <= 5 * std / n**0.5 + 1e-9).all())
+    centred = samples - samples.mean(0)
+    emp = torch.einsum("...zd,...ze->...zde", centred, centred).sum(0) / (n - 1)
+    assert bool(((emp - cov).abs() <= 0.05 * std[..., :, None] * std[..., None, :] + 1e-9).all())
+
+
+@pytest.mark.parametrize("noisy", [False, True], ids=["exact", "cov_via"])
+def test_conditioned_samples_have_the_conditioned_moments(promp, noisy):
+    """Pathwise conditioning (Matheron's rule) samples exactly the conditioned distribution: Monte-Carlo
+    agreement with mean() and cov() for exact and uncertain via points, chained conditionings included."""
+    gen = torch.Generator().manual_seed(1)
+    z_via = torch.tensor([0.3, 0.7], dtype=F64)
+    y_via = offsets(promp, z_via, 1.0, gen)
+    cov_via = 0.05 * torch.eye(2, dtype=F64).expand(2, 2, 2) if noisy else None
+    once = promp.condition(z_via, y_via, cov_via)
+    chained = promp.condition(z_via[:1], y_via[:1], None if cov_via is None else cov_via[:1]).condition(
+        z_via[1:], y_via[1:], None if cov_via is None else cov_via[1:]
+    )
+    z = Z[::8]
+    for model in (once, chained):
+        _moments_agree(
+            model.sample(20000, z, generator=gen), model.mean(z), model.cov(z, observation_noise=False)
+        )
+
+
+def test_samples_pass_through_exact_via_points(promp):
+    gen = torch.Generator().manual_seed(2)
+    z_via = separated_vias((4,), gen)  # [4, 2]
+    y_via = offsets(promp, z_via, 2.0, gen)
+    y = promp.condition(z_via, y_via).sample(8, z_via, generator=gen)  # [8, 4, 2, 2]
+    torch.testing.assert_close(y, y_via.expand_as(y), atol=1e-5, rtol=0)
+    # batch elements draw their own random numbers: away from the via points the samples differ
+    away = promp.condition(z_via, y_via).sample(1, torch.full((4, 1), 0.5, dtype=F64), generator=gen)
+    deviation = away - promp.condition(z_via, y_via).mean(torch.full((4, 1), 0.5, dtype=F64))
+    assert len(set(deviation.reshape(4, -1)[:, 0].tolist())) == 4
+
+
+def test_samples_are_reparameterized_in_the_via_points(promp):
+    """With a fixed generator, samples are smooth in z_via and y_via: gradcheck (float64) passes, which an
+    eigendecomposition-based square root of the conditioned covariance does not."""
+    z = torch.linspace(0.0, 1.0, 7, dtype=F64)
+
+    def draw(z_via, y_via):
+        return promp.condition(z_via, y_via).sample(2, z, generator=torch.Generator().manual_seed(3))
+
+    z_via = torch.tensor([0.25, 0.6], dtype=F64, requires_grad=True)
+    y_via = offsets(promp, z_via.detach(), 1.0, torch.Generator().manual_seed(4)).requires_grad_(True)
+    assert torch.autograd.gradcheck(draw, (z_via, y_via), eps=1e-6, atol=1e-5)
+
+
 def test_sample_is_reproducible_with_a_generator(promp):
     a = promp.sample(3, Z, generator=torch.Generator().manual_seed(7))
     b = promp.sample(3, Z, generator=torch.Generator().manual_seed(7))
