@@ -110,3 +110,35 @@ def test_path_similarity_is_averaged_over_every_executed_path_point():
     torch.testing.assert_close(cut["path_mahalanobis"], torch.tensor([1.5]))
     torch.testing.assert_close(cut["episode_return"], torch.tensor([0.0]))
     torch.testing.assert_close(cut["via_inside"], torch.tensor([1.0]))
+
+
+def test_accumulated_means_equal_the_means_of_the_emitted_episodes():
+    """The training loop's sync-free path (accumulate, then drain once per row) logs what the per-episode
+    records would: the same means over the same episodes (float32, 1e-6), and nothing once drained."""
+    gen = torch.Generator().manual_seed(0)
+    steps = []
+    for _ in range(40):
+        u = torch.rand(6, generator=gen)
+        steps.append(
+            transition(
+                reward=(u[:2] - 0.5).tolist(),
+                r_sim=(u[2:4] - 0.3).tolist(),
+                done=(u[4:6] > 0.6).tolist(),
+                n_via=[1, 2],
+                success=(u[:2] > 0.4).tolist(),
+                path_inside=u[2:4].tolist(),
+                points=[16.0, 8.0],
+            )
+        )
+    by_record, by_sum = EpisodeTracker(2), EpisodeTracker(2)
+    records = [by_record.update(step) for step in steps]
+    for step in steps:
+        by_sum.accumulate(step)
+    episodes = {key: torch.cat([r[key] for r in records]) for key in records[0]}
+    assert episodes["episode_return"].numel() > 5
+    expected = episode_metrics("train", episodes)
+    got = by_sum.drain_means("train")
+    assert got.keys() == expected.keys()
+    for key, value in expected.items():
+        assert got[key] == pytest.approx(value, rel=1e-6, abs=1e-6), key
+    assert by_sum.drain_means("train") == {}

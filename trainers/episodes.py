@@ -8,6 +8,8 @@ environment's first episodes and returns one record per environment, unfinished 
 
 from __future__ import annotations
 
+import functools
+
 import torch
 from tensordict import TensorDictBase
 from torchrl.envs import EnvBase
@@ -35,25 +37,74 @@ EPISODE_FIELDS = (
     "unfinished",
 )
 
+#: logged names of the episode fields that are rates
+_RENAMED = {"success": "success_rate", "collision": "collision_rate", "unfinished": "unfinished_rate"}
+
 
 class EpisodeTracker:
     """Running per-environment sums over consecutive transitions; emits the episodes that end.
+
+    The state lives on ``device`` (the transitions' device): :meth:`accumulate` and :meth:`drain_means` never
+    move data to the host, so a training loop on a GPU syncs once per logged row, not once per step.
 
     Parameters
     ----------
     num_envs : int
         Batch size of the environment whose transitions are fed to :meth:`update`.
+    device : torch.device or str, optional
+        Where the running sums live (default: the CPU).
     """
 
-    def __init__(self, num_envs: int):
-        self.sums = torch.zeros(num_envs, 1 + len(REWARD_TERMS))  # [n_envs, return + terms]
-        self.collided = torch.zeros(num_envs, dtype=torch.bool)
-        self.inside = torch.zeros(num_envs)  # via points inside the nominal ellipse so far
+    def __init__(self, num_envs: int, device: torch.device | str | None = None):
+        self.device = torch.device("cpu") if device is None else torch.device(device)
+        zeros = functools.partial(torch.zeros, device=self.device)
+        self.sums = zeros(num_envs, 1 + len(REWARD_TERMS))  # [n_envs, return + terms]
+        self.collided = zeros(num_envs, dtype=torch.bool)
+        self.inside = zeros(num_envs)  # via points inside the nominal ellipse so far
         # executed path points so far: how many, how many inside the band, their summed Mahalanobis distance
-        self.path = torch.zeros(num_envs, 3)
-        self.length = torch.zeros(num_envs)  # macro steps of the current episodes
+        self.path = zeros(num_envs, 3)
+        self.length = zeros(num_envs)  # macro steps of the current episodes
         #: episodes each environment has finished so far
-        self.finished = torch.zeros(num_envs, dtype=torch.long)
+        self.finished = zeros(num_envs, dtype=torch.long)
+        #: sums of :data:`EPISODE_FIELDS` over the episodes :meth:`accumulate` saw end, and how many ended
+        self.totals = zeros(len(EPISODE_FIELDS))
+        self.count = zeros((), dtype=torch.long)
+
+    def _step(self, transition: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
+        """Add one transition per environment; return ``(done [n_envs], success [n_envs])`` on the device."""
+        nxt = transition["next"].to(self.device)
+        terms = [nxt["reward"], *(nxt[key] for key in REWARD_TERMS)]
+        self.sums += torch.cat(terms, dim=-1).to(self.sums)
+        self.collided |= nxt["collision"].reshape(-1)
+        self.inside += nxt["r_sim"].reshape(-1) > 0
+        points = nxt["path_points"]
+        path = torch.cat([points, nxt["path_inside"] * points, nxt["path_mahalanobis"] * points], -1)
+        self.path += path.to(self.path)
+        self.length = nxt["n_via"].reshape(-1).float()
+        return nxt["done"].reshape(-1), nxt["success"].reshape(-1).float()
+
+    def _values(self, success: torch.Tensor, *, unfinished: bool) -> torch.Tensor:
+        """Every environment's episode as it stands now, ``[n_envs, len(EPISODE_FIELDS)]``."""
+        length, path = self.length, self.path
+        columns = [
+            *self.sums.unbind(-1),
+            success,
+            self.collided.float(),
+            length,
+            self.inside / length,
+            path[:, 1] / path[:, 0],
+            path[:, 2] / path[:, 0],
+            torch.full_like(length, float(unfinished)),
+        ]
+        return torch.stack(columns, -1)
+
+    def _reset(self, done: torch.Tensor) -> None:
+        keep = ~done
+        self.sums *= keep[:, None]
+        self.collided &= keep
+        self.inside *= keep
+        self.path *= keep[:, None]
+        self.finished += done
 
     def update(self, transition: TensorDictBase) -> dict[str, torch.Tensor]:
         """Add one transition per environment; return the episodes it ends.
@@ -69,43 +120,45 @@ class EpisodeTracker:
             :data:`EPISODE_FIELDS` plus ``"env"`` (which environment) and ``"ordinal"`` (that environment's
             how-manieth episode, from 0), each ``[n_done]``, float32 except the integer ``env``/``ordinal``.
         """
-        nxt = transition["next"]
-        terms = [nxt["reward"], *(nxt[key] for key in REWARD_TERMS)]
-        self.sums += torch.cat(terms, dim=-1).to(self.sums)
-        self.collided |= nxt["collision"].reshape(-1).cpu()
-        self.inside += (nxt["r_sim"].reshape(-1) > 0).cpu()
-        points = nxt["path_points"]
-        path = torch.cat([points, nxt["path_inside"] * points, nxt["path_mahalanobis"] * points], -1)
-        self.path += path.to(self.path)
-        self.length = nxt["n_via"].reshape(-1).cpu().float()
-        done = nxt["done"].reshape(-1).cpu()
-        episodes = self._records(done, unfinished=False)
-        episodes["success"] = nxt["success"].reshape(-1).cpu()[done].float()
-        self.sums[done] = 0
-        self.collided[done] = False
-        self.inside[done] = 0
-        self.path[done] = 0
-        self.finished += done
+        done, success = self._step(transition)
+        episodes = self._records(done, self._values(success, unfinished=False))
+        self._reset(done)
         return episodes
 
-    def _records(self, rows: torch.Tensor, *, unfinished: bool) -> dict[str, torch.Tensor]:
-        """The records of the episodes in ``rows [n_envs]`` (bool) as they stand now."""
-        sums, path = self.sums[rows], self.path[rows]
-        episodes = {name: sums[:, i] for i, name in enumerate(("episode_return", *REWARD_TERMS))}
-        episodes["success"] = torch.zeros(len(sums))
-        episodes["collision"] = self.collided[rows].float()
-        episodes["episode_length"] = self.length[rows]
-        episodes["via_inside"] = self.inside[rows] / episodes["episode_length"]
-        episodes["path_inside"] = path[:, 1] / path[:, 0]
-        episodes["path_mahalanobis"] = path[:, 2] / path[:, 0]
-        episodes["unfinished"] = torch.full((len(sums),), float(unfinished))
-        episodes["env"] = rows.nonzero().reshape(-1)
-        episodes["ordinal"] = self.finished[rows]
+    def accumulate(self, transition: TensorDictBase) -> None:
+        """:meth:`update` without records: the episodes that end are only summed into :attr:`totals`
+        (no host sync; :meth:`drain_means` reads them)."""
+        done, success = self._step(transition)
+        values = self._values(success, unfinished=False)
+        self.totals += torch.where(done[:, None], values, 0.0).sum(0)
+        self.count += done.sum()
+        self._reset(done)
+
+    def drain_means(self, prefix: str) -> dict[str, float]:
+        """:func:`episode_metrics` of the episodes accumulated since the last call (one host sync); resets."""
+        count = int(self.count)
+        means = (self.totals / max(count, 1)).tolist()
+        self.totals.zero_()
+        self.count.zero_()
+        if count == 0:
+            return {}
+        metrics = {
+            f"{prefix}/{_RENAMED.get(name, name)}": value for name, value in zip(EPISODE_FIELDS, means)
+        }
+        metrics[f"{prefix}/episodes"] = float(count)
+        return metrics
+
+    def _records(self, rows: torch.Tensor, values: torch.Tensor) -> dict[str, torch.Tensor]:
+        picked = values[rows].cpu()
+        episodes = {name: picked[:, i] for i, name in enumerate(EPISODE_FIELDS)}
+        episodes["env"] = rows.nonzero().reshape(-1).cpu()
+        episodes["ordinal"] = self.finished[rows].cpu()
         return episodes
 
     def unfinished(self, rows: torch.Tensor) -> dict[str, torch.Tensor]:
         """Records of the episodes still running in ``rows [n_envs]`` (bool), as failures cut off now."""
-        return self._records(rows, unfinished=True)
+        rows = rows.to(self.device)
+        return self._records(rows, self._values(torch.zeros_like(self.length), unfinished=True))
 
 
 def _concat(records: list[dict[str, torch.Tensor]]) -> dict[str, torch.Tensor]:
@@ -137,7 +190,7 @@ def run_episodes(env: EnvBase, policy, *, seed: int, max_steps: int) -> dict[str
         As :meth:`EpisodeTracker.update`, one record per environment ordered by ``"env"``, ``[n_envs]`` each.
     """
     num_envs = env.batch_size[0]
-    tracker = EpisodeTracker(num_envs)
+    tracker = EpisodeTracker(num_envs, device=env.device)
     parameters = getattr(policy, "parameters", None)
     first = next(parameters(), None) if parameters is not None else None
     policy_device = env.device if first is None else first.device
@@ -183,7 +236,6 @@ def episode_metrics(prefix: str, episodes: dict[str, torch.Tensor]) -> dict[str,
     if count == 0:
         return {}
     mean = {name: value for name, (value, _) in summarize(episodes).items()}
-    renamed = {"success": "success_rate", "collision": "collision_rate", "unfinished": "unfinished_rate"}
-    metrics = {f"{prefix}/{renamed.get(name, name)}": value for name, value in mean.items()}
+    metrics = {f"{prefix}/{_RENAMED.get(name, name)}": value for name, value in mean.items()}
     metrics[f"{prefix}/episodes"] = float(count)
     return metrics

@@ -68,17 +68,14 @@ class _Window:
     """What happened since the last logged row: finished episodes, losses, steps, updates and wall time."""
 
     def __init__(self):
-        self.episodes: list[dict[str, torch.Tensor]] = []
         self.losses: list[torch.Tensor] = []  # [len(LOSS_KEYS)] per gradient step
         self.frames = self.updates = 0
         self.start = time.perf_counter()
 
-    def row(self) -> dict[str, float]:
+    def row(self, tracker: EpisodeTracker) -> dict[str, float]:
+        """The row's metrics; drains the episodes ``tracker`` accumulated since the last row."""
         elapsed = max(time.perf_counter() - self.start, 1e-9)
-        metrics = {}
-        if self.episodes:
-            episodes = {key: torch.cat([e[key] for e in self.episodes]) for key in self.episodes[0]}
-            metrics.update(episode_metrics("train", episodes))
+        metrics = tracker.drain_means("train")
         if self.losses:
             means = torch.stack(self.losses).mean(0).tolist()
             metrics.update({f"train/{key}": value for key, value in zip(LOSS_KEYS, means)})
@@ -158,7 +155,7 @@ class _Run:
             cfg, self.loss, self.optimizer, self.target_updater, planner_rows=planner_rows
         )
         self.optimizer_state = self.optimizer.state_dict  # replaced when the run's optimizer is shared
-        self.tracker = EpisodeTracker(cfg.env.num_envs)
+        self.tracker = EpisodeTracker(cfg.env.num_envs, device=device)  # on the device: no per-step host sync
         self.window = _Window()
         self.last_success: float | None = None  # the latest logged train/success_rate, for the progress bar
         self.started = time.perf_counter()
@@ -195,7 +192,7 @@ class _Run:
         """Account for a collected batch and store it; returns the step counts before and after it."""
         before, self.frames = self.frames, self.frames + batch.numel()
         for t in range(batch.shape[-1]):
-            self.window.episodes.append(self.tracker.update(batch[..., t]))
+            self.tracker.accumulate(batch[..., t])
         # the policy's loc/scale are recomputed by the loss; storing them would only cost memory
         self.replay_buffer.extend(batch.reshape(-1).exclude("loc", "scale"))
         return before, self.frames
@@ -215,7 +212,7 @@ class _Run:
         self.window.updates += due
         row_due = _crossed(before, frames, cfg.logger.interval) or frames == total
         if row_due:
-            row = self.window.row()
+            row = self.window.row(self.tracker)
             row["train/wall_clock_s"] = self.wall_clock()
             self.log(row)
             self.last_success = row.get("train/success_rate", self.last_success)
