@@ -141,3 +141,47 @@ def test_device_mix_is_an_error(promp):
         model.condition(torch.tensor([0.5], dtype=F64), torch.zeros(1, 2, dtype=F64, device=CUDA))
     with pytest.raises(TypeError, match="z is on cpu but the primitive is on cuda"):
         model.mean(torch.tensor([0.5], dtype=F64))
+
+
+# -- training on the device ---------------------------------------------------------------------------------
+def _tiny_gpu_cells(*cells):
+    from test_train import compose_tiny
+
+    return [
+        compose_tiny(
+            seed=k,
+            mp=mp,
+            phase=phase,
+            device="cuda",
+            **{"env.device": "cuda", "collector.total_frames": 300, "eval.interval": 100},
+        )
+        for k, (mp, phase) in enumerate(cells)
+    ]
+
+
+def _assert_trained_on_cuda(run_dir):
+    from trainers import checkpoint as ckpt
+
+    state = ckpt.load_checkpoint(run_dir / ckpt.CHECKPOINT)
+    assert state["frames"] == 300 and state["tested"]
+    assert all(torch.isfinite(value).all() for value in state["actor"].values())
+
+
+def test_training_a_run_on_cuda(tmp_path):
+    """A few hundred steps with environment, replay buffer and update on the GPU, then the test protocol."""
+    from trainers.train import train
+
+    (cfg,) = _tiny_gpu_cells(("vmp", "relu"))
+    assert train(cfg, tmp_path / "run") is not None
+    _assert_trained_on_cuda(tmp_path / "run")
+
+
+def test_training_runs_stacked_on_cuda(tmp_path):
+    """Two cells in one process on the GPU (one vmapped step), each tested and checkpointed as a single run."""
+    from trainers.train import train_many
+
+    cells = _tiny_gpu_cells(("vmp", "relu"), ("promp", "linear"))
+    dirs = [tmp_path / "a", tmp_path / "b"]
+    assert all(result is not None for result in train_many(list(zip(cells, dirs))))
+    for run_dir in dirs:
+        _assert_trained_on_cuda(run_dir)
