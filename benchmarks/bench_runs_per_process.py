@@ -1,0 +1,158 @@
+"""Many runs in one process: run-steps per second of K runs trained together against K separate processes.
+
+Measured, on one machine in one invocation, for K in ``--runs``:
+
+(a) the gradient step alone: K runs' ``SACLoss`` steps as one vmapped step (``trainers.multirun.StackedSAC``)
+    against K single-run steps (``trainers.factory.make_update``) one after the other; run-updates per second;
+(b) end to end (``--frames`` env steps per run, evaluation and test off): ``trainers.train.train_many`` with
+    K runs in one process against the same K runs as separate ``python -m trainers.train`` processes,
+    ``--parallel`` at a time (two on a 2-core machine); run-env-steps per second, wall clock included start-up.
+
+Runs are the cells of one table (``--preset``, LASA Angle, 4 MP x phase cells x seeds), one torch thread per
+process. ``python benchmarks/bench_runs_per_process.py --runs 1 3 --frames 400`` is a quick check.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+from hydra import compose, initialize_config_dir
+
+from trainers import factory
+from trainers.config import CONFIG_DIR
+from trainers.multirun import StackedSAC
+from trainers.train import train_many
+
+ROOT = Path(__file__).resolve().parent.parent
+CELLS = [("vmp", "relu"), ("promp", "relu"), ("vmp", "linear"), ("promp", "linear")]
+
+
+def cell_overrides(k: int, args) -> list[str]:
+    mp, phase = CELLS[k % len(CELLS)]
+    return [
+        *([f"preset={args.preset}"] if args.preset else []),
+        "dataset=angle",
+        f"mp={mp}",
+        f"phase={phase}",
+        f"seed={k // len(CELLS)}",
+        f"collector.total_frames={args.frames}",
+        "eval.interval=0",
+        "eval.test_at_end=false",
+        "logger.progress_bar=false",
+        "plan_cache_dir=null",
+        "checkpoint.replay_buffer=false",
+        f"logger.interval={args.frames}",
+        f"checkpoint.interval={args.frames}",
+    ]
+
+
+def compose_cells(k_runs: int, args):
+    with initialize_config_dir(str(CONFIG_DIR), version_base=None):
+        return [compose("train", overrides=cell_overrides(k, args)) for k in range(k_runs)]
+
+
+def bench_update(k_runs: int, args) -> tuple[float, float]:
+    """Run-updates per second: (K single-run steps in a row, one stacked step), ``args.steps`` steps each."""
+    cfgs = compose_cells(k_runs, args)
+    losses, actors, updates, batches = [], [], [], []
+    for k, cfg in enumerate(cfgs):
+        env = factory.make_env(cfg, num_envs=16, seed=k)
+        torch.manual_seed(k)
+        actor, critic = factory.make_sac_agent(cfg, env, torch.device("cpu"))
+        loss, target = factory.make_loss(cfg, actor, critic)
+        updates.append(factory.make_update(cfg, loss, factory.make_optimizer(cfg, loss), target))
+        losses.append(loss)
+        actors.append(actor)
+        rollout = env.rollout(16, break_when_any_done=False).reshape(-1).exclude("loc", "scale")
+        batches.append(rollout[torch.randint(rollout.numel(), (cfg.optim.batch_size,))])
+
+    def timed(step) -> float:
+        for _ in range(5):
+            step()
+        start = time.perf_counter()
+        for _ in range(args.steps):
+            step()
+        return args.steps * k_runs / (time.perf_counter() - start)
+
+    separate = timed(lambda: [update(batch) for update, batch in zip(updates, batches)])
+    if k_runs == 1:
+        return separate, separate
+    stacked = StackedSAC(losses, actors, lr=cfgs[0].optim.lr, tau=cfgs[0].loss.tau)
+    batch = torch.stack(batches)
+    return separate, timed(lambda: stacked.update(batch))
+
+
+def bench_end_to_end(k_runs: int, args, root: Path) -> tuple[float, float]:
+    """Run-env-steps per second: (K separate processes, ``args.parallel`` at a time; K runs in one process)."""
+    cfgs = compose_cells(k_runs, args)
+    start = time.perf_counter()
+    train_many([(cfg, root / f"together-{k_runs}" / str(k)) for k, cfg in enumerate(cfgs)])
+    together = k_runs * args.frames / (time.perf_counter() - start)
+
+    env = {**os.environ, "OMP_WAIT_POLICY": "PASSIVE"}
+    commands = [
+        [
+            sys.executable,
+            "-m",
+            "trainers.train",
+            *cell_overrides(k, args),
+            f"hydra.run.dir={root}/alone-{k_runs}/{k}",
+        ]
+        for k in range(k_runs)
+    ]
+    start = time.perf_counter()
+    running: list[subprocess.Popen] = []
+    for command in commands:
+        if len(running) == args.parallel:
+            running.pop(0).wait()
+        running.append(
+            subprocess.Popen(command, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        )
+    for process in running:
+        process.wait()
+    separate = k_runs * args.frames / (time.perf_counter() - start)
+    return separate, together
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--runs", type=int, nargs="+", default=[1, 3, 12], help="K, runs per process")
+    parser.add_argument("--preset", default="quality", help="configs/preset/ of every run")
+    parser.add_argument("--steps", type=int, default=50, help="gradient steps per run timed in (a)")
+    parser.add_argument("--frames", type=int, default=2000, help="env steps per run in (b); 0 skips (b)")
+    parser.add_argument("--parallel", type=int, default=2, help="separate processes at a time in (b)")
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    print(
+        f"# runs per process, preset={args.preset or 'Table A.1'}, LASA Angle cells, 1 torch thread per process"
+    )
+    print(
+        f"# {platform.processor() or platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}\n"
+    )
+    print("| K | (a) run-updates/s, K steps in a row | (a) one stacked step | ratio |")
+    print("|---|---|---|---|")
+    for k_runs in args.runs:
+        separate, stacked = bench_update(k_runs, args)
+        print(f"| {k_runs} | {separate:.0f} | {stacked:.0f} | {stacked / separate:.2f} |", flush=True)
+    if not args.frames:
+        return
+    print(
+        f"\n| K | (b) run-env-steps/s, K processes {args.parallel} at a time | K runs in one process | ratio |"
+    )
+    print("|---|---|---|---|")
+    with tempfile.TemporaryDirectory() as tmp:
+        for k_runs in args.runs:
+            separate, together = bench_end_to_end(k_runs, args, Path(tmp))
+            print(f"| {k_runs} | {separate:.0f} | {together:.0f} | {together / separate:.2f} |", flush=True)
+
+
+if __name__ == "__main__":
+    main()
