@@ -57,7 +57,7 @@ done
 "$PY" -m trainers.evaluate "sweep=$OUT" retest=true   # summary.md: the tables, 1000 test steps per run
 "$PY" -m trainers.evaluate "sweep=$OUT-variants" retest=true
 for dataset in lshape bendedline angle sine; do         # per table: curves and one episode per cell
-  "$PY" -m trainers.plot "$OUT/$dataset-promp" "$OUT/$dataset-vmp" --out "$OUT/$dataset" --cells-only
+  "$PY" -m trainers.plot "dir=$OUT/$dataset-promp" "dir=$OUT/$dataset-vmp" "out=$OUT/$dataset" cells_only=true
   for name in learning_curves eval_curves cell_episodes; do
     cp "$OUT/$dataset/$name.png" "docs/figures/results_${dataset}_$name.png"
   done

@@ -1,6 +1,7 @@
 """The test protocol (thesis 4.1) and its tables: per run from the CLI, and the thesis-style sweep aggregate."""
 
 import csv
+import re
 import shutil
 import subprocess
 import sys
@@ -183,11 +184,22 @@ def test_sweep_aggregate_is_laid_out_like_the_thesis_tables(trained_run, tmp_pat
     assert {row["seeds"] for row in summary} == {"2"}
 
 
+def test_evaluate_help_lists_every_key(capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        main(["--help"])
+    assert exit_info.value.code == 0
+    shown = capsys.readouterr().out
+    for key in ("run", "sweep", "episodes", "seed", "retest", "planner"):
+        assert re.search(rf"^  {key} +\S", shown, re.M), key
+
+
 def test_evaluate_refuses_bad_arguments(trained_run, tmp_path):
-    with pytest.raises(SystemExit, match="usage"):
+    with pytest.raises(SystemExit, match="exactly one of run="):
         main([])
-    with pytest.raises(SystemExit, match="usage"):
+    with pytest.raises(SystemExit, match="exactly one of run="):
         main([f"run={tmp_path}", f"sweep={tmp_path}"])
+    with pytest.raises(SystemExit, match="expected key=value, got 'runs/x'"):
+        main(["runs/x"])
     with pytest.raises(SystemExit, match="Key 'runs' not in 'EvaluateArgs'"):
         main(["runs=x"])
     with pytest.raises(SystemExit, match=r"episodes \(0\) must be a positive integer"):

@@ -171,7 +171,7 @@ def test_learning_curves_need_csv_logs(tmp_path):
 
 # -- the command ---------------------------------------------------------------------------------------------
 def test_command_writes_the_curves_of_a_sweep(sweep, capsys):
-    tp.main([str(sweep), "--no-episodes"])
+    tp.main([f"dir={sweep}", "episodes=false"])
     for name in ("learning_curves.png", "eval_curves.png"):
         with Image.open(sweep / name) as image:
             assert image.size[0] > 400 and image.size[1] > 400
@@ -187,7 +187,7 @@ def test_command_draws_an_episode_of_each_checkpointed_run(tmp_path, capsys):
     actor = make_actor(cfg, make_env(cfg, num_envs=1, seed=0), torch.device("cpu"))
     ckpt.save_checkpoint({"actor": actor.state_dict()}, run / ckpt.CHECKPOINT)
 
-    tp.main([str(tmp_path), "--frames-per-step", "1", "--max-steps", "2"])
+    tp.main([f"dir={tmp_path}", "frames_per_step=1", "max_steps=2"])
     assert (run / "episode.png").is_file()
     assert not (bare / "episode.png").exists()
     out = capsys.readouterr().out
@@ -211,7 +211,7 @@ def test_a_checkpoint_of_other_networks_is_refused_naming_the_file(tmp_path):
 
 def test_command_refuses_a_directory_without_runs(tmp_path):
     with pytest.raises(SystemExit, match="no training runs"):
-        tp.main([str(tmp_path)])
+        tp.main([f"dir={tmp_path}"])
 
 
 def _checkpoint(run, dataset):
@@ -248,7 +248,7 @@ def test_cell_episodes_draw_each_cells_first_seed_a_row_per_dataset(tmp_path, ca
     ]
     np.testing.assert_allclose(starts[0], starts[1], rtol=0, atol=1e-12)
 
-    tp.main([str(tmp_path), "--cells-only", "--max-steps", "1"])
+    tp.main([f"dir={tmp_path}", "cells_only=true", "max_steps=1"])
     assert (tmp_path / "cell_episodes.png").is_file()
     assert not list(tmp_path.rglob("episode.png"))
     assert "cell_episodes.png" in capsys.readouterr().out
@@ -282,16 +282,17 @@ def test_command_draws_several_sweeps_together_into_out(tmp_path, capsys):
     a, b, out = tmp_path / "a", tmp_path / "b", tmp_path / "figures"
     make_run(a, "angle", "promp", 0)
     make_run(b, "angle", "vmp", 0)
-    tp.main([str(a), str(b), "--out", str(out), "--no-episodes"])
+    tp.main([f"dir={a}", f"dir={b}", f"out={out}", "episodes=false"])
     assert (out / "learning_curves.png").is_file() and not (a / "learning_curves.png").exists()
     axes = tp.plot_learning_curves([*tp.find_runs(a), *tp.find_runs(b)])
     assert {line.get_label() for line in axes[0, 0].lines} == {
         "ProMP ReLU (1 seed): mean ± std",
         "VMP ReLU (1 seed): mean ± std",
     }
-    with pytest.raises(SystemExit):
-        tp.main([str(a), str(b)])
-    assert "--out is required with several directories" in capsys.readouterr().err
+    with pytest.raises(SystemExit, match="out=<dir> is required with several directories"):
+        tp.main([f"dir={a}", f"dir={b}"])
+    with pytest.raises(SystemExit, match="expected key=value, got"):
+        tp.main([str(a)])  # the old positional form says what it wants now
 
 
 def test_return_curves_draw_the_planners_r_from_the_test_tables_as_a_reference(tmp_path):

@@ -26,18 +26,17 @@ from __future__ import annotations
 
 import csv
 import math
-import sys
 from collections import defaultdict
 from dataclasses import dataclass
 from pathlib import Path
 
 import torch
 from omegaconf import DictConfig, OmegaConf
-from omegaconf.errors import ConfigKeyError, ValidationError
 
 from envs import lower_layer_label
 from hvmp.phase import phase_label, phase_rank
 from trainers import checkpoint as ckpt
+from trainers.cli import arg, parse
 from trainers.config import (
     CONFIG_DIR,
     CONFIG_NAME,
@@ -298,27 +297,24 @@ def aggregate_sweep(sweep_dir: str | Path, *, retest: bool = False, **test_kwarg
 class EvaluateArgs:
     """Command-line keys of ``python -m trainers.evaluate`` (``key=value``)."""
 
-    run: str | None = None  # one run directory
-    sweep: str | None = None  # a directory of runs (a hydra multirun directory)
-    episodes: int | None = None  # scenes of the test; default: the run's eval.test_episodes (300)
-    seed: int | None = None  # seed of the test scenes; default: the run's eval.test_seed
-    retest: bool = False  # sweep: re-run tests that already wrote test.csv
-    planner: bool = True  # add the planner's r and the policy's gap to it (planned once per cell, cached)
+    run: str | None = arg(None, "one run directory")
+    sweep: str | None = arg(None, "a directory of runs (a hydra multirun directory)")
+    episodes: int | None = arg(None, "scenes of the test; default: the run's eval.test_episodes (300)")
+    seed: int | None = arg(None, "seed of the test scenes; default: the run's eval.test_seed")
+    retest: bool = arg(False, "sweep: re-run tests that already wrote test.csv")
+    planner: bool = arg(
+        True, "add the planner's r and the policy's gap to it (planned once per cell, cached)"
+    )
 
 
 def main(argv: list[str] | None = None) -> None:
     """Entry point of ``python -m trainers.evaluate`` and ``hvmp-evaluate``."""
-    usage = (
-        "usage: python -m trainers.evaluate run=<run dir> | sweep=<sweep dir> [episodes=N] [seed=S] "
-        "[retest=true] [planner=false]"
-    )
-    try:
-        given = OmegaConf.from_cli(sys.argv[1:] if argv is None else argv)
-        args = OmegaConf.merge(OmegaConf.structured(EvaluateArgs), given)
-    except (ConfigKeyError, ValidationError) as err:
-        raise SystemExit(f"{err.msg}\n{usage}") from None
+    prog = "python -m trainers.evaluate"
+    args = parse(EvaluateArgs, argv, prog=prog, summary="The test table of a run, or the summary of a sweep.")
     if (args.run is None) == (args.sweep is None):
-        raise SystemExit(usage)
+        raise SystemExit(
+            f"{prog}: give exactly one of run=<run dir> and sweep=<sweep dir> (--help lists the keys)"
+        )
     if args.episodes is not None and args.episodes < 1:
         raise SystemExit(f"episodes ({args.episodes}) must be a positive integer")
     # a context, not torch.set_grad_enabled(False): main() also runs in-process (tests, notebooks)

@@ -1,4 +1,4 @@
-"""Pictures of training runs: ``python -m trainers.plot <dir>`` (or ``hvmp-plot <dir>``).
+"""Pictures of training runs: ``python -m trainers.plot dir=<dir>`` (or ``hvmp-plot dir=<dir>``).
 
 ``<dir>`` is one run directory (it holds the run's ``config.yaml``) or any directory above runs, such as a
 sweep's. Figures of all runs go into ``<dir>`` (several directories are drawn together into ``--out``),
@@ -25,20 +25,21 @@ The episode pictures need the run's ``checkpoint.pt``; a run without one gets it
 
 ::
 
-    python -m trainers.plot runs/sweeps/<time>                  # curves of the sweep, an episode per run
-    python -m trainers.plot runs/angle/vmp-relu/seed=0/<time>   # one run
-    python -m trainers.plot <dir> --cells-only                  # curves and cell_episodes.png only
-    python -m trainers.plot <dir> --no-episodes                 # curves only (fast)
-    python -m trainers.plot <sweep a> <sweep b> --out <dir>     # several sweeps in one set of figures
+    python -m trainers.plot dir=runs/sweeps/<time>                  # curves of the sweep, an episode per run
+    python -m trainers.plot dir=runs/angle/vmp-relu/seed=0/<time>   # one run
+    python -m trainers.plot dir=<dir> cells_only=true               # curves and cell_episodes.png only
+    python -m trainers.plot dir=<dir> episodes=false                # curves only (fast)
+    python -m trainers.plot dir=<sweep a> dir=<sweep b> out=<dir>   # several sweeps in one set of figures
+    python -m trainers.plot --help                                  # every key
 """
 
 from __future__ import annotations
 
-import argparse
 import csv
 import sys
 from collections import defaultdict
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
 import matplotlib.pyplot as plt
@@ -52,6 +53,7 @@ from envs import lower_layer_label
 from envs.render import Episode, plot_episode, plot_episode_path, run_episode, save_gif
 from hvmp.phase import phase_label, phase_rank
 from trainers import checkpoint as ckpt
+from trainers.cli import arg, parse
 from trainers.config import RUN_CONFIG, load_run_config
 from trainers.evaluate import TEST_CSV, load_policy
 
@@ -420,36 +422,41 @@ def plot_cell_episodes(
 # ---------------------------------------------------------------------------------------------------------
 # command line
 # ---------------------------------------------------------------------------------------------------------
+@dataclass
+class PlotArgs:
+    """Command-line keys of ``python -m trainers.plot`` (``key=value``)."""
+
+    dir: str | None = arg(None, "a run directory or a directory of runs (a sweep); repeat dir= for several")
+    out: str | None = arg(None, "where the figures go (default: the one dir; needed for several)")
+    episodes: bool = arg(True, "false: draw the learning curves only")
+    cells_only: bool = arg(False, "the curves and one episode per cell, no picture per run")
+    seed: int | None = arg(None, "episode seed (default: the run's eval.seed)")
+    max_steps: int | None = arg(None, "macro steps per episode at most")
+    frames_per_step: int = arg(6, "GIF frames per macro step")
+
+
 def main(argv: list[str] | None = None) -> None:
     """Entry point of ``python -m trainers.plot`` and ``hvmp-plot``."""
-    parser = argparse.ArgumentParser(
-        prog="python -m trainers.plot",
-        description="Learning curves of a run or sweep directory, an episode per cell, and one (PNG + GIF) per run.",
+    prog = "python -m trainers.plot"
+    argv = sys.argv[1:] if argv is None else list(argv)
+    # dir= may repeat, and run directories contain the dotlist's grammar (mp=vmp,seed=0): taken verbatim
+    dirs = [Path(word[4:]) for word in argv if word.startswith("dir=")]
+    args = parse(
+        PlotArgs,
+        [word for word in argv if not word.startswith("dir=")],
+        prog=prog,
+        summary="Learning curves of a run or sweep directory, an episode per cell, and one (PNG + GIF) per run.",
     )
-    parser.add_argument(
-        "dirs", type=Path, nargs="+", metavar="dir", help="run directories or directories of runs (sweeps)"
-    )
-    parser.add_argument(
-        "--out",
-        type=Path,
-        default=None,
-        help="where the figures go (default: the one dir; needed for several)",
-    )
-    parser.add_argument("--no-episodes", action="store_true", help="draw the learning curves only")
-    parser.add_argument(
-        "--cells-only", action="store_true", help="the curves and one episode per cell, no picture per run"
-    )
-    parser.add_argument("--seed", type=int, default=None, help="episode seed (default: the run's eval.seed)")
-    parser.add_argument("--max-steps", type=int, default=None, help="macro steps per episode at most")
-    parser.add_argument("--frames-per-step", type=int, default=6, help="GIF frames per macro step")
-    args = parser.parse_args(sys.argv[1:] if argv is None else argv)
-
-    if args.out is None and len(args.dirs) > 1:
-        parser.error("--out is required with several directories: where should their figures go?")
-    out = args.dirs[0] if args.out is None else args.out
-    runs = sorted({run for folder in args.dirs for run in find_runs(folder)})
+    if not dirs:
+        raise SystemExit(f"{prog}: dir=<run or sweep dir> is required (--help lists the keys)")
+    if args.out is None and len(dirs) > 1:
+        raise SystemExit(
+            f"{prog}: out=<dir> is required with several directories: where should their figures go?"
+        )
+    out = dirs[0] if args.out is None else Path(args.out)
+    runs = sorted({run for folder in dirs for run in find_runs(folder)})
     if not runs:
-        where = ", ".join(str(folder) for folder in args.dirs)
+        where = ", ".join(str(folder) for folder in dirs)
         raise SystemExit(f"{where}: no training runs there (directories with a {RUN_CONFIG})")
     out.mkdir(parents=True, exist_ok=True)
     plt.switch_backend("Agg")  # files only: no window is ever opened
@@ -461,7 +468,7 @@ def main(argv: list[str] | None = None) -> None:
                 print(f"-> {out / name}")
             else:
                 print(f"{out}: no {prefix}/ CSV logs (logger=csv), no {name}")
-        if args.no_episodes:
+        if not args.episodes:
             return
         if any((run / ckpt.CHECKPOINT).exists() for run in runs):
             axes = plot_cell_episodes(runs, seed=args.seed, max_steps=args.max_steps)
