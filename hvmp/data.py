@@ -16,7 +16,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import io
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import numpy as np
 import torch
@@ -28,6 +28,8 @@ __all__ = [
     "load_dataset",
     "load_lasa",
     "make_lshape",
+    "register_dataset",
+    "unregister_dataset",
 ]
 
 
@@ -263,8 +265,31 @@ def make_lshape(n_demos: int = 20, seed: int = 0, n_steps: int = 200, spread: fl
 # ---------------------------------------------------------------------------------------------------------
 # by name
 # ---------------------------------------------------------------------------------------------------------
-#: the thesis's four datasets under their config names
+#: the thesis's four datasets under their config names, and every dataset registered with
+#: :func:`register_dataset`: config name -> label
 DATASETS = {"lshape": "l-shape", "angle": "Angle", "sine": "Sine", "bendedline": "BendedLine"}
+#: loaders of the registered datasets: config name -> callable(**kwargs) -> Demonstrations
+_LOADERS: dict[str, Callable[..., Demonstrations]] = {}
+
+
+def register_dataset(name: str, loader: Callable[..., Demonstrations], *, label: str | None = None) -> None:
+    """Make ``loader`` (keywords -> :class:`Demonstrations`) loadable as ``dataset.name=<name>``.
+
+    The name is matched exactly (it wins over a LASA shape of the same name); ``label`` (default: the name)
+    is what tables and plots call it.
+    """
+    if not isinstance(name, str) or not name or "/" in name:
+        raise ValueError(f"name must be a non-empty string without '/', got {name!r}")
+    if not callable(loader):
+        raise TypeError(f"loader must be callable (keywords -> Demonstrations), got {type(loader).__name__}")
+    _LOADERS[name] = loader
+    DATASETS[name] = label or name
+
+
+def unregister_dataset(name: str) -> None:
+    """Undo :func:`register_dataset` (tests, notebooks)."""
+    _LOADERS.pop(name, None)
+    DATASETS.pop(name, None)
 
 
 def load_dataset(name: str, **kwargs) -> Demonstrations:
@@ -274,6 +299,13 @@ def load_dataset(name: str, **kwargs) -> Demonstrations:
     ``"bended_line"`` all work. ``"lshape"`` is the thesis's hand-made set; LASA's own L shape, whose name
     collides with it, is ``"lasa/LShape"`` (the prefix works for every LASA shape).
     """
+    if name in _LOADERS:
+        demos = _LOADERS[name](**kwargs)
+        if not isinstance(demos, Demonstrations):
+            raise TypeError(
+                f"dataset {name!r}: its loader returned {type(demos).__name__}, not Demonstrations"
+            )
+        return demos
     key = str(name).lower().replace("-", "").replace("_", "")
     lasa = {n.lower(): n for n in lasa_names()}
     if key.startswith("lasa/") and key[5:] in lasa:

@@ -6,6 +6,8 @@ mean start through the via points to their mean goal, its covariance the demonst
 the same at every phase.
 """
 
+import dataclasses
+
 import pytest
 import torch
 from conftest import TINY_PLANNER
@@ -187,3 +189,49 @@ def test_register_phase_refuses_what_is_not_a_phase():
         hvmp.phase.register_phase("nothing", object)
     with pytest.raises(ValueError, match="lower-case"):
         hvmp.phase.register_phase("Square", SquarePhase)
+
+
+def _mirrored_lshape(**kwargs):
+    demos = hvmp.data.make_lshape(n_demos=8, n_steps=100, seed=0, **kwargs)
+    return dataclasses.replace(demos, positions=demos.positions * torch.tensor([-1.0, 1.0]), name="mirrored")
+
+
+@pytest.fixture
+def mirrored_dataset():
+    hvmp.data.register_dataset("mirrored", _mirrored_lshape, label="mirrored l")
+    yield
+    hvmp.data.unregister_dataset("mirrored")
+
+
+def test_a_registered_dataset_trains_and_fills_sweep_tables(mirrored_dataset, tmp_path):
+    from trainers.evaluate import aggregate_sweep
+
+    assert hvmp.data.load_dataset("mirrored").positions[0, 0, 0] <= 0
+    cfg = tiny_training(**{"dataset": "lasa", "dataset.name": "mirrored"})
+    assert train(cfg, tmp_path / "sweep" / "run") is not None
+    assert "### mirrored" in aggregate_sweep(tmp_path / "sweep", planner=False)
+
+
+def test_register_dataset_refuses_bad_input():
+    with pytest.raises(TypeError, match="loader must be callable"):
+        hvmp.data.register_dataset("x", 3)
+    with pytest.raises(ValueError, match="without '/'"):
+        hvmp.data.register_dataset("lasa/x", _mirrored_lshape)
+
+
+def test_a_registered_activation_builds_the_networks(tmp_path):
+    from torch import nn
+
+    from trainers import factory
+
+    factory.register_activation("silu", nn.SiLU)
+    try:
+        cfg = tiny_training(**{"network.activation": "silu", "eval.test_at_end": "false"})
+        train(cfg, tmp_path / "run")
+        env = factory.make_env(cfg, num_envs=2, seed=0)
+        actor = factory.make_actor(cfg, env, torch.device("cpu"))
+        assert any(isinstance(m, nn.SiLU) for m in actor.modules())
+    finally:
+        factory.ACTIVATIONS.pop("silu")
+    with pytest.raises(TypeError, match=r"torch\.nn\.Module subclass"):
+        factory.register_activation("bad", max)

@@ -39,9 +39,20 @@ __all__ = [
     "make_replay_buffer",
     "make_sac_agent",
     "make_update",
+    "register_activation",
 ]
 
-ACTIVATIONS = {"relu": nn.ReLU, "tanh": nn.Tanh, "elu": nn.ELU}
+#: ``network.activation`` -> module class; extend with :func:`register_activation`
+ACTIVATIONS: dict[str, type[nn.Module]] = {"relu": nn.ReLU, "tanh": nn.Tanh, "elu": nn.ELU}
+
+
+def register_activation(name: str, module_class: type[nn.Module]) -> None:
+    """Make ``network.activation=<name>`` build ``module_class()`` between hidden layers (validation included)."""
+    if not (isinstance(module_class, type) and issubclass(module_class, nn.Module)):
+        raise TypeError(f"module_class must be a torch.nn.Module subclass, got {module_class!r}")
+    ACTIVATIONS[name] = module_class
+
+
 #: what one gradient step reports, in this order
 LOSS_KEYS = ("loss_actor", "loss_qvalue", "loss_alpha", "alpha", "entropy", "loss_bc")
 
