@@ -4,6 +4,8 @@ Measured, on one machine in one invocation, for K in ``--runs``:
 
 (a) the gradient step alone: K runs' ``SACLoss`` steps as one vmapped step (``trainers.multirun.StackedSAC``)
     against K single-run steps (``trainers.factory.make_update``) one after the other; run-updates per second;
+(c) with ``--compile``: one run's step eager against ``torch.compile`` (the first calls, compilation included,
+    and the steady rate), and after how many gradient steps compilation pays for itself;
 (b) end to end (``--frames`` env steps per run, evaluation and test off): ``trainers.train.train_many`` with
     K runs in one process against the same K runs as separate ``python -m trainers.train`` processes,
     ``--parallel`` at a time (two on a 2-core machine); run-env-steps per second, wall clock included start-up.
@@ -90,6 +92,33 @@ def bench_update(k_runs: int, args) -> tuple[float, float]:
     return separate, timed(lambda: stacked.update(batch))
 
 
+def bench_compile(args) -> tuple[float, float, float]:
+    """One run's gradient step eager and under ``torch.compile``: (eager updates/s, compiled updates/s,
+    seconds of the first compiled calls, compilation included)."""
+    (cfg,) = compose_cells(1, args)
+    rates = []
+    first = 0.0
+    for enabled in (False, True):
+        cfg.compile.enabled = enabled
+        env = factory.make_env(cfg, num_envs=16, seed=0)
+        torch.manual_seed(0)
+        actor, critic = factory.make_sac_agent(cfg, env, torch.device("cpu"))
+        loss, target = factory.make_loss(cfg, actor, critic)
+        update = factory.make_update(cfg, loss, factory.make_optimizer(cfg, loss), target)
+        rollout = env.rollout(16, break_when_any_done=False).reshape(-1).exclude("loc", "scale")
+        batches = [rollout[torch.randint(rollout.numel(), (cfg.optim.batch_size,))] for _ in range(2)]
+        start = time.perf_counter()
+        for batch in batches * 3:  # compiles on the first call, may recompile once more
+            update(batch)
+        if enabled:
+            first = time.perf_counter() - start
+        start = time.perf_counter()
+        for i in range(args.steps * 4):
+            update(batches[i % 2])
+        rates.append(args.steps * 4 / (time.perf_counter() - start))
+    return rates[0], rates[1], first
+
+
 def bench_end_to_end(k_runs: int, args, root: Path) -> tuple[float, float]:
     """Run-env-steps per second: (K separate processes, ``args.parallel`` at a time; K runs in one process)."""
     cfgs = compose_cells(k_runs, args)
@@ -129,6 +158,7 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=50, help="gradient steps per run timed in (a)")
     parser.add_argument("--frames", type=int, default=2000, help="env steps per run in (b); 0 skips (b)")
     parser.add_argument("--parallel", type=int, default=2, help="separate processes at a time in (b)")
+    parser.add_argument("--compile", action="store_true", help="(c): torch.compile's gain and its break-even")
     args = parser.parse_args()
     torch.set_num_threads(1)
     print(
@@ -142,6 +172,15 @@ def main() -> None:
     for k_runs in args.runs:
         separate, stacked = bench_update(k_runs, args)
         print(f"| {k_runs} | {separate:.0f} | {stacked:.0f} | {stacked / separate:.2f} |", flush=True)
+    if args.compile:
+        eager, compiled, first = bench_compile(args)
+        gain = 1 / eager - 1 / compiled  # seconds saved per update
+        print("\n| (c) one run's gradient step | updates/s | first 6 calls (s) |")
+        print("|---|---|---|")
+        print(f"| eager | {eager:.0f} | |")
+        print(f"| torch.compile | {compiled:.0f} ({compiled / eager:.2f}x) | {first:.1f} |")
+        if gain > 0:
+            print(f"\ncompilation pays off after about {first / gain:,.0f} gradient steps", flush=True)
     if not args.frames:
         return
     print(

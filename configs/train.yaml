@@ -95,8 +95,11 @@ planner_data:
 plan_cache_dir: runs/plans  # planner results per cell, scene seed and planner settings (null: never cached)
 
 compile:
-  enabled: false  # torch.compile the gradient step (pays a one-off compilation of tens of seconds)
-  mode: null      # torch.compile mode: null (default) | reduce-overhead | max-autotune
+  enabled: auto         # torch.compile the gradient step: true | false | auto (when the budget pays for it)
+  min_updates: 100_000  # auto: compile runs of at least this many gradient steps. Measured (2-core CPU, 128 x 128,
+                        # benchmarks/bench_runs_per_process.py --compile): 1.12x per step after ~91 s of compiling
+                        # under load, so it pays after ~49k steps; the thesis's 500k-step runs compile
+  mode: null            # torch.compile mode: null (default) | reduce-overhead | max-autotune
 
 # A single run writes to runs/<dataset>/<mp>-<phase>/seed=<seed>/<time>/; each cell of a sweep (-m) to a
 # sub-directory named after its overrides, e.g. runs/sweeps/<time>/dataset=angle,mp=vmp,phase=relu,seed=1/.

@@ -167,3 +167,14 @@ def test_quality_preset_changes_only_its_documented_levers():
     default = _compose()
     for key in ("optim.lr", "optim.batch_size", "loss.gamma", "loss.tau", "loss.alpha_init", "loss.discount"):
         assert OmegaConf.select(cfg, key) == OmegaConf.select(default, key), key
+
+
+def test_compile_auto_compiles_the_budgets_that_pay_for_it():
+    from trainers.factory import compile_enabled
+
+    assert not compile_enabled(_compose("preset=quality"))  # 20k steps: compiling would cost more than it saves
+    assert compile_enabled(_compose("experiment=table4_3_angle"))  # the thesis's 500k steps
+    assert not compile_enabled(_compose("experiment=table4_3_angle", "compile.enabled=false"))
+    assert compile_enabled(_compose("compile.enabled=true"))
+    with pytest.raises(ValueError, match=r"compile\.enabled"):
+        validate_config(_compose("compile.enabled=sometimes"))

@@ -172,8 +172,12 @@ def validate_config(cfg: DictConfig) -> None:
         from trainers.plan import PlannerConfig
 
         PlannerConfig.from_config(cfg)
-    if cfg.compile.mode is not None and not cfg.compile.enabled:
-        _fail("compile.mode", cfg.compile.mode, "null unless compile.enabled is true")
+    if cfg.compile.enabled not in (True, False, "auto"):
+        _fail("compile.enabled", cfg.compile.enabled, 'true, false or "auto"')
+    if cfg.compile.enabled == "auto":
+        _check_int(cfg, "compile.min_updates", 0)
+    if cfg.compile.mode is not None and cfg.compile.enabled is False:
+        _fail("compile.mode", cfg.compile.mode, "null unless compile.enabled is true or auto")
 
 
 def resolve_device(name: str) -> torch.device:

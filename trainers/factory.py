@@ -29,6 +29,7 @@ import envs
 __all__ = [
     "LOSS_KEYS",
     "batch_split",
+    "compile_enabled",
     "make_actor",
     "make_collector",
     "make_critic",
@@ -166,6 +167,16 @@ def make_optimizer(cfg: DictConfig, loss: SACLoss) -> torch.optim.Optimizer:
     )
 
 
+def compile_enabled(cfg: DictConfig) -> bool:
+    """Whether the gradient step is compiled: ``compile.enabled`` true/false, or ``auto``: when the run's
+    budget takes at least ``compile.min_updates`` gradient steps (compilation then pays for itself)."""
+    enabled = cfg.compile.enabled
+    if enabled == "auto":
+        updates = max(cfg.collector.total_frames - cfg.collector.init_random_frames, 0) * cfg.optim.utd_ratio
+        return updates >= cfg.compile.min_updates
+    return bool(enabled)
+
+
 def make_update(
     cfg: DictConfig,
     loss: SACLoss,
@@ -181,7 +192,7 @@ def make_update(
     ``planner_rows`` (the last rows of every batch are planner data, see :mod:`trainers.planner_data`) and
     ``planner_data.bc_weight > 0`` the actor loss adds that weight times the mean squared distance between the
     policy's mode and the planner's action on those rows (``loss_bc``, logged; 0 without). ``compile.enabled``
-    wraps the step in ``torch.compile``.
+    (see :func:`compile_enabled`) wraps the step in ``torch.compile``.
     """
     bc_weight = float(OmegaConf.select(cfg, "planner_data.bc_weight", default=0.0)) if planner_rows else 0.0
     # the actor's first module maps observations to the pre-tanh location; tanh(loc) is the policy's mode
@@ -202,7 +213,7 @@ def make_update(
         target_updater.step()
         return torch.stack([*(losses[key].detach() for key in LOSS_KEYS[:-1]), bc.detach()])
 
-    return torch.compile(update, mode=cfg.compile.mode) if cfg.compile.enabled else update
+    return torch.compile(update, mode=cfg.compile.mode) if compile_enabled(cfg) else update
 
 
 def make_replay_buffer(cfg: DictConfig, device: torch.device, run_dir: Path | None) -> TensorDictReplayBuffer:

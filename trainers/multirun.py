@@ -56,7 +56,7 @@ def check_batchable(cfgs: Sequence[DictConfig]) -> None:
     ------
     ValueError
         When two runs differ in a key outside :data:`SHARED_KEYS_FREE`, or ask for what the stacked step does
-        not do (``compile.enabled``, ``planner_data.scenes``).
+        not do (``compile.enabled=true``, ``planner_data.scenes``); ``compile.enabled=auto`` is simply off.
     """
     flat = [_flat(OmegaConf.to_container(cfg, resolve=True)) for cfg in cfgs]
     differing = sorted(
@@ -74,8 +74,8 @@ def check_batchable(cfgs: Sequence[DictConfig]) -> None:
         )
     if OmegaConf.select(cfgs[0], "planner_data.scenes", default=0):
         raise ValueError("planner_data.scenes: planner data is not supported with runs_per_process > 1")
-    if cfgs[0].compile.enabled:
-        raise ValueError("compile.enabled: the stacked gradient step is not compiled; set it false")
+    if cfgs[0].compile.enabled is True:
+        raise ValueError("compile.enabled: the stacked gradient step is not compiled; set it false or auto")
 
 
 def _standard_normal(shape, dtype, device) -> torch.Tensor:
