@@ -312,3 +312,25 @@ def test_return_curves_draw_the_planners_r_from_the_test_tables_as_a_reference(t
     for row, metric in enumerate(tp.CURVES):
         if metric != "episode_return":
             assert not [line for line in axes[row, 0].lines if "planner r" in line.get_label()]
+
+
+@pytest.mark.parametrize("mode", ["online", "offline"])
+def test_a_resumed_wandb_run_is_rewound_to_the_checkpoint_online(monkeypatch, tmp_path, mode):
+    """Online, the resumed wandb run restarts at the checkpoint's step (resume_from), so a killed process's
+    later rows are dropped; offline it is continued as it is (resume="allow")."""
+    import trainers.factory as factory
+
+    seen = {}
+
+    class Recorder:
+        def __init__(self, **kwargs):
+            seen.update(kwargs)
+
+    monkeypatch.setattr(factory, "WandbLogger", Recorder)
+    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base=None):
+        cfg = compose("train", overrides=["logger=wandb", f"logger.mode={mode}"])
+    make_logger(cfg, tmp_path, {"id": "abc123"}, step=4000)
+    if mode == "online":
+        assert seen["resume_from"] == "abc123?_step=4000" and seen["resume"] is None and seen["id"] is None
+    else:
+        assert seen["id"] == "abc123" and "resume_from" not in seen

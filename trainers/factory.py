@@ -266,25 +266,35 @@ def make_collector(
     )
 
 
-def make_logger(cfg: DictConfig, run_dir: Path, state: dict | None = None) -> Logger | None:
+def make_logger(cfg: DictConfig, run_dir: Path, state: dict | None = None, step: int = 0) -> Logger | None:
     """The configured TorchRL logger writing under ``run_dir``, or None for ``logger=none``.
 
-    ``state`` is what a checkpoint recorded about the logger; passing it resumes the same wandb run. CSV files
-    are simply appended to (the trainer first drops rows past the checkpoint, see ``checkpoint.truncate_csv``).
+    ``state`` is what a checkpoint recorded about the logger and ``step`` the checkpoint's step. CSV files are
+    simply appended to (the trainer first drops rows past the checkpoint, see ``checkpoint.truncate_csv``). A
+    wandb run is continued, online, by rewinding it to ``step`` (wandb's ``resume_from``), which drops the
+    rows a killed process logged after its last checkpoint; offline runs cannot be rewound and keep them
+    (docs/training.md).
     """
     backend = cfg.logger.backend
     if backend == "none":
         return None
     if backend == "csv":
         return CSVLogger(exp_name="logs", log_dir=str(run_dir))
+    run_id = None if state is None else state.get("id")
+    resume = {}
+    if run_id is not None and cfg.logger.mode == "online":
+        # resume and resume_from are exclusive in wandb.init; TorchRL's default is resume="allow"
+        resume = {"resume": None, "resume_from": f"{run_id}?_step={step}"}
+        run_id = None
     return WandbLogger(
         exp_name=run_dir.name,
         save_dir=str(run_dir),
-        id=None if state is None else state.get("id"),
+        id=run_id,
         project=cfg.logger.project,
         entity=cfg.logger.entity,
         group=cfg.logger.group,
         mode=cfg.logger.mode,
         config=OmegaConf.to_container(cfg, resolve=True),
         log_env_packages=False,
+        **resume,
     )

@@ -144,7 +144,9 @@ class _Run:
                 ckpt.truncate_csv(run_dir / "logs", self.frames)
         # written once the checkpoint is known to fit: resume and evaluate read the config from here
         OmegaConf.save(cfg, run_dir / RUN_CONFIG, resolve=True)
-        self.logger = make_logger(cfg, run_dir, None if state is None else state.get("logger"))
+        self.logger = make_logger(
+            cfg, run_dir, None if state is None else state.get("logger"), step=self.frames
+        )
         print(
             f"hvmp-train: {cfg.dataset.name} / {cfg.mp.name} / {cfg.phase.name} phase, seed {cfg.seed}: "
             f"{'resuming at' if state else 'starting'} step {self.frames} of {cfg.collector.total_frames} "
