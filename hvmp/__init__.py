@@ -20,7 +20,7 @@ from hvmp.basis import NormalizedRBF
 from hvmp.module import ProMPModule
 from hvmp.phase import ExponentialPhase, LinearPhase, Phase, ReLUPhase, SigmoidPhase, make_phase
 from hvmp.promp import ProMP
-from hvmp.protocols import LowerLayer
+from hvmp.protocols import Basis, LowerLayer
 from hvmp.similarity import chi2_quantile, mahalanobis
 from hvmp.vmp import VMP
 
@@ -28,6 +28,7 @@ __version__ = "0.1.0"
 
 __all__ = [
     "VMP",
+    "Basis",
     "ExponentialPhase",
     "LinearPhase",
     "LowerLayer",

@@ -18,6 +18,7 @@ import torch
 from hvmp import _linalg
 from hvmp import _validation as V
 from hvmp.basis import NormalizedRBF
+from hvmp.protocols import Basis
 from hvmp.similarity import mahalanobis
 
 __all__ = ["ProMP"]
@@ -99,8 +100,10 @@ class ProMP:
         downdate: torch.Tensor | None = None,
         prior_factor: tuple[torch.Tensor, float] | None = None,
     ):
-        if not isinstance(basis, NormalizedRBF):
-            raise TypeError(f"basis must be a NormalizedRBF, got {type(basis).__name__}")
+        if not isinstance(basis, Basis):
+            raise TypeError(
+                f"basis must have the hvmp.Basis protocol (n_basis, __call__, derivatives), got {type(basis).__name__}"
+            )
         mean_w = V.as_tensor(mean_w, "mean_w")
         _check_dtype(mean_w.dtype)
         cov_w = V.as_tensor(cov_w, "cov_w", like=mean_w)
@@ -151,6 +154,7 @@ class ProMP:
         width: float | None = None,
         width_factor: float = 0.7,
         margin: float = 0.0,
+        basis: Basis | None = None,
     ) -> ProMP:
         """Learn a ProMP from demonstrations sampled on a uniform phase grid.
 
@@ -172,13 +176,17 @@ class ProMP:
             Diagonal regularizer added to the weight covariance (see above).
         width, width_factor, margin
             Passed to :class:`~hvmp.basis.NormalizedRBF`.
+        basis : Basis, optional
+            Any basis with the :class:`hvmp.Basis` protocol instead of ``NormalizedRBF(n_basis, ...)`` (the
+            four arguments above are then unused).
         """
         demos = _check_demos(demos)
         if not ridge >= 0:
             raise ValueError(f"ridge must be non-negative, got {ridge!r}")
         if not cov_reg >= 0:
             raise ValueError(f"cov_reg must be non-negative, got {cov_reg!r}")
-        basis = NormalizedRBF(n_basis, width=width, width_factor=width_factor, margin=margin)
+        if basis is None:
+            basis = NormalizedRBF(n_basis, width=width, width_factor=width_factor, margin=margin)
         mean_w, cov_w, obs_cov, factor = _fit_weights(demos, basis, ridge, cov_reg)
         return cls(basis, mean_w, cov_w, obs_cov, prior_factor=(factor, cov_reg))
 
@@ -245,6 +253,11 @@ class ProMP:
         ``ProMP.from_state_dict(torch.load(path, weights_only=True))``). Conditioned ones keep their
         posterior factor, so a loaded one decodes and conditions exactly like the original."""
         factor = self._prior_factor
+        if not isinstance(self.basis, NormalizedRBF):
+            raise TypeError(
+                f"state_dict: only NormalizedRBF bases are saved by value; this ProMP has a "
+                f"{type(self.basis).__name__} (save its weights, mean_w and cov_w, and rebuild it)"
+            )
         return {
             "basis": {"n_basis": self.basis.n_basis, "width": self.basis.width, "margin": self.basis.margin},
             "mean_w": self.mean_w,
@@ -641,7 +654,8 @@ class _FastGain:
         # contiguous, or every op below inherits the transposed strides and runs several times slower
         zt = z_via.reshape(-1, v).transpose(0, 1).contiguous()  # [V, B]
         n = zt.shape[-1]
-        self.phi_t = promp.basis.batch_last(zt)  # [K, V, B]
+        batch_last = getattr(promp.basis, "batch_last", None)
+        self.phi_t = batch_last(zt) if batch_last is not None else promp.basis(zt).movedim(-1, 0)  # [K, V, B]
         flat = self.phi_t.reshape(k, v * n)
         # H F for every via point: [V*D, R, B]
         hf = promp._factor_by_dof() @ flat  # [D*R, V*B]

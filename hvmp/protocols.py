@@ -11,7 +11,7 @@ from typing import Protocol, runtime_checkable
 
 import torch
 
-__all__ = ["LowerLayer"]
+__all__ = ["Basis", "LowerLayer"]
 
 
 @runtime_checkable
@@ -51,3 +51,22 @@ class LowerLayer(Protocol):
 
     @property
     def device(self) -> torch.device: ...
+
+
+@runtime_checkable
+class Basis(Protocol):
+    """Basis functions over phase, what :class:`hvmp.ProMP` (and VMP's shape) are linear in.
+
+    :class:`hvmp.NormalizedRBF` is one; any object with these members can replace it
+    (``ProMP.from_demos(demos, basis=mine)``). Optionally ``batch_last(z) -> [n_basis, *S]``, the
+    activations with the basis index first (the conditioning fast path's layout); without it the primitives
+    move the axis themselves.
+    """
+
+    n_basis: int
+
+    def __call__(self, z) -> torch.Tensor:
+        """Activations at phases ``z [*S]``: ``[*S, n_basis]``, differentiable in ``z``."""
+
+    def derivatives(self, z, order: int = 1) -> torch.Tensor:
+        """Phase derivatives ``d^order phi / dz^order`` (order 1 or 2), ``[*S, n_basis]``."""

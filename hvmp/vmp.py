@@ -98,10 +98,12 @@ class VMP:
         width_factor: float = 0.7,
         margin: float = 0.0,
         confidence: float = 0.95,
+        basis=None,
     ) -> VMP:
         """Learn a VMP: ``h`` from the mean start and goal, ``f`` as a ProMP on ``demos - h``.
 
-        Takes the same arguments as :meth:`ProMP.from_demos <hvmp.ProMP.from_demos>`, plus ``confidence``.
+        Takes the same arguments as :meth:`ProMP.from_demos <hvmp.ProMP.from_demos>` (``basis`` included), plus
+        ``confidence``.
         """
         demos = _check_demos(demos)
         start, goal = demos[:, 0].mean(0), demos[:, -1].mean(0)
@@ -117,6 +119,7 @@ class VMP:
             width=width,
             width_factor=width_factor,
             margin=margin,
+            basis=basis,
         )
         return cls(shape, knot_z, knot_y, confidence=confidence)
 

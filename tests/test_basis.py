@@ -5,6 +5,7 @@ import math
 import pytest
 import torch
 
+import hvmp
 from hvmp import NormalizedRBF
 
 F64 = torch.float64
@@ -88,3 +89,51 @@ def test_one_basis_function_is_constant():
     basis = NormalizedRBF(1)
     assert math.isfinite(basis.width)
     torch.testing.assert_close(basis(torch.rand(7, dtype=F64)), torch.ones(7, 1, dtype=F64), atol=0, rtol=0)
+
+
+class Bernstein:
+    """Bernstein polynomials of degree K - 1 on [0, 1]: a basis with the hvmp.Basis protocol, not an RBF."""
+
+    def __init__(self, n_basis: int):
+        self.n_basis = n_basis
+
+    def _at(self, z, degree):
+        z = torch.as_tensor(z).unsqueeze(-1)
+        i = torch.arange(degree + 1, dtype=z.dtype, device=z.device)
+        coeff = torch.exp(
+            torch.lgamma(torch.tensor(degree + 1.0)) - torch.lgamma(i + 1) - torch.lgamma(degree - i + 1)
+        )
+        return coeff * z**i * (1 - z) ** (degree - i)
+
+    def __call__(self, z):
+        return self._at(z, self.n_basis - 1)
+
+    def derivatives(self, z, order=1):
+        n = self.n_basis - 1
+        lower = self._at(z, n - 1)
+        pad = torch.zeros_like(lower[..., :1])
+        first = n * (torch.cat([pad, lower], -1) - torch.cat([lower, pad], -1))
+        if order == 1:
+            return first
+        raise NotImplementedError
+
+
+@pytest.mark.parametrize("cls", [hvmp.ProMP, hvmp.VMP], ids=["ProMP", "VMP"])
+def test_primitives_learn_and_condition_on_any_basis_with_the_protocol(demos, cls):
+    basis = Bernstein(20)
+    assert isinstance(basis, hvmp.Basis)
+    mp = cls.from_demos(demos, basis=basis)
+    z = torch.linspace(0, 1, 50, dtype=torch.float64)
+    fit = mp.mean(torch.linspace(0, 1, demos.positions.shape[1], dtype=torch.float64)) - demos.positions.mean(
+        0
+    )
+    assert fit.abs().max() < 0.1  # degree 19 polynomials round the corner of the mean l-shape a little
+    z_via = torch.tensor([0.3, 0.8], dtype=torch.float64)
+    y_via = mp.mean(z_via) + 0.2
+    torch.testing.assert_close(mp.condition(z_via, y_via).mean(z_via), y_via, atol=1e-6, rtol=0)
+    assert mp.cov(z).shape == (50, 2, 2)
+
+
+def test_a_basis_without_the_protocol_is_refused(demos):
+    with pytest.raises(TypeError, match=r"hvmp\.Basis protocol"):
+        hvmp.ProMP(object(), torch.zeros(2, 3), torch.eye(6))
