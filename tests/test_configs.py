@@ -12,7 +12,7 @@ from omegaconf import OmegaConf
 from trainers.config import CONFIG_DIR, validate_config
 
 GROUPS = {
-    "mp": ["promp", "vmp"],
+    "mp": ["promp", "vmp", "prodmp"],
     "phase": ["linear", "relu", "sigmoid", "exp"],
     "dataset": ["lshape", "angle", "sine", "bendedline"],
     "logger": ["csv", "wandb", "none"],
@@ -172,7 +172,9 @@ def test_quality_preset_changes_only_its_documented_levers():
 def test_compile_auto_compiles_the_budgets_that_pay_for_it():
     from trainers.factory import compile_enabled
 
-    assert not compile_enabled(_compose("preset=quality"))  # 20k steps: compiling would cost more than it saves
+    assert not compile_enabled(
+        _compose("preset=quality")
+    )  # 20k steps: compiling would cost more than it saves
     assert compile_enabled(_compose("experiment=table4_3_angle"))  # the thesis's 500k steps
     assert not compile_enabled(_compose("experiment=table4_3_angle", "compile.enabled=false"))
     assert compile_enabled(_compose("compile.enabled=true"))

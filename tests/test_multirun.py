@@ -54,8 +54,10 @@ def test_stacked_step_equals_each_runs_own_step(monkeypatch):
         assert mine.keys() == theirs.keys()
         for key in theirs:
             torch.testing.assert_close(mine[key], theirs[key], atol=1e-5, rtol=1e-5, msg=key)
-        # the actor the run's collector acts with reads the stacked parameters
-        for name, value in actors[k].state_dict().items():
+        # the actor the run's collector acts with reads the stacked parameters, and saves them
+        actor_state = actors[k].state_dict()
+        assert actor_state.keys() == single.actor_network_params.flatten_keys().keys()
+        for name, value in actor_state.items():
             torch.testing.assert_close(value, single.actor_network_params.flatten_keys()[name])
 
 
@@ -113,7 +115,10 @@ def test_batched_launcher_trains_a_sweep_in_groups(tmp_path: Path, tiny_preset):
     runs = sorted(path.parent for path in sweep.rglob(ckpt.CHECKPOINT))
     assert len(runs) == 4
     for run in runs:
-        assert (run / "test.csv").is_file() and ckpt.load_checkpoint(run / ckpt.CHECKPOINT)["tested"]
+        state = ckpt.load_checkpoint(run / ckpt.CHECKPOINT)
+        assert (run / "test.csv").is_file() and state["tested"]
+        # every run's checkpoint holds its actor (the first run's once lost it to the vmapped loss)
+        assert len(state["actor"]) == len(state["collector"]["policy_state_dict"]) > 0
 
 
 def test_batched_launcher_refuses_runs_that_differ_before_training(tmp_path: Path, tiny_preset):  # noqa: F811
@@ -129,3 +134,17 @@ def test_batched_launcher_refuses_runs_that_differ_before_training(tmp_path: Pat
     assert done.returncode != 0
     assert "these differ: optim.lr" in done.stderr
     assert not list(sweep.rglob(ckpt.CHECKPOINT))
+
+
+def test_a_sweep_is_continued_in_one_process(tmp_path: Path, tiny_preset):  # noqa: F811
+    """``resume=<sweep dir> hydra/launcher=batched``: the sweep's runs continue together to a larger budget."""
+    sweep = tmp_path / "sweep"
+    first = cli(
+        "-m", "preset=tiny", tiny_preset, "hydra/launcher=batched", "seed=0,1", f"hydra.sweep.dir={sweep}"
+    )
+    assert first.returncode == 0, first.stderr[-3000:]
+    more = cli(f"resume={sweep}", "hydra/launcher=batched", "collector.total_frames=80")
+    assert more.returncode == 0, more.stderr[-3000:]
+    runs = sorted(path.parent for path in sweep.rglob(ckpt.CHECKPOINT))
+    assert len(runs) == 2
+    assert all(ckpt.load_checkpoint(run / ckpt.CHECKPOINT)["frames"] == 80 for run in runs)

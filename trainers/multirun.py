@@ -15,6 +15,7 @@ and ``trainers.plot`` treat the run as any other.
 from __future__ import annotations
 
 import contextlib
+import copy
 from collections.abc import Iterator, Sequence
 
 import torch
@@ -114,6 +115,10 @@ class StackedSAC:
         if len(losses) != len(actors) or len(losses) < 2:
             raise ValueError(f"losses and actors: K >= 2 of each, got {len(losses)} and {len(actors)}")
         self.losses, self.tau = list(losses), tau
+        # the module the vmapped loss runs in: a copy, because swapping batched parameters in and out of a
+        # run's own loss would also swap them in and out of its actor (they share the module) and leave that
+        # actor's parameters unregistered (an empty state_dict in its checkpoint)
+        base = copy.deepcopy(losses[0])
         self.params = TensorDict.from_modules(*losses, as_module=True)  # [K, ...] leaf parameters
         for k, (loss, actor) in enumerate(zip(losses, actors)):
             # views: the optimizer's in-place steps on the stack are what run k's loss and actor read
@@ -127,7 +132,6 @@ class StackedSAC:
         self.optimizer = group_optimizers(*(torch.optim.Adam(g, lr=lr, fused=True) for g in self._groups))
         self._online = self.params["qvalue_network_params"]
         self._target = self.params["target_qvalue_network_params"]
-        base = losses[0]
 
         def total_loss(params: TensorDictBase, batch: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
             with params.to_module(base):

@@ -341,15 +341,16 @@ def _evaluate(cfg: DictConfig, eval_env, actor) -> dict[str, float]:
     return episode_metrics("eval", episodes)
 
 
-def _resume_config(cfg: DictConfig, run_dir: Path) -> DictConfig:
+def _resume_config(cfg: DictConfig, run_dir: Path, overrides: list[str] | None = None) -> DictConfig:
     """The config saved in ``run_dir``, with the plain-value overrides of this command applied.
 
     A resumed run keeps its cell (dataset, MP, phase, seed, networks, ...); only leaf values such as
-    ``collector.total_frames`` may change, config groups may not.
+    ``collector.total_frames`` may change, config groups may not. ``overrides`` default to hydra's task
+    overrides of this command.
     """
     saved = load_run_config(run_dir)
     absent = object()
-    for item in HydraConfig.get().overrides.task:
+    for item in HydraConfig.get().overrides.task if overrides is None else overrides:
         key = item.split("=", 1)[0]
         if key == "resume":
             continue
@@ -400,12 +401,32 @@ def unfinished_runs(sweep_dir: Path, budget: int | None = None) -> list[Path]:
     return runs
 
 
+#: ``resume=<sweep dir>`` with one of these continues the unfinished runs together, K per process
+_BATCHED = ("hydra/launcher=batched", "hydra.launcher.runs_per_process=")
+
+
 def _resume_sweep(sweep_dir: Path, overrides: list[str]) -> None:
     """``resume=<sweep dir>``: continue every unfinished run below it, one after the other, each with
-    ``resume=<run dir>`` and this command's other overrides."""
+    ``resume=<run dir>`` and this command's other overrides; with ``hydra/launcher=batched`` (and optionally
+    ``hydra.launcher.runs_per_process=K``, default 12) K at a time in this process, one vmapped step."""
     budgets = [arg.partition("=")[2] for arg in overrides if arg.startswith("collector.total_frames=")]
     runs = unfinished_runs(sweep_dir, int(budgets[-1].replace("_", "")) if budgets else None)
     print(f"hvmp-train: {sweep_dir} is a sweep: continuing its {len(runs)} unfinished run(s)")
+    batched = [arg for arg in overrides if arg.startswith(_BATCHED)]
+    if batched:
+        per_process = [int(arg.partition("=")[2]) for arg in batched if arg.startswith(_BATCHED[1])]
+        k = per_process[-1] if per_process else 12
+        if k < 1:
+            raise SystemExit(f"hydra.launcher.runs_per_process: a positive integer, got {k}")
+        plain = [arg for arg in overrides if not arg.startswith(_BATCHED)]
+        jobs = []
+        for run in runs:
+            cfg = _resume_config(None, run, plain)
+            validate_config(cfg)
+            jobs.append((cfg, run))
+        for start in range(0, len(jobs), k):
+            train_many(jobs[start : start + k])
+        return
     for run in runs:
         command = [sys.executable, "-m", "trainers.train", *quote_paths([f"resume={run}", *overrides])]
         if subprocess.run(command).returncode:
