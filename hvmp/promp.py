@@ -218,7 +218,9 @@ class ProMP:
     def downdate(self) -> torch.Tensor | None:
         """The posterior factor ``W`` [*B, n_dof * K, M] with ``cov_w = prior_cov_w - W W^T`` (None: prior)."""
         if isinstance(self._downdate, _Pending):
-            self._downdate = self._downdate.resolve()
+            # resolved (and cached) by the pending conditioning itself, which stays the record that sample()
+            # replays: overwriting it here would silently make samples non-reparameterized
+            return self._downdate.resolve()
         return self._downdate
 
     @property
@@ -778,10 +780,11 @@ class _Pending:
     cross-covariance against all weights nor the triangular solve.
     """
 
-    __slots__ = ("chol", "cov_via", "gain", "old")
+    __slots__ = ("_resolved", "chol", "cov_via", "gain", "old")
 
     def __init__(self, old, gain: _Gain, chol, cov_via=None):
         self.old, self.gain, self.chol, self.cov_via = old, gain, chol, cov_via
+        self._resolved: torch.Tensor | None = None
 
     def correct(self, dev: torch.Tensor, draws: tuple[int, ...], generator) -> torch.Tensor:
         """Matheron's update of weight deviations ``dev [n, *B, DK, 1]`` drawn from the covariance before this
@@ -794,7 +797,9 @@ class _Pending:
         noise = _via_noise(gain.s, self.cov_via, n_via, d)
         eps = torch.randn(*draws, noise.shape[-1], 1, dtype=dev.dtype, device=dev.device, generator=generator)
         h_dev = ProMP._decode(phi, dev.reshape(*dev.shape[:-2], d, k))  # [n, *B, V, D]
-        innovation = h_dev.reshape(*h_dev.shape[:-2], n_via * d, 1) + torch.linalg.cholesky(noise) @ eps
+        # jittered: a semi-definite cov_via (a via point exact along one direction) plus the small solve jitter
+        # need not factor in float32
+        innovation = h_dev.reshape(*h_dev.shape[:-2], n_via * d, 1) + _linalg.jittered_cholesky(noise) @ eps
         c = _linalg.cholesky_solve(innovation, chol)  # [n, *B, V*D, 1]
         return dev - (gain.ut() * c).sum(-2).unsqueeze(-1)
 
@@ -806,13 +811,16 @@ class _Pending:
         return torch.Size([*torch.broadcast_shapes(s.shape[:-2], self.chol.shape[:-2]), n, m])
 
     def resolve(self) -> torch.Tensor:
-        old = self.old.resolve() if isinstance(self.old, _Pending) else self.old
-        w_new = torch.linalg.solve_triangular(self.chol, self.gain.ut(), upper=False).transpose(-1, -2)
-        if old is None:
-            return w_new
-        batch = torch.broadcast_shapes(w_new.shape[:-2], old.shape[:-2])
-        old = old.expand(*batch, *old.shape[-2:])
-        return torch.cat([old, w_new.expand(*batch, *w_new.shape[-2:])], dim=-1)
+        if self._resolved is None:
+            old = self.old.resolve() if isinstance(self.old, _Pending) else self.old
+            w_new = torch.linalg.solve_triangular(self.chol, self.gain.ut(), upper=False).transpose(-1, -2)
+            if old is None:
+                self._resolved = w_new
+            else:
+                batch = torch.broadcast_shapes(w_new.shape[:-2], old.shape[:-2])
+                old = old.expand(*batch, *old.shape[-2:])
+                self._resolved = torch.cat([old, w_new.expand(*batch, *w_new.shape[-2:])], dim=-1)
+        return self._resolved
 
 
 def _fit_weights(demos: torch.Tensor, basis: NormalizedRBF, ridge: float, cov_reg: float):

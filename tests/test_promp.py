@@ -127,6 +127,30 @@ def test_conditioned_samples_have_the_conditioned_moments(promp, noisy):
         )
 
 
+def test_sampling_replays_every_conditioning_whatever_was_computed_before(promp):
+    """A chained conditioning, or a covariance read before sampling, must not drop the record that sampling
+    replays: the same generator gives the same, reparameterized samples either way (1e-12)."""
+    gen = torch.Generator().manual_seed(5)
+    z_via = torch.tensor([0.3, 0.7], dtype=F64)
+    y_via = offsets(promp, z_via, 1.0, gen)
+
+    def chained():
+        return promp.condition(z_via[:1], y_via[:1]).condition(z_via[1:], y_via[1:])
+
+    untouched = chained().sample(4, Z, generator=torch.Generator().manual_seed(6))
+    touched = chained()
+    touched.cov(Z)  # resolves the covariance downdate
+    torch.testing.assert_close(
+        touched.sample(4, Z, generator=torch.Generator().manual_seed(6)), untouched, atol=1e-12, rtol=0
+    )
+
+
+def test_sampling_accepts_semidefinite_via_noise(promp):
+    cov_via = torch.tensor([[1.0, 1.0], [1.0, 1.0]]).expand(1, 2, 2)  # exact along one direction
+    model = promp.to(dtype=torch.float32).condition(torch.tensor([0.5]), torch.zeros(1, 2), cov_via)
+    assert torch.isfinite(model.sample(3, torch.linspace(0, 1, 5))).all()
+
+
 def test_samples_pass_through_exact_via_points(promp):
     gen = torch.Generator().manual_seed(2)
     z_via = separated_vias((4,), gen)  # [4, 2]
