@@ -871,7 +871,11 @@ _LOWER_LAYER_MEMBERS = (
 )
 
 #: lower layers by config name -> (class, label in tables and figures)
-LOWER_LAYERS: dict[str, tuple[type, str]] = {"promp": (hvmp.ProMP, "ProMP"), "vmp": (hvmp.VMP, "VMP")}
+LOWER_LAYERS: dict[str, tuple[type, str]] = {
+    "promp": (hvmp.ProMP, "ProMP"),
+    "vmp": (hvmp.VMP, "VMP"),
+    "prodmp": (hvmp.ProDMP, "ProDMP"),
+}
 
 
 def register_lower_layer(name: str, cls: type, label: str | None = None) -> None:
@@ -918,7 +922,7 @@ def make_env(
     dataset : str or Demonstrations
         ``"lshape"``, ``"angle"``, ``"sine"``, ``"bendedline"`` or any LASA shape name (loaded and standardized to
         canonical space); or your own demonstrations, used as given.
-    mp : {"promp", "vmp"}, a name given to :func:`register_lower_layer`, or an hvmp.LowerLayer
+    mp : {"promp", "vmp", "prodmp"}, a name given to :func:`register_lower_layer`, or an hvmp.LowerLayer
         The lower layer, learned from ``dataset`` with ``n_basis`` basis functions per dof, or your own
         primitive (then it must live in the space of ``dataset``).
     phase : {"linear", "relu", "sigmoid", "exp"} or Phase

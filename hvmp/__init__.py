@@ -19,6 +19,7 @@ from hvmp._validation import validation
 from hvmp.basis import NormalizedRBF
 from hvmp.module import ProMPModule
 from hvmp.phase import ExponentialPhase, LinearPhase, Phase, ReLUPhase, SigmoidPhase, make_phase
+from hvmp.prodmp import ProDMP, ProDMPBasis
 from hvmp.promp import ProMP
 from hvmp.protocols import Basis, LowerLayer
 from hvmp.similarity import chi2_quantile, mahalanobis
@@ -34,6 +35,8 @@ __all__ = [
     "LowerLayer",
     "NormalizedRBF",
     "Phase",
+    "ProDMP",
+    "ProDMPBasis",
     "ProMP",
     "ProMPModule",
     "ReLUPhase",

@@ -1,0 +1,446 @@
+"""Probabilistic Dynamic Movement Primitives (Li, Celik, Otto, Neumann, RA-L 2023), batched and differentiable.
+
+A DMP ``tau^2 y'' = alpha (beta (g - y) - tau y') + f(t)``, critically damped (``beta = alpha / 4``), is linear in
+its forcing weights ``w`` and its goal ``g``. Variation of parameters solves it in closed form,
+
+``y(z) = sum_i w_i Phi_i(z) + g G(z) + y0 (y1 + k y2)(z) + dy0 y2(z)``,
+
+with the homogeneous solutions ``y1 = exp(-k t)``, ``y2 = t exp(-k t)`` (``k = alpha / (2 tau)``), the goal basis
+``G = 1 - y1 - k y2`` and one particular solution ``Phi_i`` per forcing basis function (``Phi_i(0) = Phi_i'(0) =
+0``). A ProDMP is a Gaussian over ``[w; g]``: a :class:`~hvmp.ProMP` over :class:`ProDMPBasis` (the ``shape``)
+plus the deterministic initial-state term, wrapped the way :class:`~hvmp.VMP` wraps its elementary trajectory.
+Being linear in its weights, it conditions on via points exactly like a ProMP.
+
+Phase is normalized time, ``t = z tau`` with ``tau = 1``; velocities (``dy0``) are per unit phase.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+from hvmp import _validation as V
+from hvmp.promp import ProMP, _check_demos
+from hvmp.similarity import mahalanobis
+
+__all__ = ["ProDMP", "ProDMPBasis"]
+
+
+class ProDMPBasis:
+    """The position basis of a ProDMP over phase z in [0, 1]: ``[Phi_1, ..., Phi_K, G]``.
+
+    The forcing basis is mp-pytorch's (``ProDMPBasisGenerator``): ``f_i(t) = x psi_i(x) / sum_j psi_j(x)`` with
+    the canonical phase ``x = exp(-alpha_phase t)``, Gaussians ``psi_i(x) = exp(-h_i (x - c_i)^2 / 2)`` centred at
+    ``c_i = x(i / (K - 1))`` and ``h_i = bandwidth_factor / (c_{i+1} - c_i)^2`` (``c_K`` one spacing beyond
+    the last). ``Phi_i = y2 p2_i - y1 p1_i`` with ``p1_i = int_0^t s e^{ks} f_i ds``, ``p2_i = int_0^t e^{ks}
+    f_i ds``, integrated once (cumulative trapezoid in float64) on ``n_grid`` phases and interpolated linearly.
+
+    Each ``Phi_i`` is divided by its maximum over [0, 1] (mp-pytorch's ``auto_scale_basis``): unscaled they peak
+    near ``1 / k^2 ~ 0.006``, so ``ProMP.from_demos``'s ``ridge`` and ``cov_reg``, meant for a basis of order
+    one, would over-regularize the fit and leave almost no prior variance outside the demonstrations' span. The
+    goal column is not scaled: its weight is the goal itself.
+
+    Parameters
+    ----------
+    n_forcing : int
+        Forcing basis functions K (at least 2); ``n_basis = K + 1`` counts the goal.
+    alpha : float
+        DMP stiffness ``alpha`` (``beta = alpha / 4``).
+    alpha_phase : float
+        Decay of the canonical phase ``x``.
+    bandwidth_factor : float
+        Overlap of neighbouring Gaussians (see above).
+    n_grid : int
+        Phases the particular solutions are integrated on.
+    """
+
+    def __init__(
+        self,
+        n_forcing: int = 20,
+        alpha: float = 25.0,
+        alpha_phase: float = 3.0,
+        bandwidth_factor: float = 3.0,
+        n_grid: int = 2001,
+    ):
+        if not isinstance(n_forcing, int) or isinstance(n_forcing, bool) or n_forcing < 2:
+            raise ValueError(f"n_forcing must be an integer >= 2, got {n_forcing!r}")
+        for name, value in (
+            ("alpha", alpha),
+            ("alpha_phase", alpha_phase),
+            ("bandwidth_factor", bandwidth_factor),
+        ):
+            if not (value > 0 and math.isfinite(value)):
+                raise ValueError(f"{name} must be positive and finite, got {value!r}")
+        if not isinstance(n_grid, int) or n_grid < 2:
+            raise ValueError(f"n_grid must be an integer >= 2, got {n_grid!r}")
+        self.n_forcing = n_forcing
+        self.n_basis = n_forcing + 1
+        self.alpha, self.alpha_phase = float(alpha), float(alpha_phase)
+        self.bandwidth_factor, self.n_grid = float(bandwidth_factor), n_grid
+        self.k = 0.5 * self.alpha
+        c = [math.exp(-self.alpha_phase * i / (n_forcing - 1)) for i in range(n_forcing + 1)]
+        self.centers = c[:-1]
+        self.bandwidths = [self.bandwidth_factor / (c[i + 1] - c[i]) ** 2 for i in range(n_forcing)]
+        self._tables: dict[tuple[torch.dtype, torch.device], torch.Tensor] = {}
+        self._scales: dict[tuple[torch.dtype, torch.device], torch.Tensor] = {}
+        self._table64, self._scale64 = self._integrate()
+
+    def _unscaled_forcing(self, z: torch.Tensor) -> torch.Tensor:
+        """``f_i(z)`` [*S, K] before the column scaling."""
+        centers = torch.tensor(self.centers, dtype=z.dtype, device=z.device)
+        bandwidths = torch.tensor(self.bandwidths, dtype=z.dtype, device=z.device)
+        x = torch.exp(-self.alpha_phase * z).unsqueeze(-1)  # [*S, 1]
+        psi = torch.exp(-0.5 * bandwidths * (x - centers).square())
+        return x * psi / psi.sum(-1, keepdim=True)
+
+    def _integrate(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """The interpolation table [n_grid, 2K] (``a = e^{-kt} p2``, then ``b = e^{-kt} p1``, both scaled) and
+        the column scales [K], in float64 on the CPU.
+
+        The table holds ``e^{-kt} p`` rather than ``p``: bounded (at most ``1 / k`` per unit of forcing) where
+        ``p`` grows like ``e^{kt}``, so float32 copies keep their precision; ``Phi = t a - b``.
+        """
+        t = torch.linspace(0.0, 1.0, self.n_grid, dtype=torch.float64)
+        f = self._unscaled_forcing(t)  # [T, K]
+        grow = torch.exp(self.k * t)[:, None]
+        zero = torch.zeros(1, self.n_forcing, dtype=torch.float64)
+        p1 = torch.cat([zero, torch.cumulative_trapezoid(t[:, None] * grow * f, t, dim=0)])
+        p2 = torch.cat([zero, torch.cumulative_trapezoid(grow * f, t, dim=0)])
+        a, b = p2 / grow, p1 / grow
+        scale = 1.0 / (t[:, None] * a - b).amax(0)  # [K]
+        return torch.cat([a * scale, b * scale], -1), scale
+
+    def _table(self, like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        key = (like.dtype, like.device)
+        if key not in self._tables:
+            self._tables[key] = self._table64.to(dtype=like.dtype, device=like.device)
+            self._scales[key] = self._scale64.to(dtype=like.dtype, device=like.device)
+        return self._tables[key], self._scales[key]
+
+    def scale(self, like: torch.Tensor) -> torch.Tensor:
+        """The column scales ``s_i = 1 / max Phi_i`` [K] (unscaled ``Phi_i`` times ``s_i`` is column ``i``)."""
+        return self._table(like)[1]
+
+    def forcing(self, z) -> torch.Tensor:
+        """What a unit weight on column ``i`` adds to the DMP's right-hand side, ``s_i f_i(z)``: [*S, K]."""
+        z = V.as_tensor(z, "z")
+        return self._unscaled_forcing(z) * self.scale(z)
+
+    def _interp(self, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``a(z)``, ``b(z)`` [*S, K], linear in ``z`` between grid phases (so differentiable in it)."""
+        table, _ = self._table(z)
+        u = z.clamp(0.0, 1.0) * (self.n_grid - 1)
+        i0 = u.detach().floor().clamp_max(self.n_grid - 2).long()
+        frac = (u - i0).unsqueeze(-1)
+        lo = table[i0]
+        v = lo + frac * (table[i0 + 1] - lo)  # [*S, 2K]
+        return v[..., : self.n_forcing], v[..., self.n_forcing :]
+
+    def __call__(self, z) -> torch.Tensor:
+        """Basis activations.
+
+        Parameters
+        ----------
+        z : tensor, shape (*S,)
+            Phases in [0, 1].
+
+        Returns
+        -------
+        phi : tensor, shape (*S, K + 1)
+            ``[Phi_1, ..., Phi_K, G]``; all zero at ``z = 0``.
+        """
+        z = V.as_tensor(z, "z")
+        a, b = self._interp(z)
+        y1 = torch.exp(-self.k * z)
+        goal = 1.0 - (1.0 + self.k * z) * y1
+        return torch.cat([z.unsqueeze(-1) * a - b, goal.unsqueeze(-1)], -1)
+
+    def derivatives(self, z, order: int = 1) -> torch.Tensor:
+        """Phase derivatives ``d^order phi / dz^order`` (order 1 or 2), shape (*S, K + 1).
+
+        From ``Phi = y2 p2 - y1 p1`` and ``p1' = t p2'``: ``Phi' = y2' p2 - y1' p1`` and ``Phi'' = y2'' p2 - y1''
+        p1 + f``, with ``p1``, ``p2`` interpolated as in ``__call__`` and everything else exact; ``G' = k^2 y2``.
+        """
+        if order not in (1, 2):
+            raise ValueError(f"order must be 1 or 2, got {order!r}")
+        z = V.as_tensor(z, "z")
+        k = self.k
+        a, b = self._interp(z)
+        y1 = torch.exp(-k * z)
+        zk = k * z
+        if order == 1:
+            phi = (1.0 - zk).unsqueeze(-1) * a + k * b
+            goal = k * zk * y1
+        else:
+            phi = (k * (zk - 2.0)).unsqueeze(-1) * a - k * k * b + self.forcing(z)
+            goal = k * k * (1.0 - zk) * y1
+        return torch.cat([phi, goal.unsqueeze(-1)], -1)
+
+    def initial(self, z, order: int = 0) -> torch.Tensor:
+        """The initial-state functions ``[y1 + k y2, y2]`` (multiplying ``y0`` and ``dy0``) or their
+        ``order``-th phase derivative (0, 1 or 2), shape (*S, 2)."""
+        if order not in (0, 1, 2):
+            raise ValueError(f"order must be 0, 1 or 2, got {order!r}")
+        z = V.as_tensor(z, "z")
+        k, zk = self.k, self.k * z
+        y1 = torch.exp(-zk)
+        if order == 0:
+            pair = ((1.0 + zk) * y1, z * y1)
+        elif order == 1:
+            pair = (-k * zk * y1, (1.0 - zk) * y1)
+        else:
+            pair = (-k * k * (1.0 - zk) * y1, k * (zk - 2.0) * y1)
+        return torch.stack(pair, -1)
+
+    def offset(self, z, y0, dy0, order: int = 0) -> torch.Tensor:
+        """The initial-state term ``y0 (y1 + k y2)(z) + dy0 y2(z)`` or its ``order``-th phase derivative.
+
+        Parameters
+        ----------
+        z : tensor, shape (*Bz, n_z)
+        y0, dy0 : tensor, shape (*B, n_dof)
+            Initial position and velocity (per unit phase); ``B`` broadcasts with ``Bz``.
+        order : {0, 1, 2}
+
+        Returns
+        -------
+        offset : tensor, shape (*B', n_z, n_dof)
+        """
+        c = self.initial(z, order).unsqueeze(-1)  # [*Bz, n_z, 2, 1]
+        return c[..., 0, :] * y0.unsqueeze(-2) + c[..., 1, :] * dy0.unsqueeze(-2)
+
+    def _key(self) -> tuple:
+        return (self.n_forcing, self.alpha, self.alpha_phase, self.bandwidth_factor, self.n_grid)
+
+    def __eq__(self, other) -> bool:
+        return isinstance(other, ProDMPBasis) and self._key() == other._key()
+
+    def __hash__(self) -> int:
+        return hash(self._key())
+
+    def __repr__(self) -> str:
+        return (
+            f"ProDMPBasis(n_forcing={self.n_forcing}, alpha={self.alpha:g}, alpha_phase={self.alpha_phase:g}, "
+            f"bandwidth_factor={self.bandwidth_factor:g})"
+        )
+
+
+class ProDMP:
+    """A (batch of) ProDMP(s): ``y(z) = Phi(z) [w; g] + y0 (y1 + k y2)(z) + dy0 y2(z)``.
+
+    Parameters
+    ----------
+    shape : ProMP
+        The Gaussian over the weights and goal, on a :class:`ProDMPBasis`: ``mean_w [*B, n_dof, K + 1]`` (the
+        goal last).
+    y0 : tensor, shape (*B, n_dof)
+        Initial position (at z = 0).
+    dy0 : tensor, shape (*B, n_dof)
+        Initial velocity, per unit phase.
+
+    Examples
+    --------
+    >>> import torch
+    >>> from hvmp import ProDMP
+    >>> from hvmp.data import load_lasa
+    >>> prodmp = ProDMP.from_demos(load_lasa("Angle").standardize(), n_basis=20)
+    >>> cond = prodmp.condition(torch.tensor([[0.5]]), torch.zeros(1, 1, 2))
+    >>> cond.mean(torch.linspace(0, 1, 200)).shape
+    torch.Size([1, 200, 2])
+    """
+
+    def __init__(self, shape: ProMP, y0, dy0):
+        if not isinstance(shape, ProMP):
+            raise TypeError(f"shape must be a ProMP, got {type(shape).__name__}")
+        if not isinstance(shape.basis, ProDMPBasis):
+            raise TypeError(
+                f"shape must be a ProMP on a ProDMPBasis, got one on {type(shape.basis).__name__}"
+            )
+        d = shape.n_dof
+        y0 = V.as_tensor(y0, "y0", like=shape.mean_w)
+        dy0 = V.as_tensor(dy0, "dy0", like=shape.mean_w)
+        for name, value in (("y0", y0), ("dy0", dy0)):
+            if value.dim() < 1 or value.shape[-1] != d:
+                raise ValueError(f"{name} must have shape [*B, {d}] (n_dof = {d}), got {tuple(value.shape)}")
+            V.check_finite(value, name)
+        try:
+            torch.broadcast_shapes(shape.batch_shape, y0.shape[:-1], dy0.shape[:-1])
+        except RuntimeError:
+            raise ValueError(
+                f"y0 {tuple(y0.shape)}, dy0 {tuple(dy0.shape)} and the shape's batch shape "
+                f"{tuple(shape.batch_shape)} do not broadcast"
+            ) from None
+        self.shape = shape
+        self.y0 = y0
+        self.dy0 = dy0
+
+    # -- construction --------------------------------------------------------------------------------
+    @classmethod
+    def from_demos(
+        cls,
+        demos,
+        n_basis: int = 20,
+        ridge: float = 1e-6,
+        cov_reg: float = 1e-4,
+        alpha: float = 25.0,
+        alpha_phase: float = 3.0,
+        bandwidth_factor: float = 3.0,
+    ) -> ProDMP:
+        """Learn a ProDMP from demonstrations sampled on a uniform phase grid.
+
+        Each demonstration keeps its own initial state (``y0 = demo[0]``, ``dy0`` the first forward difference
+        per unit phase); its weights and goal are ridge-regressed on ``demo - offset`` by
+        :meth:`ProMP.from_demos <hvmp.ProMP.from_demos>` (``ridge``, ``cov_reg`` as there). The nominal
+        initial state is the demonstrations' mean; the initial state is deterministic, so the spread of the
+        demonstrations' starts is not part of :meth:`cov` (it is zero at z = 0 but for ``obs_cov``).
+
+        Parameters
+        ----------
+        demos : tensor, shape (n_demos, n_steps, n_dof), or Demonstrations
+        n_basis : int
+            Forcing basis functions per DoF (the goal comes on top).
+        alpha, alpha_phase, bandwidth_factor
+            Passed to :class:`ProDMPBasis`.
+        """
+        demos = _check_demos(demos)
+        n_steps = demos.shape[1]
+        if n_steps < 2:
+            raise ValueError(f"demos need at least 2 steps for the initial velocity, got {n_steps}")
+        basis = ProDMPBasis(n_basis, alpha=alpha, alpha_phase=alpha_phase, bandwidth_factor=bandwidth_factor)
+        z = torch.linspace(0.0, 1.0, n_steps, dtype=demos.dtype, device=demos.device)
+        y0 = demos[:, 0]  # [N, D]
+        dy0 = (demos[:, 1] - demos[:, 0]) * (n_steps - 1)
+        residual = demos - basis.offset(z, y0, dy0)  # [N, T, D]
+        shape = ProMP.from_demos(residual, ridge=ridge, cov_reg=cov_reg, basis=basis)
+        return cls(shape, y0.mean(0), dy0.mean(0))
+
+    # -- properties ----------------------------------------------------------------------------------
+    @property
+    def basis(self) -> ProDMPBasis:
+        return self.shape.basis
+
+    @property
+    def n_dof(self) -> int:
+        return self.shape.n_dof
+
+    @property
+    def batch_shape(self) -> torch.Size:
+        return torch.broadcast_shapes(self.shape.batch_shape, self.y0.shape[:-1], self.dy0.shape[:-1])
+
+    @property
+    def dtype(self) -> torch.dtype:
+        return self.shape.dtype
+
+    @property
+    def device(self) -> torch.device:
+        return self.shape.device
+
+    def to(self, device=None, dtype=None) -> ProDMP:
+        """A copy on another device and/or in another floating dtype."""
+        return type(self)(
+            self.shape.to(device, dtype),
+            self.y0.to(device=device, dtype=dtype),
+            self.dy0.to(device=device, dtype=dtype),
+        )
+
+    # -- decoding ------------------------------------------------------------------------------------
+    def offset(self, z) -> torch.Tensor:
+        """The initial-state term at phases ``z [*Bz, n_z]``: [*B, n_z, n_dof]."""
+        return self.basis.offset(self.shape._phases(z), self.y0, self.dy0)
+
+    def mean(self, z) -> torch.Tensor:
+        """Mean trajectory at phases ``z``.
+
+        Parameters
+        ----------
+        z : tensor, shape (*Bz, n_z)
+            Phases in [0, 1]; ``Bz`` broadcasts with the batch shape.
+
+        Returns
+        -------
+        mean : tensor, shape (*B, n_z, n_dof)
+        """
+        z = self.shape._phases(z)
+        return self.basis.offset(z, self.y0, self.dy0) + ProMP._decode(self.basis(z), self.shape.mean_w)
+
+    def cov(self, z, observation_noise: bool = True) -> torch.Tensor:
+        """Covariance at phases ``z`` (all of it from the weights; the initial state is deterministic),
+        shape (*B, n_z, n_dof, n_dof)."""
+        return self._batched(self.shape.cov(z, observation_noise=observation_noise))
+
+    def _batched(self, cov: torch.Tensor) -> torch.Tensor:
+        """``cov [*B', n_z, D, D]`` expanded (a view) to this ProDMP's batch shape, which a batched initial
+        state can give it beyond the shape's."""
+        return cov.expand(*torch.broadcast_shapes(cov.shape[:-3], self.batch_shape), *cov.shape[-3:])
+
+    def time_derivative(self, z, order: int = 1, rate=1.0, rate_derivative=0.0):
+        """Mean and covariance of the velocity (``order=1``) or acceleration (``order=2``) in time, for phases
+        moving at ``rate = dz/dt`` (see :meth:`ProMP.time_derivative <hvmp.ProMP.time_derivative>`); the
+        initial-state term adds ``rate c'`` or ``rate^2 c'' + rate_derivative c'`` to the mean."""
+        mean, cov = self.shape.time_derivative(z, order, rate, rate_derivative)
+        cov = self._batched(cov)
+        z = self.shape._phases(z)
+        first = self.basis.offset(z, self.y0, self.dy0, order=1)
+        if order == 1:
+            return mean + V.as_tensor(rate, "rate", like=z).unsqueeze(-1) * first, cov
+        second = self.basis.offset(z, self.y0, self.dy0, order=2)
+        rate = V.as_tensor(rate, "rate", like=z).unsqueeze(-1)
+        rate_derivative = V.as_tensor(rate_derivative, "rate_derivative", like=z).unsqueeze(-1)
+        return mean + rate.square() * second + rate_derivative * first, cov
+
+    def sample(self, n: int, z, generator: torch.Generator | None = None) -> torch.Tensor:
+        """Draw ``n`` trajectories (see :meth:`ProMP.sample <hvmp.ProMP.sample>`), shape (n, *B, n_z, n_dof)."""
+        return self.offset(z) + self.shape.sample(n, z, generator=generator)
+
+    def mahalanobis(self, z, y, cov_extra=None) -> torch.Tensor:
+        """Squared Mahalanobis distance of ``y [*B, n, n_dof]`` from the marginal at ``z [*B, n]``."""
+        cov = self.cov(z)
+        if cov_extra is not None:
+            cov = cov + cov_extra
+        return mahalanobis(y, self.mean(z), cov, squared=True)
+
+    # -- conditioning ----------------------------------------------------------------------------------
+    def condition(self, z_via, y_via, cov_via=None) -> ProDMP:
+        """Condition the weights and goal on via points (Gaussian conditioning; the model is linear in them).
+
+        Every basis function vanishes at z = 0, where the trajectory is ``y0`` whatever the weights: a via point
+        there sets the initial position instead (as :meth:`condition_initial` does; several at z = 0 are
+        averaged), so a segment that starts where the particle is starts there. The other via points are then
+        conditioned on from that initial state.
+
+        Parameters
+        ----------
+        z_via : tensor, shape (*B, n_via)
+        y_via : tensor, shape (*B, n_via, n_dof)
+        cov_via : tensor, shape (*B, n_via, n_dof, n_dof), optional
+
+        Returns
+        -------
+        ProDMP
+            Batch shape ``broadcast(self.batch_shape, B)``; the initial velocity unchanged.
+        """
+        z_via, y_via, cov_via = self.shape._via(z_via, y_via, cov_via)
+        at_start = (z_via == 0).to(y_via.dtype).unsqueeze(-1)  # [*B, n_via, 1]
+        count = at_start.sum(-2)  # [*B, 1]
+        # no host sync: a where over the batch instead of a branch on whether any via point is at z = 0
+        y0 = torch.where(count > 0, (y_via * at_start).sum(-2) / count.clamp_min(1), self.y0)
+        target = y_via - self.basis.offset(z_via, y0, self.dy0)
+        return type(self)(self.shape._condition(z_via, target, cov_via), y0, self.dy0)
+
+    def condition_initial(self, y0, dy0=None) -> ProDMP:
+        """The same weight distribution from another initial state.
+
+        Parameters
+        ----------
+        y0 : tensor, shape (*B, n_dof)
+        dy0 : tensor, shape (*B, n_dof), optional
+            Default: keep the current initial velocity.
+        """
+        return type(self)(self.shape, y0, self.dy0 if dy0 is None else dy0)
+
+    def __repr__(self) -> str:
+        return (
+            f"ProDMP(n_dof={self.n_dof}, basis={self.basis}, batch_shape={tuple(self.batch_shape)}, "
+            f"dtype={self.dtype}, device={self.device})"
+        )
