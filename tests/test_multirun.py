@@ -71,6 +71,9 @@ def test_runs_in_one_process_write_single_runs(tmp_path: Path):
     for cfg, run_dir in zip(cells, dirs):
         state = ckpt.load_checkpoint(run_dir / ckpt.CHECKPOINT)
         assert state["frames"] == cfg.collector.total_frames and state["tested"]
+        # each tensor saved in storage of its own: a view would have written every run's stacked weights
+        for value in [*state["actor"].values(), *state["loss"].values()]:
+            assert value.untyped_storage().nbytes() == value.numel() * value.element_size()
         steps = [
             int(line.split(",")[0])
             for line in (run_dir / "logs/scalars/train/env_steps_per_s.csv").read_text().split()

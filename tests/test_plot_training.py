@@ -329,8 +329,10 @@ def test_a_resumed_wandb_run_is_rewound_to_the_checkpoint_online(monkeypatch, tm
     monkeypatch.setattr(factory, "WandbLogger", Recorder)
     with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base=None):
         cfg = compose("train", overrides=["logger=wandb", f"logger.mode={mode}"])
-    make_logger(cfg, tmp_path, {"id": "abc123"}, step=4000)
+    # the wandb step saved at the checkpoint, not the env step: TorchRL logs the env step as a metric
+    make_logger(cfg, tmp_path, {"id": "abc123", "wandb_step": 17})
+    assert seen["reinit"] == "create_new"  # several runs in one process: one wandb run each
     if mode == "online":
-        assert seen["resume_from"] == "abc123?_step=4000" and seen["resume"] is None and seen["id"] is None
+        assert seen["resume_from"] == "abc123?_step=17" and seen["resume"] is None and seen["id"] is None
     else:
         assert seen["id"] == "abc123" and "resume_from" not in seen

@@ -99,11 +99,12 @@ class EpisodeTracker:
         return torch.stack(columns, -1)
 
     def _reset(self, done: torch.Tensor) -> None:
+        # where, not a product: a non-finite term must not outlive its episode (NaN * 0 is NaN)
         keep = ~done
-        self.sums *= keep[:, None]
+        self.sums = torch.where(keep[:, None], self.sums, 0.0)
         self.collided &= keep
-        self.inside *= keep
-        self.path *= keep[:, None]
+        self.inside = torch.where(keep, self.inside, 0.0)
+        self.path = torch.where(keep[:, None], self.path, 0.0)
         self.finished += done
 
     def update(self, transition: TensorDictBase) -> dict[str, torch.Tensor]:

@@ -30,6 +30,7 @@ __all__ = [
     "LOSS_KEYS",
     "batch_split",
     "compile_enabled",
+    "logger_state",
     "make_actor",
     "make_collector",
     "make_critic",
@@ -266,14 +267,15 @@ def make_collector(
     )
 
 
-def make_logger(cfg: DictConfig, run_dir: Path, state: dict | None = None, step: int = 0) -> Logger | None:
+def make_logger(cfg: DictConfig, run_dir: Path, state: dict | None = None) -> Logger | None:
     """The configured TorchRL logger writing under ``run_dir``, or None for ``logger=none``.
 
-    ``state`` is what a checkpoint recorded about the logger and ``step`` the checkpoint's step. CSV files are
-    simply appended to (the trainer first drops rows past the checkpoint, see ``checkpoint.truncate_csv``). A
-    wandb run is continued, online, by rewinding it to ``step`` (wandb's ``resume_from``), which drops the
-    rows a killed process logged after its last checkpoint; offline runs cannot be rewound and keep them
-    (docs/training.md).
+    ``state`` is what a checkpoint recorded about the logger (:func:`logger_state`). CSV files are simply
+    appended to (the trainer first drops rows past the checkpoint, see ``checkpoint.truncate_csv``). A wandb
+    run is continued, online, by rewinding it to the wandb step it had reached at the checkpoint (wandb's
+    ``resume_from``), which drops the rows a killed process logged after it; offline runs cannot be rewound
+    and keep them (docs/training.md). Each wandb logger is its own wandb run, also when several runs train
+    in one process.
     """
     backend = cfg.logger.backend
     if backend == "none":
@@ -282,9 +284,10 @@ def make_logger(cfg: DictConfig, run_dir: Path, state: dict | None = None, step:
         return CSVLogger(exp_name="logs", log_dir=str(run_dir))
     run_id = None if state is None else state.get("id")
     resume = {}
-    if run_id is not None and cfg.logger.mode == "online":
-        # resume and resume_from are exclusive in wandb.init; TorchRL's default is resume="allow"
-        resume = {"resume": None, "resume_from": f"{run_id}?_step={step}"}
+    if run_id is not None and cfg.logger.mode == "online" and "wandb_step" in state:
+        # resume and resume_from are exclusive in wandb.init; TorchRL's default is resume="allow". wandb's own
+        # step counts log calls (TorchRL logs the env step as a metric), so the rewind uses the one saved.
+        resume = {"resume": None, "resume_from": f"{run_id}?_step={state['wandb_step']}"}
         run_id = None
     return WandbLogger(
         exp_name=run_dir.name,
@@ -296,5 +299,13 @@ def make_logger(cfg: DictConfig, run_dir: Path, state: dict | None = None, step:
         mode=cfg.logger.mode,
         config=OmegaConf.to_container(cfg, resolve=True),
         log_env_packages=False,
+        reinit="create_new",  # K runs in one process: K wandb runs, not K loggers sharing the first run
         **resume,
     )
+
+
+def logger_state(logger: Logger | None) -> dict | None:
+    """What a checkpoint keeps about ``logger`` to resume it: the wandb run's id and step (None otherwise)."""
+    if isinstance(logger, WandbLogger):
+        return {"id": logger.experiment.id, "wandb_step": int(logger.experiment.step)}
+    return None

@@ -20,7 +20,7 @@ from pathlib import Path
 from hydra.core.utils import JobReturn, JobStatus, configure_log, filter_overrides, run_job, setup_globals
 from hydra.plugins.launcher import Launcher
 from hydra.types import HydraContext, TaskFunction
-from omegaconf import DictConfig, open_dict
+from omegaconf import DictConfig, OmegaConf, open_dict
 
 __all__ = ["BatchedLauncher", "deferred", "deferred_training"]
 
@@ -67,6 +67,8 @@ class BatchedLauncher(Launcher):
         self.config, self.hydra_context, self.task_function = config, hydra_context, task_function
 
     def launch(self, job_overrides: Sequence[Sequence[str]], initial_job_idx: int) -> Sequence[JobReturn]:
+        from trainers.config import RUN_CONFIG
+        from trainers.multirun import check_batchable
         from trainers.train import train_many  # imports this module: import late
 
         setup_globals()
@@ -97,8 +99,17 @@ class BatchedLauncher(Launcher):
                 returns.append(ret)
                 configure_log(self.config.hydra.hydra_logging, self.config.hydra.verbose)
             jobs = list(prepared)
-        for start in range(0, len(jobs), self.runs_per_process):
-            group = jobs[start : start + self.runs_per_process]
+        groups = [jobs[i : i + self.runs_per_process] for i in range(0, len(jobs), self.runs_per_process)]
+        for group in groups:  # every group is checked before the first one trains
+            if len(group) > 1:
+                check_batchable([cfg for cfg, _ in group])
+        for cfg, run_dir in jobs:
+            # each job's config is on disk from the start, so a sweep killed before its later groups began is
+            # still found and continued by resume=<sweep dir>
+            run_dir.mkdir(parents=True, exist_ok=True)
+            if not (run_dir / RUN_CONFIG).exists():
+                OmegaConf.save(cfg, run_dir / RUN_CONFIG, resolve=True)
+        for start, group in zip(range(0, len(jobs), self.runs_per_process), groups):
             log.info(f"Training jobs {start}-{start + len(group) - 1} in one process")
             train_many(group)
         return returns

@@ -46,6 +46,7 @@ from trainers.episodes import EpisodeTracker, episode_metrics, run_episodes
 from trainers.evaluate import TEST_MD, run_test_protocol
 from trainers.factory import (
     LOSS_KEYS,
+    logger_state,
     make_collector,
     make_env,
     make_logger,
@@ -82,6 +83,13 @@ class _Window:
         metrics["train/env_steps_per_s"] = self.frames / elapsed
         metrics["train/updates_per_s"] = self.updates / elapsed
         return metrics
+
+
+def _cloned(state):
+    """``state`` (nested dicts of tensors) with every tensor cloned into storage of its own."""
+    if isinstance(state, dict):
+        return type(state)((key, _cloned(value)) for key, value in state.items())
+    return state.clone() if isinstance(state, torch.Tensor) else state
 
 
 def _crossed(before: int, after: int, interval: int) -> bool:
@@ -144,9 +152,7 @@ class _Run:
                 ckpt.truncate_csv(run_dir / "logs", self.frames)
         # written once the checkpoint is known to fit: resume and evaluate read the config from here
         OmegaConf.save(cfg, run_dir / RUN_CONFIG, resolve=True)
-        self.logger = make_logger(
-            cfg, run_dir, None if state is None else state.get("logger"), step=self.frames
-        )
+        self.logger = make_logger(cfg, run_dir, None if state is None else state.get("logger"))
         print(
             f"hvmp-train: {cfg.dataset.name} / {cfg.mp.name} / {cfg.phase.name} phase, seed {cfg.seed}: "
             f"{'resuming at' if state else 'starting'} step {self.frames} of {cfg.collector.total_frames} "
@@ -177,17 +183,19 @@ class _Run:
             "wall_clock_s": self.wall_clock(),
             "tested": self.tested,
             "config": OmegaConf.to_container(cfg, resolve=True),
-            "actor": self.actor.state_dict(),
-            "loss": self.loss.state_dict(),
+            # clones: with several runs in one process these are views of the stacked [K, ...] parameters, and
+            # torch.save writes a view's whole storage (every run's weights)
+            "actor": _cloned(self.actor.state_dict()),
+            "loss": _cloned(self.loss.state_dict()),
             "optimizer": self.optimizer_state(),
-            "collector": self.collector.state_dict(),
+            "collector": _cloned(self.collector.state_dict()),
             "rng": ckpt.get_rng_state(),
             "env_rng": self.train_env.rng_state(),
         }
         if cfg.checkpoint.replay_buffer:
             payload["replay_buffer"] = ckpt.state_of_buffer(self.replay_buffer)
-        if self.logger is not None and cfg.logger.backend == "wandb":
-            payload["logger"] = {"id": self.logger.experiment.id}
+        if logger_state(self.logger) is not None:
+            payload["logger"] = logger_state(self.logger)
         ckpt.save_checkpoint(payload, self.checkpoint_path)
 
     def collect(self, batch) -> tuple[int, int]:
@@ -300,8 +308,9 @@ def train_many(jobs: list[tuple[DictConfig, Path]]) -> list[dict[str, torch.Tens
             f"hvmp-train: a short budget, minutes on a laptop CPU (the progress bar shows the ETA); the thesis "
             f"trains {THESIS_STEPS:_} steps: collector.total_frames={THESIS_STEPS:_} or experiment=table4_*"
         )
-    for run in runs:
+    for run in runs:  # building and loading the other runs is not this run's training time
         run.started = time.perf_counter()
+        run.window = _Window()
 
     total = cfg.collector.total_frames
     progress = tqdm.tqdm(
@@ -419,13 +428,20 @@ def _resume_sweep(sweep_dir: Path, overrides: list[str]) -> None:
         if k < 1:
             raise SystemExit(f"hydra.launcher.runs_per_process: a positive integer, got {k}")
         plain = [arg for arg in overrides if not arg.startswith(_BATCHED)]
-        jobs = []
+        by_step: dict[int, list] = {}  # runs continue together only from the same step
         for run in runs:
             cfg = _resume_config(None, run, plain)
             validate_config(cfg)
-            jobs.append((cfg, run))
-        for start in range(0, len(jobs), k):
-            train_many(jobs[start : start + k])
+            path = run / ckpt.CHECKPOINT
+            by_step.setdefault(ckpt.load_checkpoint(path)["frames"] if path.exists() else 0, []).append(
+                (cfg, run)
+            )
+        groups = [jobs[i : i + k] for jobs in by_step.values() for i in range(0, len(jobs), k)]
+        for group in groups:
+            if len(group) > 1:
+                check_batchable([cfg for cfg, _ in group])
+        for group in groups:
+            train_many(group)
         return
     for run in runs:
         command = [sys.executable, "-m", "trainers.train", *quote_paths([f"resume={run}", *overrides])]
