@@ -130,7 +130,7 @@ def test_learning_hyperparameters(cls, kwargs, match):
 
 def test_promp_constructor_shapes(promp):
     basis, mean_w, cov_w = promp.basis, promp.mean_w, promp.cov_w
-    with pytest.raises(TypeError, match="basis must be a NormalizedRBF"):
+    with pytest.raises(TypeError, match=r"basis must have the hvmp\.Basis protocol"):
         ProMP("rbf", mean_w, cov_w)
     with pytest.raises(ValueError, match=r"mean_w must have shape \[\*B, n_dof, 10\]"):
         ProMP(basis, mean_w[:, :9], cov_w)
