@@ -15,7 +15,15 @@ from omegaconf import DictConfig, OmegaConf
 import envs
 import hvmp
 
-__all__ = ["CONFIG_DIR", "CONFIG_NAME", "RUN_CONFIG", "load_run_config", "resolve_device", "validate_config"]
+__all__ = [
+    "CONFIG_DIR",
+    "CONFIG_NAME",
+    "RUN_CONFIG",
+    "flat_items",
+    "load_run_config",
+    "resolve_device",
+    "validate_config",
+]
 
 #: the hydra config directory, found from this file so the console scripts work from any directory
 CONFIG_DIR = str(Path(__file__).resolve().parent.parent / "configs")
@@ -69,6 +77,16 @@ def _check_multiple(cfg: DictConfig, field: str, of: str) -> None:
     value, base = OmegaConf.select(cfg, field), OmegaConf.select(cfg, of)
     if value % base:
         _fail(field, value, f"a multiple of {of} ({base})")
+
+
+def flat_items(node, prefix: str = "") -> dict[str, object]:
+    """A plain (``OmegaConf.to_container``) config as ``{"dotted.key": leaf value}``."""
+    if isinstance(node, dict):
+        out = {}
+        for key, value in node.items():
+            out.update(flat_items(value, f"{prefix}{key}."))
+        return out
+    return {prefix[:-1]: node}
 
 
 def validate_config(cfg: DictConfig) -> None:

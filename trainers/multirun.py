@@ -25,6 +25,8 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.modules import ProbabilisticActor
 from torchrl.objectives import SACLoss, group_optimizers
 
+from trainers.config import flat_items
+
 __all__ = ["SHARED_KEYS_FREE", "StackedSAC", "check_batchable"]
 
 #: config keys that may differ between runs trained in one process (the cell, its seed and its scenes); every
@@ -41,15 +43,6 @@ SHARED_KEYS_FREE = (
 )
 
 
-def _flat(node, prefix: str = "") -> dict[str, object]:
-    if isinstance(node, dict):
-        out = {}
-        for key, value in node.items():
-            out.update(_flat(value, f"{prefix}{key}."))
-        return out
-    return {prefix[:-1]: node}
-
-
 def check_batchable(cfgs: Sequence[DictConfig]) -> None:
     """Refuse runs that cannot share one vmapped gradient step, naming the differing keys.
 
@@ -59,7 +52,7 @@ def check_batchable(cfgs: Sequence[DictConfig]) -> None:
         When two runs differ in a key outside :data:`SHARED_KEYS_FREE`, or ask for what the stacked step does
         not do (``compile.enabled=true``, ``planner_data.scenes``); ``compile.enabled=auto`` is simply off.
     """
-    flat = [_flat(OmegaConf.to_container(cfg, resolve=True)) for cfg in cfgs]
+    flat = [flat_items(OmegaConf.to_container(cfg, resolve=True)) for cfg in cfgs]
     differing = sorted(
         key
         for key in set().union(*flat)

@@ -38,6 +38,7 @@ from trainers.config import (
     CONFIG_DIR,
     CONFIG_NAME,
     RUN_CONFIG,
+    flat_items,
     load_run_config,
     resolve_device,
     validate_config,
@@ -461,15 +462,6 @@ def cli() -> None:
     main()
 
 
-def _flat(node, prefix: str = "") -> dict[str, object]:
-    if isinstance(node, dict):
-        out = {}
-        for key, value in node.items():
-            out.update(_flat(value, f"{prefix}{key}."))
-        return out
-    return {prefix[:-1]: node}
-
-
 def refuse_existing_run(cfg: DictConfig, run_dir: Path) -> None:
     """Refuse to start a fresh run in a directory that holds a checkpoint: continuing it silently under another
     config would mix two runs in one directory and overwrite its checkpoint.
@@ -483,8 +475,8 @@ def refuse_existing_run(cfg: DictConfig, run_dir: Path) -> None:
         return
     message = f"{run_dir} already holds a training run (its {ckpt.CHECKPOINT})"
     try:
-        saved = _flat(OmegaConf.to_container(load_run_config(run_dir), resolve=True))
-        wanted = _flat(OmegaConf.to_container(cfg, resolve=True))
+        saved = flat_items(OmegaConf.to_container(load_run_config(run_dir), resolve=True))
+        wanted = flat_items(OmegaConf.to_container(cfg, resolve=True))
         changed = sorted(
             key
             for key in saved.keys() | wanted.keys()
