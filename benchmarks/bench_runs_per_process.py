@@ -29,7 +29,7 @@ import torch
 from hydra import compose, initialize_config_dir
 
 from trainers import factory
-from trainers.config import CONFIG_DIR
+from trainers.config import CONFIG_DIR, validate_config
 from trainers.multirun import StackedSAC
 from trainers.train import train_many
 
@@ -56,9 +56,15 @@ def cell_overrides(k: int, args) -> list[str]:
     ]
 
 
-def compose_cells(k_runs: int, args):
+def compose_cells(k_runs: int, args, preset: str | None = None):
+    """The first ``k_runs`` cells' configs, checked as the command line checks them."""
+    if preset is not None:
+        args = argparse.Namespace(**{**vars(args), "preset": preset})
     with initialize_config_dir(str(CONFIG_DIR), version_base=None):
-        return [compose("train", overrides=cell_overrides(k, args)) for k in range(k_runs)]
+        cfgs = [compose("train", overrides=cell_overrides(k, args)) for k in range(k_runs)]
+    for cfg in cfgs:
+        validate_config(cfg)
+    return cfgs
 
 
 def bench_update(k_runs: int, args) -> tuple[float, float]:
@@ -95,7 +101,7 @@ def bench_update(k_runs: int, args) -> tuple[float, float]:
 def bench_compile(args) -> tuple[float, float, float]:
     """One run's gradient step eager and under ``torch.compile``: (eager updates/s, compiled updates/s,
     seconds of the first compiled calls, compilation included)."""
-    (cfg,) = compose_cells(1, args)
+    (cfg,) = compose_cells(1, args, preset=args.compile_preset)
     rates = []
     first = 0.0
     for enabled in (False, True):
@@ -139,15 +145,21 @@ def bench_end_to_end(k_runs: int, args, root: Path) -> tuple[float, float]:
     ]
     start = time.perf_counter()
     running: list[subprocess.Popen] = []
+    finished: list[subprocess.Popen] = []
     for command in commands:
         if len(running) == args.parallel:
-            running.pop(0).wait()
+            finished.append(running.pop(0))
+            finished[-1].wait()
         running.append(
             subprocess.Popen(command, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         )
     for process in running:
         process.wait()
     separate = k_runs * args.frames / (time.perf_counter() - start)
+    # a process that failed would report a rate for work it never did
+    failed = [" ".join(p.args[3:7]) for p in finished + running if p.returncode != 0]
+    if failed:
+        raise SystemExit(f"separate runs failed: {failed}")
     return separate, together
 
 
@@ -156,9 +168,16 @@ def main() -> None:
     parser.add_argument("--runs", type=int, nargs="+", default=[1, 3, 12], help="K, runs per process")
     parser.add_argument("--preset", default="quality", help="configs/preset/ of every run")
     parser.add_argument("--steps", type=int, default=50, help="gradient steps per run timed in (a)")
-    parser.add_argument("--frames", type=int, default=2000, help="env steps per run in (b); 0 skips (b)")
+    parser.add_argument(
+        "--frames", type=int, default=2000, help="env steps per run in (b), a multiple of 16; 0 skips"
+    )
     parser.add_argument("--parallel", type=int, default=2, help="separate processes at a time in (b)")
     parser.add_argument("--compile", action="store_true", help="(c): torch.compile's gain and its break-even")
+    parser.add_argument(
+        "--compile-preset",
+        default="",
+        help="preset of (c) ('' : Table A.1's 256 x 256, what the 500k runs use)",
+    )
     args = parser.parse_args()
     torch.set_num_threads(1)
     print(
@@ -175,7 +194,9 @@ def main() -> None:
     if args.compile:
         eager, compiled, first = bench_compile(args)
         gain = 1 / eager - 1 / compiled  # seconds saved per update
-        print("\n| (c) one run's gradient step | updates/s | first 6 calls (s) |")
+        print(
+            f"\n| (c) one run's gradient step, preset={args.compile_preset or 'Table A.1'} | updates/s | first 6 calls (s) |"
+        )
         print("|---|---|---|")
         print(f"| eager | {eager:.0f} | |")
         print(f"| torch.compile | {compiled:.0f} ({compiled / eager:.2f}x) | {first:.1f} |")
