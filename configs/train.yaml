@@ -95,10 +95,11 @@ planner_data:
 plan_cache_dir: runs/plans  # planner results per cell, scene seed and planner settings (null: never cached)
 
 compile:
-  enabled: auto         # torch.compile the gradient step: true | false | auto (when the budget pays for it)
-  min_updates: 100_000  # auto: compile runs of at least this many gradient steps. Measured (2-core CPU, 128 x 128,
-                        # benchmarks/bench_runs_per_process.py --compile): 1.12x per step after ~91 s of compiling
-                        # under load, so it pays after ~49k steps; the thesis's 500k-step runs compile
+  enabled: false        # torch.compile the gradient step: true | false | auto (runs of >= min_updates steps).
+                        # Off: measured on the 2-core CPU (benchmarks/bench_runs_per_process.py --compile, quiet,
+                        # 1 thread) it gains nothing, 1.00x on Table A.1's 256 x 256 after 37 s of compiling and
+                        # 1.01x on 128 x 128; measure on your device before turning it on
+  min_updates: 100_000  # auto: compile runs of at least this many gradient steps
   mode: null            # torch.compile mode: null (default) | reduce-overhead | max-autotune
 
 # A single run writes to runs/<dataset>/<mp>-<phase>/seed=<seed>/<time>/; each cell of a sweep (-m) to a

@@ -169,7 +169,7 @@ def test_quality_preset_changes_only_its_documented_levers():
         assert OmegaConf.select(cfg, key) == OmegaConf.select(default, key), key
 
 
-def test_compile_auto_compiles_the_budgets_that_pay_for_it():
+def test_compile_auto_compiles_long_budgets_only():
     from trainers.factory import compile_enabled
 
     assert not compile_enabled(
