@@ -172,11 +172,10 @@ def test_quality_preset_changes_only_its_documented_levers():
 def test_compile_auto_compiles_long_budgets_only():
     from trainers.factory import compile_enabled
 
-    assert not compile_enabled(
-        _compose("preset=quality")
-    )  # 20k steps: compiling would cost more than it saves
-    assert compile_enabled(_compose("experiment=table4_3_angle"))  # the thesis's 500k steps
-    assert not compile_enabled(_compose("experiment=table4_3_angle", "compile.enabled=false"))
+    # off by default (it gains nothing on a CPU); auto compiles budgets of at least compile.min_updates steps
+    assert not compile_enabled(_compose("experiment=table4_3_angle"))
+    assert not compile_enabled(_compose("preset=quality", "compile.enabled=auto"))  # 20k steps
+    assert compile_enabled(_compose("experiment=table4_3_angle", "compile.enabled=auto"))  # 500k steps
     assert compile_enabled(_compose("compile.enabled=true"))
     with pytest.raises(ValueError, match=r"compile\.enabled"):
         validate_config(_compose("compile.enabled=sometimes"))
