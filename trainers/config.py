@@ -33,7 +33,6 @@ RUN_CONFIG = "config.yaml"
 
 STORAGES = ("tensor", "memmap")
 LOGGERS = ("csv", "wandb", "none")
-ACTIVATIONS = ("relu", "tanh", "elu")
 LOSS_FUNCTIONS = ("l2", "l1", "smooth_l1")
 
 # `${hvmp_resumed:${resume},A,B}`: A when resuming, else B. configs/train.yaml uses it to send a resumed run
@@ -118,7 +117,9 @@ def validate_config(cfg: DictConfig) -> None:
         isinstance(n, bool) or not isinstance(n, int) or n < 1 for n in cfg.network.hidden_sizes
     ):
         _fail("network.hidden_sizes", list(cfg.network.hidden_sizes), "a non-empty list of positive integers")
-    _check_choice(cfg, "network.activation", ACTIVATIONS)
+    from trainers.factory import ACTIVATIONS  # the registry (register_activation), not a copy of its names
+
+    _check_choice(cfg, "network.activation", tuple(ACTIVATIONS))
     if (
         OmegaConf.select(cfg, "network.critic_layer_norm", default=False)
         and len(set(cfg.network.hidden_sizes)) > 1

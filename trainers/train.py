@@ -276,6 +276,8 @@ def train_many(jobs: list[tuple[DictConfig, Path]]) -> list[dict[str, torch.Tens
         Per run, what :func:`train` returns.
     """
     cfgs = [cfg for cfg, _ in jobs]
+    for cfg in cfgs:  # the Python API checks what the command line checks, before anything is built
+        validate_config(cfg)
     if len(jobs) > 1:
         check_batchable(cfgs)
     cfg = cfgs[0]
