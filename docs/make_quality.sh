@@ -27,18 +27,23 @@ jobs_list() {
   for seed in 0 1 2; do
     echo "fast $seed angle vmp relu preset=fast"
     echo "fast_auto $seed angle vmp relu preset=fast loss.target_entropy=auto"
-    echo "quality $seed angle vmp relu preset=quality"
-    echo "quality_planner $seed angle vmp relu preset=quality planner_data.scenes=1000"
-    echo "quality_planner_bc $seed angle vmp relu preset=quality planner_data.scenes=1000 planner_data.bc_weight=1.0"
+    # the first quality preset: canonical action units (the sections of docs/quality.md that say so)
+    q="preset=quality env.overrides.dp_units=canonical env.overrides.dp_scale=1.0 env.overrides.dp_floor=0.0"
+    echo "quality $seed angle vmp relu $q"
+    echo "quality_planner $seed angle vmp relu $q planner_data.scenes=1000"
+    echo "quality_planner_bc $seed angle vmp relu $q planner_data.scenes=1000 planner_data.bc_weight=1.0"
     for cell in "promp linear" "promp relu" "vmp linear"; do
-      echo "quality $seed angle $cell preset=quality"
+      echo "quality $seed angle $cell $q"
     done
     for cell in "promp linear" "vmp linear" "promp sigmoid" "vmp sigmoid"; do
-      echo "quality $seed bendedline $cell preset=quality"
+      echo "quality $seed bendedline $cell $q"
     done
     for cell in "promp linear" "vmp linear" "promp exp" "vmp exp"; do
-      echo "quality $seed sine $cell preset=quality"
+      echo "quality $seed sine $cell $q"
     done
+    # the covariance-unit lever (today's preset=quality) on the two worst cells
+    echo "covariance $seed bendedline vmp sigmoid preset=quality"
+    echo "covariance $seed sine vmp linear preset=quality"
   done
 }
 export -f run
