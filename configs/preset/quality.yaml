@@ -10,7 +10,7 @@
 # anchors the policy to the planner's few-via-point solutions (test r 1.46 +- 0.22 against 3.6 without it, 3
 # seeds, 20k steps, Angle VMP ReLU), and a behaviour-cloning term on it lowers r further.
 # Table A.1's learning rate, batch size, discount and target update are unchanged.
-#   python -m trainers.train preset=quality            # 20k steps, ~7 min on one core of a 2-core CPU
+#   python -m trainers.train preset=quality            # 20k steps, ~5 min on one core of a 2-core CPU
 env:
   num_envs: 16
   overrides:
