@@ -6,6 +6,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from conftest import TINY_PLANNER
 from test_train import cli, compose_tiny, tiny_preset  # noqa: F401  (tiny_preset: a fixture)
 
 import trainers.multirun
@@ -92,6 +93,22 @@ def test_runs_that_cannot_share_a_step_are_refused():
     with pytest.raises(ValueError, match=r"network\.hidden_sizes"):
         check_batchable([compose_tiny(), compose_tiny(**{"network.hidden_sizes": "[8,8]"})])
     check_batchable([compose_tiny(), compose_tiny(seed=3, mp="promp", phase="sigmoid", dataset="angle")])
+    with_data = {"planner_data.scenes": 2, "planner_data.bc_weight": 1.0}
+    with pytest.raises(ValueError, match=r"planner_data\.bc_weight"):
+        check_batchable([compose_tiny(**with_data), compose_tiny(seed=1, **with_data)])
+
+
+def test_runs_with_planner_data_train_together(tmp_path: Path):
+    """RLPD-style planner data in one process: every run draws the last rows of each batch from its own
+    planner buffer (its seed's scenes), the stacked step trains on them, and each run finishes and tests."""
+    data = {"planner_data.scenes": 2, "planner_data.ratio": 0.5, **TINY_PLANNER, "plan_cache_dir": str(tmp_path)}
+    cells = [compose_tiny(seed=0, **data), compose_tiny(seed=1, phase="linear", **data)]
+    check_batchable(cells)
+    results = train_many(list(zip(cells, [tmp_path / "a", tmp_path / "b"])))
+    assert all(result is not None for result in results)
+    assert len(list(tmp_path.glob("transitions-*.pt"))) == 2  # one data set per run's scene seed, cached
+    for run_dir in (tmp_path / "a", tmp_path / "b"):
+        assert ckpt.load_checkpoint(run_dir / ckpt.CHECKPOINT)["tested"]
 
 
 def test_runs_at_different_steps_are_not_continued_together(tmp_path: Path):

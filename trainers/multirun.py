@@ -50,7 +50,8 @@ def check_batchable(cfgs: Sequence[DictConfig]) -> None:
     ------
     ValueError
         When two runs differ in a key outside :data:`SHARED_KEYS_FREE`, or ask for what the stacked step does
-        not do (``compile.enabled=true``, ``planner_data.scenes``); ``compile.enabled=auto`` is simply off.
+        not do (``compile.enabled=true``, behaviour cloning ``planner_data.bc_weight > 0``);
+        ``compile.enabled=auto`` is simply off. Planner data itself is fine: each run samples its own mixed batch.
     """
     flat = [flat_items(OmegaConf.to_container(cfg, resolve=True)) for cfg in cfgs]
     differing = sorted(
@@ -66,8 +67,11 @@ def check_batchable(cfgs: Sequence[DictConfig]) -> None:
             + (" ..." if len(differing) > 8 else "")
             + " (train them in separate processes, runs_per_process=1)"
         )
-    if OmegaConf.select(cfgs[0], "planner_data.scenes", default=0):
-        raise ValueError("planner_data.scenes: planner data is not supported with runs_per_process > 1")
+    if OmegaConf.select(cfgs[0], "planner_data.scenes", default=0) and cfgs[0].planner_data.bc_weight > 0:
+        raise ValueError(
+            "planner_data.bc_weight: the stacked gradient step has no behaviour-cloning term; "
+            "set it 0 or train with runs_per_process=1"
+        )
     if cfgs[0].compile.enabled is True:
         raise ValueError("compile.enabled: the stacked gradient step is not compiled; set it false or auto")
 
