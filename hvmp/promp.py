@@ -9,6 +9,13 @@ Conditioning (eqs. 2.15-2.18) returns a new ProMP whose batch shape is that of t
 covariance is kept in factored form ``Sigma_w - W W^T`` (``W`` has one column per conditioned scalar), so
 conditioning thousands of trajectories only materializes a ``[*B, n_dof * n_basis, n_dof * n_basis]`` matrix
 if someone asks for ``cov_w``; ``mean``, ``cov`` and ``sample`` work from the factors directly.
+
+Conditioning always solves in float64 (:data:`SOLVE_DTYPE`), also for float32 primitives, whose results are cast
+back: two via points close in phase but apart in space (the sigmoid and exponential phases put macro steps
+~1e-3 apart near the goal) make ``S = H Sigma_w H^T`` nearly singular, and in float32 its small eigenvalue drowns
+in round-off and the solve's jitter, so the conditioned mean missed the second point by a tenth of the
+demonstrations' spread; solved in float64 it hits within ~5e-6. Set ``hvmp.promp.SOLVE_DTYPE = torch.float32``
+to solve in float32 again (faster on GPUs with slow float64, with that miss).
 """
 
 from __future__ import annotations
@@ -22,6 +29,9 @@ from hvmp.protocols import Basis
 from hvmp.similarity import mahalanobis
 
 __all__ = ["ProMP"]
+
+#: the dtype every conditioning is solved in; float32 primitives keep float32 means, covariances and samples
+SOLVE_DTYPE = torch.float64
 
 
 def _check_dtype(dtype: torch.dtype) -> None:
@@ -142,6 +152,7 @@ class ProMP:
         self._sig_k: torch.Tensor | None = None
         self._fac_k: torch.Tensor | None = None
         self._fac_d: torch.Tensor | None = None
+        self._wide_copy: ProMP | None = None
 
     # -- construction --------------------------------------------------------------------------------
     @classmethod
@@ -219,9 +230,42 @@ class ProMP:
         """The posterior factor ``W`` [*B, n_dof * K, M] with ``cov_w = prior_cov_w - W W^T`` (None: prior)."""
         if isinstance(self._downdate, _Pending):
             # resolved (and cached) by the pending conditioning itself, which stays the record that sample()
-            # replays: overwriting it here would silently make samples non-reparameterized
-            return self._downdate.resolve()
+            # replays: overwriting it here would silently make samples non-reparameterized. It is solved in
+            # SOLVE_DTYPE; the public factor is in this primitive's dtype.
+            return self._downdate.resolve().to(self.dtype)
         return self._downdate
+
+    def _wide(self) -> ProMP:
+        """This primitive in :data:`SOLVE_DTYPE` for conditioning (itself when already in it; cached).
+
+        It shares the pending conditionings, whose factors stay in the wide dtype, so a chain of conditionings
+        never rounds its downdate to float32 in between.
+        """
+        wide = torch.promote_types(self.dtype, SOLVE_DTYPE)  # never narrower than the primitive
+        if wide == self.dtype:
+            return self
+        if self._wide_copy is None or self._wide_copy.dtype != wide:
+
+            def up(x):
+                return None if x is None else x.to(wide)
+
+            downdate = self._downdate if isinstance(self._downdate, _Pending) else up(self._downdate)
+            cov, factor = up(self.prior_cov_w), None
+            if self._prior_factor is not None:
+                # rebuilt from the factor: the rounded float32 matrix differs from F F^T + lam I by ~1e-8, and a
+                # chained conditioning that mixes the two (prior S minus the fast path's downdate) turns indefinite
+                f, lam = up(self._prior_factor[0]), self._prior_factor[1]
+                cov = f @ f.T + lam * torch.eye(f.shape[0], dtype=wide, device=f.device)
+                factor = (f, lam)
+            self._wide_copy = type(self)(
+                self.basis,
+                up(self.mean_w),
+                cov,
+                up(self.obs_cov),
+                downdate,
+                prior_factor=factor,
+            )
+        return self._wide_copy
 
     @property
     def cov_w(self) -> torch.Tensor:
@@ -246,7 +290,8 @@ class ProMP:
             move(self.mean_w),
             move(self.prior_cov_w),
             move(self.obs_cov),
-            move(self.downdate),
+            # the factor as solved (SOLVE_DTYPE), so a float32 -> float64 copy loses nothing
+            move(self._downdate.resolve() if isinstance(self._downdate, _Pending) else self._downdate),
             prior_factor=factor,
         )
 
@@ -363,8 +408,9 @@ class ProMP:
         d, k = self.n_dof, self.basis.n_basis
         sig = self.prior_cov_w.reshape(*self.prior_cov_w.shape[:-2], d, k, d, k)
         cov = torch.einsum("...zk,...dkel,...zl->...zde", phi, sig, phi)
-        if self.downdate is not None:
-            w = self.downdate.reshape(*self.downdate.shape[:-2], d, k, -1)
+        downdate = self.downdate
+        if downdate is not None:
+            w = downdate.reshape(*downdate.shape[:-2], d, k, -1)
             pw = torch.einsum("...zk,...dkm->...zdm", phi, w)
             cov = cov - pw @ pw.transpose(-1, -2)
         return 0.5 * (cov + cov.transpose(-1, -2))
@@ -433,8 +479,8 @@ class ProMP:
         draws = (n, *self.batch_shape)
         dev = self._prior_deviation(draws, prior_cov, exact_prior=base is None, generator=generator)
         for step in reversed(steps):
-            dev = step.correct(dev, draws, generator)
-        w = self.mean_w.reshape(*self.mean_w.shape[:-2], -1, 1) + dev
+            dev = step.correct(dev, draws, generator, self.dtype)  # in SOLVE_DTYPE from here on
+        w = self.mean_w.reshape(*self.mean_w.shape[:-2], -1, 1) + dev.to(self.dtype)
         w = w.reshape(*w.shape[:-2], self.n_dof, self.basis.n_basis)
         return self._decode(phi, w)
 
@@ -525,7 +571,11 @@ class ProMP:
 
     def _gain_terms(self, z_via) -> _Gain:
         """What conditioning at phases ``z_via`` needs: the basis there, ``S = H Sigma_w H^T`` and products
-        with the cross-covariance ``U = Sigma_w H^T`` (``H`` is the observation matrix of eq. 2.9)."""
+        with the cross-covariance ``U = Sigma_w H^T`` (``H`` is the observation matrix of eq. 2.9).
+        Always in :data:`SOLVE_DTYPE`."""
+        wide = self._wide()
+        if wide is not self:
+            return wide._gain_terms(z_via.to(wide.dtype))
         d, k = self.n_dof, self.basis.n_basis
         n_via = z_via.shape[-1]
         if self._prior_factor is not None and self._downdate is None and self.mean_w.dim() == 2:
@@ -588,22 +638,25 @@ class ProMP:
     def _condition(self, z_via, y_via, cov_via, terms: _Gain | _FastGain | None = None) -> ProMP:
         d = self.n_dof
         n_via = z_via.shape[-1]
+        wide = self._wide()  # every product and the solve in SOLVE_DTYPE; only the result is cast back
         gain = self._gain_terms(z_via) if terms is None else terms
+        y_via = y_via.to(wide.dtype)
+        cov_via = None if cov_via is None else cov_via.to(wide.dtype)
         if isinstance(gain, _FastGain):
             mean_w, chol = gain.solve(y_via, cov_via)
         else:
             s = _regularized(gain.s, cov_via, n_via, d)
-            residual = (y_via - self._decode(gain.phi, self.mean_w)).reshape(*y_via.shape[:-2], n_via * d, 1)
+            residual = (y_via - self._decode(gain.phi, wide.mean_w)).reshape(*y_via.shape[:-2], n_via * d, 1)
             chol = _linalg.cholesky(s)
             # mean += U S^-1 r; the covariance downdate U S^-1 U^T stays factored until someone needs it
             c = _linalg.cholesky_solve(residual, chol)  # [*B, V*D, 1]
-            mean_w = self.mean_w + gain.delta_mean(c)
+            mean_w = wide.mean_w + gain.delta_mean(c)
         return type(self)(
             self.basis,
-            mean_w,
+            mean_w.to(self.dtype),
             self.prior_cov_w,
             self.obs_cov,
-            _Pending(self._downdate, gain, chol, cov_via),
+            _Pending(wide._downdate, gain, chol, cov_via),
             prior_factor=self._prior_factor,
         )
 
@@ -786,16 +839,20 @@ class _Pending:
         self.old, self.gain, self.chol, self.cov_via = old, gain, chol, cov_via
         self._resolved: torch.Tensor | None = None
 
-    def correct(self, dev: torch.Tensor, draws: tuple[int, ...], generator) -> torch.Tensor:
+    def correct(self, dev: torch.Tensor, draws: tuple[int, ...], generator, draw_dtype) -> torch.Tensor:
         """Matheron's update of weight deviations ``dev [n, *B, DK, 1]`` drawn from the covariance before this
         conditioning: ``dev - U S^-1 (H dev + v)``, ``v ~ N(0, noise)`` drawn ``[*draws, V*D, 1]``; the result
-        has the covariance after it."""
+        has the covariance after it, in :data:`SOLVE_DTYPE`; ``v`` is drawn in ``draw_dtype``."""
         gain, chol = self.gain, self.chol
         phi = gain.phi  # [*B, V, K]
         n_via, k = phi.shape[-2:]
         d = dev.shape[-2] // k
         noise = _via_noise(gain.s, self.cov_via, n_via, d)
-        eps = torch.randn(*draws, noise.shape[-1], 1, dtype=dev.dtype, device=dev.device, generator=generator)
+        # drawn in the primitive's dtype (its random stream does not depend on the solve's), used in the solve's
+        eps = torch.randn(
+            *draws, noise.shape[-1], 1, dtype=draw_dtype, device=dev.device, generator=generator
+        )
+        dev, eps = dev.to(gain.s.dtype), eps.to(gain.s.dtype)
         h_dev = ProMP._decode(phi, dev.reshape(*dev.shape[:-2], d, k))  # [n, *B, V, D]
         # jittered: a semi-definite cov_via (a via point exact along one direction) plus the small solve jitter
         # need not factor in float32

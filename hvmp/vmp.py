@@ -288,10 +288,10 @@ class VMP:
             if cov_via is not None:
                 index = newest[..., None, None].expand(*newest.shape, *cov_via.shape[-2:])
                 cov_via = torch.gather(cov_via.expand(*newest.shape, *cov_via.shape[-2:]), -3, index)
-        terms = self.shape._gain_terms(z_via)
-        f_mean = terms.via_mean()  # [*B, V, D]
+        terms = self.shape._gain_terms(z_via)  # in hvmp.promp.SOLVE_DTYPE; the inside test in ours
+        f_mean = terms.via_mean().to(self.dtype)  # [*B, V, D]
         h_via = _interp(self.knot_z, self.knot_y, z_via)
-        cov = terms.via_cov() + self.shape.obs_cov  # the nominal marginal at each via point
+        cov = terms.via_cov().to(self.dtype) + self.shape.obs_cov  # the nominal marginal at each via point
         if cov_via is not None:
             cov = cov + cov_via
         d2 = mahalanobis(y_via, h_via + f_mean, cov, squared=True)  # [*B, V]

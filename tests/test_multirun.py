@@ -101,7 +101,12 @@ def test_runs_that_cannot_share_a_step_are_refused():
 def test_runs_with_planner_data_train_together(tmp_path: Path):
     """RLPD-style planner data in one process: every run draws the last rows of each batch from its own
     planner buffer (its seed's scenes), the stacked step trains on them, and each run finishes and tests."""
-    data = {"planner_data.scenes": 2, "planner_data.ratio": 0.5, **TINY_PLANNER, "plan_cache_dir": str(tmp_path)}
+    data = {
+        "planner_data.scenes": 2,
+        "planner_data.ratio": 0.5,
+        **TINY_PLANNER,
+        "plan_cache_dir": str(tmp_path),
+    }
     cells = [compose_tiny(seed=0, **data), compose_tiny(seed=1, phase="linear", **data)]
     check_batchable(cells)
     results = train_many(list(zip(cells, [tmp_path / "a", tmp_path / "b"])))

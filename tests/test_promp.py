@@ -447,3 +447,36 @@ def test_half_precision_is_refused_naming_the_dtype(demos, dtype):
         ProMP.from_demos(demos.positions.to(dtype), n_basis=10)
     with pytest.raises(TypeError, match=rf"float32 or float64, got {dtype}"):
         VMP.from_demos(demos.positions.to(dtype), n_basis=10)
+
+
+@pytest.mark.parametrize("gap", [1e-2, 1e-3])
+@pytest.mark.parametrize("kind", ["promp", "vmp"])
+def test_float32_hits_via_points_close_in_phase(request, kind, gap):
+    """Two via points 1e-3 apart in phase near the goal (the sigmoid and exponential phases' last macro steps)
+    and 0.3 apart in space: float32 primitives hit both as float64 does, in one call and chained. The solve
+    runs in hvmp.promp.SOLVE_DTYPE; solving in float32 missed the second point by 0.14 at gap 1e-3 (float64
+    misses by 2e-6: the relative jitter against an eigenvalue ~ gap^2)."""
+    model = request.getfixturevalue(kind).to(dtype=torch.float32)
+    z = torch.tensor([0.99, 0.99 + gap], dtype=torch.float32).expand(16, 2)
+    y = model.mean(z) + torch.tensor([[0.0, 0.0], [0.3, -0.2]])
+    at_once = model.condition(z, y)
+    chained = model.condition(z[:, :1], y[:, :1]).condition(z[:, 1:], y[:, 1:])
+    for cond in (at_once, chained):
+        assert cond.dtype == torch.float32 and cond.mean(z).dtype == torch.float32
+        assert float((cond.mean(z) - y).abs().max()) < 1e-4
+        cov = cond.cov(z, observation_noise=False)
+        assert cov.dtype == torch.float32 and float(cov.diagonal(dim1=-2, dim2=-1).abs().max()) < 1e-4
+    samples = at_once.sample(8, z, generator=torch.Generator().manual_seed(0))
+    assert samples.dtype == torch.float32 and float((samples - y).abs().max()) < 1e-3
+
+
+def test_solve_dtype_is_a_floor_not_a_cast(promp, monkeypatch):
+    """SOLVE_DTYPE = float32 solves float32 primitives in float32 again (the close via point is missed, the
+    trade-off its docstring names) and never narrows a float64 one."""
+    monkeypatch.setattr(hvmp.promp, "SOLVE_DTYPE", torch.float32)
+    z = torch.tensor([0.99, 0.991])
+    y = promp.mean(z.to(F64)) + torch.tensor([[0.0, 0.0], [0.3, -0.2]], dtype=F64)
+    narrow = promp.to(dtype=torch.float32).condition(z, y.float())
+    assert float((narrow.mean(z) - y.float()).abs().max()) > 1e-2
+    wide = promp.condition(z.to(F64), y)
+    assert wide.dtype == F64 and float((wide.mean(z.to(F64)) - y).abs().max()) < 1e-5
