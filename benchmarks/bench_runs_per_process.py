@@ -60,6 +60,8 @@ def compose_cells(k_runs: int, args, preset: str | None = None):
     """The first ``k_runs`` cells' configs, checked as the command line checks them."""
     if preset is not None:
         args = argparse.Namespace(**{**vars(args), "preset": preset})
+    if args.frames == 0:  # (b) skipped: any valid budget, (a) never trains
+        args = argparse.Namespace(**{**vars(args), "frames": 16})
     with initialize_config_dir(str(CONFIG_DIR), version_base=None):
         cfgs = [compose("train", overrides=cell_overrides(k, args)) for k in range(k_runs)]
     for cfg in cfgs:

@@ -43,6 +43,10 @@ loss:
   # "auto" lets it settle (docs/results.md: Sine, ProMP, exp phase).
   loss_function: l2      # Q regression loss: l2 | l1 | smooth_l1
   num_qvalue_nets: 2     # clipped double-Q
+  # The critics in a Python loop instead of one torch.vmap (SACLoss's deactivate_vmap; same arithmetic):
+  # vmap's per-op overhead outweighs its batching for 2 small MLPs on a CPU (benchmarks/profile_update.py:
+  # 1.27x faster step at 128 x 128, 1 thread). Set false where vmap wins (measure on your device).
+  deactivate_vmap: true
 
 collector:
   total_frames: 5_000                 # budget in env (macro) steps; the thesis trains 500_000 (Table A.1)
@@ -56,6 +60,8 @@ replay_buffer:
 logger:
   interval: 250       # env steps between train/* rows (every row averages the episodes since the last one)
   progress_bar: true  # tqdm bar: steps, rate, ETA and the latest success rate
+  video: false        # log one evaluation episode as a video at every evaluation (logger.log_video): CSV writes
+                      # it under logs/videos, wandb shows it (needs moviepy)
 
 checkpoint:
   interval: 1_000      # env steps between checkpoints (a multiple of logger.interval); the last one always
@@ -116,4 +122,4 @@ hydra:
   job:
     config:
       override_dirname:
-        exclude_keys: [resume, logger, logger.progress_bar, hydra/launcher]
+        exclude_keys: [resume, logger, logger.progress_bar, logger.video, hydra/launcher]

@@ -146,6 +146,7 @@ def test_run_directories_are_named_after_the_cell_and_resume_reuses_its_own():
         (["+planner.horizn=3"], r"unknown planner field\(s\) \['horizn'\]"),
         (["planner_data.ratio=1.5"], r"planner_data\.ratio"),
         (["planner_data.bc_weight=-1"], r"planner_data\.bc_weight"),
+        (["loss.deactivate_vmap=sometimes"], r"loss\.deactivate_vmap \('sometimes'\) must be true or false"),
     ],
 )
 def test_bad_values_fail_naming_the_field(overrides, field):
@@ -179,3 +180,17 @@ def test_compile_auto_compiles_long_budgets_only():
     assert compile_enabled(_compose("compile.enabled=true"))
     with pytest.raises(ValueError, match=r"compile\.enabled"):
         validate_config(_compose("compile.enabled=sometimes"))
+
+
+def test_logger_video_is_off_by_default_a_bool_and_needs_moviepy_for_wandb(monkeypatch):
+    import trainers.config
+
+    assert _compose().logger.video is False
+    validate_config(_compose("logger.video=true"))  # csv saves the frames as a tensor: nothing else needed
+    for value, shown in (("1", "1"), ("sometimes", "'sometimes'")):
+        with pytest.raises(ValueError, match=rf"logger\.video \({shown}\) must be true or false"):
+            validate_config(_compose(f"logger.video={value}"))
+    monkeypatch.setattr(trainers.config, "_HAS_MOVIEPY", False)
+    with pytest.raises(ValueError, match=r"logger\.video \(True\) must be false with logger=wandb"):
+        validate_config(_compose("logger=wandb", "logger.video=true"))
+    validate_config(_compose("logger=none", "logger.video=true"))  # nothing to log to: ignored

@@ -7,6 +7,7 @@ minutes into a run (an unknown dataset, a negative budget, a batch larger than t
 
 from __future__ import annotations
 
+import importlib.util
 from pathlib import Path
 
 import torch
@@ -34,6 +35,8 @@ RUN_CONFIG = "config.yaml"
 STORAGES = ("tensor", "memmap")
 LOGGERS = ("csv", "wandb", "none")
 LOSS_FUNCTIONS = ("l2", "l1", "smooth_l1")
+#: wandb encodes logged videos with moviepy (logger.video with logger=wandb)
+_HAS_MOVIEPY = importlib.util.find_spec("moviepy") is not None
 
 # `${hvmp_resumed:${resume},A,B}`: A when resuming, else B. configs/train.yaml uses it to send a resumed run
 # back into its own directory without overwriting hydra's record of the original launch.
@@ -148,6 +151,8 @@ def validate_config(cfg: DictConfig) -> None:
     if "discount" in cfg.loss:
         _check_choice(cfg, "loss.discount", ("step", "time"))
     _check_int(cfg, "loss.num_qvalue_nets", 1)
+    if not isinstance(OmegaConf.select(cfg, "loss.deactivate_vmap", default=False), bool):
+        _fail("loss.deactivate_vmap", cfg.loss.deactivate_vmap, "true or false")
 
     _check_int(cfg, "collector.total_frames", 1)
     _check_int(cfg, "collector.frames_per_batch", 1)
@@ -162,6 +167,11 @@ def validate_config(cfg: DictConfig) -> None:
 
     _check_choice(cfg, "logger.backend", LOGGERS)
     _check_int(cfg, "logger.interval", 1)
+    video = OmegaConf.select(cfg, "logger.video", default=False)
+    if not isinstance(video, bool):
+        _fail("logger.video", video, "true or false")
+    if video and cfg.logger.backend == "wandb" and not _HAS_MOVIEPY:
+        _fail("logger.video", video, "false with logger=wandb unless moviepy is installed")
     # Rows, checkpoints and evaluations share step boundaries: a checkpoint then always follows the row of
     # its step, which is what makes resumed logs exactly-once.
     if cfg.collector.frames_per_batch > cfg.logger.interval:

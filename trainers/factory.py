@@ -148,6 +148,7 @@ def make_loss(
         target_entropy=target_entropy if target_entropy == "auto" else float(target_entropy),
         delay_actor=False,
         delay_qvalue=True,
+        deactivate_vmap=bool(OmegaConf.select(cfg, "loss.deactivate_vmap", default=False)),
     )
     loss.make_value_estimator(gamma=cfg.loss.gamma)
     if OmegaConf.select(cfg, "loss.discount", default="step") == "time":
