@@ -2,9 +2,12 @@
 
 :class:`ViaPointEnv` is a batched TorchRL environment; :func:`make_env` builds it from names;
 :class:`ViaPointGymEnv` is the same task as a single-episode ``gymnasium.Env``, registered as
-``"hvmp/ViaPoint-v0"`` on import. Builds on :mod:`hvmp`; never imports the trainers.
+``"hvmp/ViaPoint-v0"`` on import; :func:`run_first_episodes` is the one loop that drives a deterministic policy
+through a batch's first episodes (pictures and the trainers' evaluation both run it). Builds on :mod:`hvmp`;
+never imports the trainers.
 """
 
+from envs.episodes import FIRST_EPISODE, run_first_episodes
 from envs.gym import ENV_ID, ViaPointGymEnv, register
 from envs.viapoint import (
     LOWER_LAYERS,
@@ -23,6 +26,7 @@ register()
 
 __all__ = [
     "ENV_ID",
+    "FIRST_EPISODE",
     "LOWER_LAYERS",
     "OBSERVATION_LAYOUT",
     "PATH_KEYS",
@@ -34,4 +38,5 @@ __all__ = [
     "lower_layer_label",
     "make_env",
     "register_lower_layer",
+    "run_first_episodes",
 ]

@@ -16,6 +16,7 @@ function                   does                                                 
 :func:`plot_episode`       an episode at four chosen times as a 2 x 2 grid                  Figs. 4.4-4.19
 :func:`plot_episode_path`  a whole episode in one panel: path, via points, obstacle track    --
 :func:`save_gif`           an episode as an animated GIF (matplotlib's PillowWriter)        --
+:func:`episode_frames`     the GIF's frames as an RGB array [T, 3, H, W] (logged videos)    --
 :func:`episode_times`      the instants a GIF shows                                         --
 =========================  ===============================================================  ==============
 
@@ -42,17 +43,20 @@ import numpy as np
 import torch
 from matplotlib.animation import PillowWriter
 from matplotlib.axes import Axes
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
 from matplotlib.patches import Ellipse, Rectangle
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
-from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 import hvmp
 import hvmp.plot as hp
+from envs.episodes import run_first_episodes
 from envs.viapoint import OBSERVATION_LAYOUT, TERM_KEYS, ViaPointEnv
 
 __all__ = [
     "Episode",
+    "episode_frames",
     "episode_times",
     "plot_episode",
     "plot_episode_path",
@@ -323,22 +327,23 @@ class Episode:
         return 1 + int(np.searchsorted(ends, t - 1e-9))
 
 
-def _as_action_fn(policy) -> Callable[[TensorDictBase], torch.Tensor]:
-    """A TorchRL actor (run deterministically) or a plain ``obs [1, 10] -> action`` callable, as one."""
+def _as_policy(policy) -> Callable[[TensorDictBase], TensorDictBase]:
+    """A TorchRL actor as it is (:func:`run_first_episodes` runs it deterministically on its device), or a plain
+    ``obs [1, 10] -> action`` callable as a TensorDict policy."""
     if isinstance(policy, TensorDictModuleBase):
-        parameter = next(policy.parameters(), None)
-
-        def act(td: TensorDictBase) -> torch.Tensor:
-            device = td.device if parameter is None else parameter.device
-            with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
-                return policy(td.clone().to(device)).get("action")
-
-        return act
+        return policy
     if not callable(policy):
         raise TypeError(
             f"policy must be callable (obs -> action) or a TorchRL actor, got {type(policy).__name__}"
         )
-    return lambda td: policy(td["observation"])
+
+    def act(td: TensorDictBase) -> TensorDictBase:
+        action = torch.as_tensor(policy(td["observation"]))
+        if action.numel() != 4:
+            raise ValueError(f"policy must return 4 action values, got shape {tuple(action.shape)}")
+        return td.set("action", action.reshape(1, 4).to(torch.float32))
+
+    return act
 
 
 def _with_obstacle(td: TensorDictBase, snapshot: dict[str, torch.Tensor]) -> TensorDictBase:
@@ -362,6 +367,9 @@ def run_episode(
     obstacle: tuple | None = None,
 ) -> Episode:
     """Reset ``env`` and run ``policy`` until the episode ends or ``max_steps`` macro steps have passed.
+
+    The loop is :func:`envs.episodes.run_first_episodes`, the one the trainers' evaluation runs; this adds a
+    snapshot after the reset and after every step.
 
     Parameters
     ----------
@@ -389,33 +397,28 @@ def run_episode(
             f"run_episode records one episode: env must have batch_size [1] (make_env(..., num_envs=1)), "
             f"got {list(env.batch_size)}"
         )
-    if isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 1:
-        raise ValueError(f"max_steps must be a positive integer, got {max_steps!r}")
-    act = _as_action_fn(policy)
-    if seed is not None:
-        env.set_seed(seed)
-    td = env.reset()
-    if obstacle is not None:
-        env.set_obstacle(*obstacle)
-        td = _with_obstacle(td, env.snapshot(0))
-    snapshots, actions, rewards = [env.snapshot(0)], [], []
-    for _ in range(max_steps):
-        action = torch.as_tensor(act(td))
-        if action.numel() != 4:
-            raise ValueError(f"policy must return 4 action values, got shape {tuple(action.shape)}")
-        td = env.step(td.set("action", action.reshape(1, 4).to(torch.float32)))
+    policy = _as_policy(policy)
+    snapshots = []
+
+    def start(td: TensorDictBase) -> TensorDictBase:
+        if obstacle is not None:
+            env.set_obstacle(*obstacle)
+            td = _with_obstacle(td, env.snapshot(0))
         snapshots.append(env.snapshot(0))
-        actions.append(td["action"][0].clamp(-1.0, 1.0))
-        nxt = td["next"]
-        rewards.append(torch.stack([nxt[key][0, 0] for key in ("reward", *TERM_KEYS)]))
-        if bool(nxt["done"].any()):
-            break
-        td = env.step_mdp(td)
-    table = torch.stack(rewards)  # [n_steps, 1 + len(TERM_KEYS)]
+        return td
+
+    rollout = run_first_episodes(
+        env,
+        policy,
+        max_steps=max_steps,
+        seed=seed,
+        on_reset=start,
+        on_step=lambda transition: snapshots.append(env.snapshot(0)),
+    )[0]  # [n_steps]: one environment, which stops at its first episode's end
     return Episode(
         snapshots=tuple(snapshots),
-        actions=torch.stack(actions),
-        rewards={key: table[:, i] for i, key in enumerate(("reward", *TERM_KEYS))},
+        actions=rollout["action"].clamp(-1.0, 1.0),
+        rewards={key: rollout["next", key][:, 0] for key in ("reward", *TERM_KEYS)},
     )
 
 
@@ -565,6 +568,93 @@ def episode_times(episode: Episode, frames_per_step: int) -> list[float]:
     return times
 
 
+def _animation(
+    env: ViaPointEnv, episode: Episode, frames_per_step: int, dpi: float, n_std: float
+) -> tuple[Figure, list[float], Callable[[float], None]]:
+    """The animation's figure on an Agg canvas (whatever pyplot's backend), its instants, and ``show(t)``,
+    which redraws what moves for instant ``t``.
+
+    The background (arena, demonstrations) and the legend are drawn once, the layout is then fixed, so the axes
+    keep still from frame to frame while the title changes.
+    """
+    times = episode_times(episode, frames_per_step)
+    fig = Figure(figsize=_STATE_FIGSIZE, dpi=dpi, layout="constrained")
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot()
+    _draw_background(env, episode.snapshots[0], ax, n_std)
+    background = set(ax.get_children())
+    conditioned = [_recondition(env, snapshot) for snapshot in episode.snapshots]
+
+    def dynamic() -> list:
+        return [artist for artist in ax.get_children() if artist not in background]
+
+    def draw(t: float) -> list:
+        """Draw instant ``t`` over the background; returns the artists it added."""
+        step, trail, instant = _moment(episode, t)
+        snapshot, cond = episode.snapshots[step], conditioned[step]
+        _draw_instant(env, snapshot, ax, *_instant(env, snapshot, instant, cond), cond, trail, n_std)
+        return dynamic()
+
+    # One legend for the whole animation, from instants that between them show every kind of artist (the
+    # last step's planned rest can vanish at its end, a collision shows only there), each label taken from
+    # one instant only; then the layout is fixed.
+    for t in sorted({times[1], times[-frames_per_step], times[-1]}):
+        kept = set(dynamic())
+        seen = {artist.get_label() for artist in kept}
+        for artist in draw(t):
+            if artist not in kept and artist.get_label() in seen:
+                artist.remove()
+    background.add(hp.legend(ax, loc="upper left", bbox_to_anchor=(1.02, 1.0), borderaxespad=0.0))
+    fig.canvas.draw()
+    fig.set_layout_engine("none")
+
+    def show(t: float) -> None:
+        for artist in dynamic():
+            artist.remove()
+        draw(t)
+
+    return fig, times, show
+
+
+def episode_frames(
+    env: ViaPointEnv,
+    episode: Episode,
+    *,
+    frames_per_step: int = 4,
+    dpi: float = 60.0,
+    n_std: float = 2.0,
+) -> np.ndarray:
+    """An episode's animation as RGB frames, e.g. for a logger's video (TorchRL's ``log_video``).
+
+    The frames are those of :func:`save_gif` without its pause, each drawn on an Agg canvas and read from its
+    pixel buffer.
+
+    Parameters
+    ----------
+    env, episode
+        As for :func:`plot_episode`.
+    frames_per_step : int
+        Instants per macro step (:func:`episode_times`).
+    dpi : float
+        Resolution: a frame is ``9 x 5.2`` inches, 540 x 312 pixels at 60 dpi.
+    n_std : float
+        Band radius of the demonstrations and the conditioned primitive, in standard deviations.
+
+    Returns
+    -------
+    frames : ndarray of uint8, shape (1 + frames_per_step * episode.n_steps, 3, H, W)
+        Time, channel (RGB), height, width: the start, then ``frames_per_step`` instants per macro step.
+    """
+    _check_episode(env, episode)
+    fig, times, show = _animation(env, episode, frames_per_step, dpi, n_std)
+    frames = []
+    for t in times:
+        show(t)
+        fig.canvas.draw()
+        frames.append(np.asarray(fig.canvas.buffer_rgba())[..., :3].copy())  # [H, W, RGB]; drop alpha
+    return np.stack(frames).transpose(0, 3, 1, 2)
+
+
 def save_gif(
     env: ViaPointEnv,
     episode: Episode,
@@ -605,44 +695,13 @@ def save_gif(
     if not (fps > 0 and pause >= 0):
         raise ValueError(f"fps must be positive and pause non-negative, got fps={fps!r}, pause={pause!r}")
     path = Path(path)
-    times = episode_times(episode, frames_per_step)
-    fig, ax = plt.subplots(figsize=_STATE_FIGSIZE, dpi=dpi, layout="constrained")
-    _draw_background(env, episode.snapshots[0], ax, n_std)
-    background = set(ax.get_children())
-    conditioned = [_recondition(env, snapshot) for snapshot in episode.snapshots]
-
-    def dynamic() -> list:
-        return [artist for artist in ax.get_children() if artist not in background]
-
-    def draw(t: float) -> list:
-        """Draw instant ``t`` over the background; returns the artists it added."""
-        step, trail, instant = _moment(episode, t)
-        snapshot, cond = episode.snapshots[step], conditioned[step]
-        _draw_instant(env, snapshot, ax, *_instant(env, snapshot, instant, cond), cond, trail, n_std)
-        return dynamic()
-
-    # One legend for the whole animation, from instants that between them show every kind of artist (the
-    # last step's planned rest can vanish at its end, a collision shows only there), each label taken from
-    # one instant only; then the layout is fixed, so the axes keep still while the title changes.
-    for t in sorted({times[1], times[-frames_per_step], times[-1]}):
-        kept = set(dynamic())
-        seen = {artist.get_label() for artist in kept}
-        for artist in draw(t):
-            if artist not in kept and artist.get_label() in seen:
-                artist.remove()
-    background.add(hp.legend(ax, loc="upper left", bbox_to_anchor=(1.02, 1.0), borderaxespad=0.0))
-    fig.canvas.draw()
-    fig.set_layout_engine("none")
-
+    fig, times, show = _animation(env, episode, frames_per_step, dpi, n_std)
     writer = PillowWriter(fps=fps)
     with writer.saving(fig, path, dpi):
         for t in times:
-            for artist in dynamic():
-                artist.remove()
-            draw(t)
+            show(t)
             writer.grab_frame()
         # repeats of the last frame hold it: Pillow merges identical frames and adds up their durations
         for _ in range(round(pause * fps)):
             writer.grab_frame()
-    plt.close(fig)
     return path

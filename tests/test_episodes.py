@@ -1,10 +1,22 @@
-"""trainers.episodes: per-episode sums and counts from batched transitions, reset when an episode ends."""
+"""trainers.episodes: per-episode sums and counts from batched transitions, reset when an episode ends; and
+envs.episodes.run_first_episodes, the loop that run_episodes and envs.render.run_episode share.
+
+The shared loop runs on generated l-shape demonstrations (VMP, ReLU phase, 10 basis functions) with fixed
+actions; returns are float32 sums compared with ``atol=1e-6``.
+"""
 
 import pytest
 import torch
 from tensordict import TensorDict
+from tensordict.nn import TensorDictModule
+from torch import nn
 
-from trainers.episodes import EPISODE_FIELDS, EpisodeTracker, episode_metrics, summarize
+from envs import FIRST_EPISODE, make_env, run_first_episodes
+from envs.render import run_episode
+from trainers.episodes import EPISODE_FIELDS, EpisodeTracker, episode_metrics, run_episodes, summarize
+
+#: tolerance on float32 returns summed in different orders
+ATOL = 1e-6
 
 
 def transition(
@@ -142,3 +154,88 @@ def test_accumulated_means_equal_the_means_of_the_emitted_episodes():
     for key, value in expected.items():
         assert got[key] == pytest.approx(value, rel=1e-6, abs=1e-6), key
     assert by_sum.drain_means("train") == {}
+
+
+# -- the shared loop ---------------------------------------------------------------------------------------
+#: one action [dp_x, dp_y, dt, alpha] per environment, played at every step on the l-shape scenes of seed 1:
+#: the first episodes last 1, 8 (cut off: the slowest segments), 1 and 3 steps; with ENDING 1, 1, 1 and 3, so
+#: the loop stops after 3 steps.
+MIXED = torch.tensor([[0, 0, 1.0, 0], [0, 0, -1.0, 0], [0, 0, 0, 0], [0.5, -0.5, -0.5, 0.3]])
+ENDING = MIXED.clone()
+ENDING[1] = torch.tensor([0.2, 0.2, 0.5, 0.0])
+
+
+def constant(actions: torch.Tensor):
+    return lambda td: td.set("action", actions.clone())
+
+
+@pytest.mark.parametrize(("actions", "lengths"), [(MIXED, [1, 8, 1, 3]), (ENDING, [1, 1, 1, 3])])
+def test_run_episodes_records_are_the_first_episodes_of_the_shared_loop(demos, actions, lengths):
+    env = make_env(demos, mp="vmp", phase="relu", num_envs=4, seed=0, n_basis=10)
+    rollout = run_first_episodes(env, constant(actions), seed=1, max_steps=8)
+    episodes = run_episodes(env, constant(actions), seed=1, max_steps=8)
+    steps = max(lengths)
+    assert rollout.batch_size == (4, steps)  # stopped once every first episode had ended, or at max_steps
+    first = rollout[FIRST_EPISODE]
+    done = rollout["next", "done"][..., 0]
+    # the mask is a prefix per environment, up to and including the step that ended its first episode
+    assert torch.equal(first, torch.arange(steps) < first.sum(1, keepdim=True))
+    assert not first.all()  # environments that ended early went on stepping fresh episodes
+    assert first.sum(1).tolist() == lengths
+    ended = (done & first).any(1)
+    assert ended.tolist() == [n < 8 for n in lengths]
+    assert episodes["env"].tolist() == [0, 1, 2, 3] and episodes["ordinal"].tolist() == [0] * 4
+    assert episodes["episode_length"].tolist() == [float(n) for n in lengths]
+    assert episodes["unfinished"].tolist() == (~ended).float().tolist()
+    for key, field in (("reward", "episode_return"), ("r_sim", "r_sim"), ("r_col", "r_col")):
+        sums = torch.where(first, rollout["next", key][..., 0], 0.0).sum(1)
+        torch.testing.assert_close(episodes[field], sums, atol=ATOL, rtol=0)
+    success = (rollout["next", "success"][..., 0] & first & done).any(1)
+    assert episodes["success"].tolist() == success.float().tolist()
+    torch.testing.assert_close(rollout["action"], actions[:, None].expand(4, steps, 4))
+
+
+#: a deterministic linear policy tanh(obs W + b): 8 and 10 macro steps on the scenes of seeds 0 and 1
+WEIGHTS = 0.5 * torch.randn(10, 4, generator=torch.Generator().manual_seed(0))
+BIAS = torch.tensor([0.0, 0.0, -0.8, 0.0])
+
+
+def _obs_policy(obs: torch.Tensor) -> torch.Tensor:
+    return torch.tanh(obs @ WEIGHTS + BIAS)
+
+
+def _actor() -> TensorDictModule:
+    """The same policy as a TorchRL actor."""
+    net = nn.Linear(10, 4)
+    with torch.no_grad():
+        net.weight.copy_(WEIGHTS.T)
+        net.bias.copy_(BIAS)
+    return TensorDictModule(nn.Sequential(net, nn.Tanh()), in_keys=["observation"], out_keys=["action"])
+
+
+@pytest.mark.parametrize("kind", ["obs -> action", "actor"])
+@pytest.mark.parametrize("seed", [0, 1])
+def test_run_episode_records_the_shared_loop_on_one_environment(demos, kind, seed):
+    env = make_env(demos, mp="vmp", phase="relu", num_envs=1, seed=0, n_basis=10)
+    if kind == "actor":
+        policy = shared = _actor()
+    else:
+        policy, shared = _obs_policy, lambda td: td.set("action", _obs_policy(td["observation"]))
+    episode = run_episode(env, policy, seed=seed, max_steps=10)
+    rollout = run_first_episodes(env, shared, seed=seed, max_steps=10)[0]
+    assert episode.n_steps == rollout.shape[0] > 1 and rollout[FIRST_EPISODE].all()
+    assert len(episode.snapshots) == episode.n_steps + 1
+    torch.testing.assert_close(episode.actions, rollout["action"].clamp(-1, 1), atol=ATOL, rtol=0)
+    assert episode.episode_return == pytest.approx(float(rollout["next", "reward"].sum()), abs=ATOL)
+    for key, values in episode.rewards.items():
+        torch.testing.assert_close(values, rollout["next", key][:, 0], atol=ATOL, rtol=0)
+    assert episode.success == bool(rollout["next", "success"][-1])
+    assert episode.collision == bool(rollout["next", "collision"][-1])
+
+
+def test_the_shared_loop_refuses_bad_actions_and_step_counts(demos):
+    env = make_env(demos, mp="vmp", phase="relu", num_envs=4, seed=0, n_basis=10)
+    with pytest.raises(ValueError, match=r"actions of shape \[4, 4\], got \[4, 3\]"):
+        run_first_episodes(env, constant(torch.zeros(4, 3)), max_steps=3)
+    with pytest.raises(ValueError, match="max_steps must be a positive integer, got 0"):
+        run_first_episodes(env, constant(torch.zeros(4, 4)), max_steps=0)

@@ -1,6 +1,6 @@
 """envs.render: the state render draws the section 4.2 legend where the environment says things are, a
-collision is marked, episodes are recorded faithfully, and the grid and the GIF have the expected size and
-frame count.
+collision is marked, episodes are recorded faithfully, and the grid, the GIF and the video frames have the
+expected size and frame count.
 
 Scenarios are scripted (the obstacle placed by hand, fixed actions) on generated l-shape demonstrations, so
 every outcome is known in advance and nothing is downloaded.
@@ -20,7 +20,15 @@ from torch import nn
 
 import hvmp.plot as hp
 from envs import make_env
-from envs.render import Episode, episode_times, plot_episode, render_state, run_episode, save_gif
+from envs.render import (
+    Episode,
+    episode_frames,
+    episode_times,
+    plot_episode,
+    render_state,
+    run_episode,
+    save_gif,
+)
 
 #: actions [dp_x, dp_y, dt, alpha] in [-1, 1]: the nominal via point after the mid duration / after the
 #: longest one, which reaches the goal phase (the ReLU phase at standard speed is z = t)
@@ -306,3 +314,25 @@ def test_gif_has_one_frame_per_instant_and_holds_the_last(env, success, tmp_path
     assert durations == [frame_ms] * (len(times) - 1) + [frame_ms * (1 + round(pause * fps))]
     with pytest.raises(ValueError, match="frames_per_step"):
         save_gif(env, success, tmp_path / "bad.gif", frames_per_step=0)
+
+
+def test_episode_frames_are_the_gif_instants_as_uint8_rgb(env, success, tmp_path):
+    per_step = 3
+    frames = episode_frames(env, success, frames_per_step=per_step, dpi=40)
+    assert frames.dtype == np.uint8
+    assert frames.shape == (1 + per_step * success.n_steps, 3, 208, 360)  # [T, RGB, 5.2 x 9 inches at 40 dpi]
+    assert len(frames) == len(episode_times(success, per_step))
+    assert (frames < 200).any(1).mean() > 0.01  # every frame carries ink
+    moved = np.abs(np.diff(frames.astype(int), axis=0)).sum((1, 2, 3))
+    assert (moved > 0).all()  # each frame shows another instant
+    # the same pixels as the GIF's frames, up to the GIF's 256-colour palette
+    path = save_gif(env, success, tmp_path / "episode.gif", frames_per_step=per_step, pause=0.0, dpi=40)
+    with Image.open(path) as gif:
+        assert gif.n_frames == len(frames)
+        gif.seek(len(frames) - 1)
+        last = np.asarray(gif.convert("RGB")).transpose(2, 0, 1).astype(int)
+    assert np.abs(last - frames[-1]).mean() < 5.0
+    with pytest.raises(ValueError, match="frames_per_step"):
+        episode_frames(env, success, frames_per_step=0)
+    with pytest.raises(TypeError, match="run_episode"):
+        episode_frames(env, success.snapshots)

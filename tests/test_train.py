@@ -388,3 +388,32 @@ def test_resume_of_a_sweep_directory_continues_every_unfinished_run(tmp_path):
         assert ckpt.load_checkpoint(sweep / f"seed={seed}" / ckpt.CHECKPOINT)["frames"] == 40
     again = cli(f"resume={sweep}", "collector.total_frames=40")
     assert again.returncode == 0 and "continuing its 0 unfinished run(s)" in again.stdout
+
+
+# -- the evaluation video ------------------------------------------------------------------------------------
+def test_logger_video_logs_one_evaluation_episode_per_evaluation_under_logs_videos(tmp_path):
+    from envs.render import run_episode
+    from trainers.evaluate import load_policy
+    from trainers.train import VIDEO_FRAMES_PER_STEP
+
+    run = tmp_path / "run"
+    quick = {"collector.total_frames": 40, "eval.interval": 20, "eval.test_at_end": "false"}
+    train(compose_tiny(**quick, **{"logger.video": "true"}), run)
+    videos = run / "logs" / "videos" / "eval"
+    # one per evaluation
+    assert sorted(path.name for path in videos.iterdir()) == ["episode_20.pt", "episode_40.pt"]
+    video = torch.load(videos / "episode_40.pt", weights_only=True)
+    assert video.dtype == torch.uint8 and video.shape[0] == 1 and video.shape[2:] == (3, 312, 540)
+    # the episode of the final (checkpointed) actor on the scene of eval.seed, 1 + 4 frames per macro step
+    cfg, env, actor = load_policy(run)
+    episode = run_episode(env, actor, seed=cfg.eval.seed, max_steps=cfg.eval.max_episode_steps)
+    assert video.shape[1] == 1 + VIDEO_FRAMES_PER_STEP * episode.n_steps > 1
+    # recording draws from no random generator of the training: the same run without it logs the same curves
+    train(compose_tiny(**quick), tmp_path / "plain")
+    assert not any((tmp_path / "plain" / "logs" / "videos").iterdir())
+    for name in ("train/loss_actor", "train/loss_qvalue", "eval/episode_return"):
+        path = Path("logs/scalars") / f"{name}.csv"
+        assert read_csv(run / path) == read_csv(tmp_path / "plain" / path), name
+    # without a logger there is nothing to log to
+    train(compose_tiny(**quick, logger="none", **{"logger.video": "true"}), tmp_path / "none")
+    assert not (tmp_path / "none" / "logs").exists()

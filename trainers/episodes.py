@@ -13,7 +13,8 @@ import functools
 import torch
 from tensordict import TensorDictBase
 from torchrl.envs import EnvBase
-from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from envs.episodes import run_first_episodes
 
 __all__ = ["EPISODE_FIELDS", "REWARD_TERMS", "EpisodeTracker", "episode_metrics", "run_episodes", "summarize"]
 
@@ -166,12 +167,12 @@ def _concat(records: list[dict[str, torch.Tensor]]) -> dict[str, torch.Tensor]:
     return {key: torch.cat([record[key] for record in records]) for key in records[0]}
 
 
-@torch.no_grad()
 def run_episodes(env: EnvBase, policy, *, seed: int, max_steps: int) -> dict[str, torch.Tensor]:
     """Run the deterministic ``policy`` through the first episode of every environment of ``env``.
 
     The scenes (start, obstacle) depend only on ``seed`` and the batch size, never on the policy: a trained
-    actor and the planner (:mod:`trainers.plan`) meet the same scenes, one per environment.
+    actor and the planner (:mod:`trainers.plan`) meet the same scenes, one per environment. The loop is
+    :func:`envs.episodes.run_first_episodes`; its transitions are then fed to an :class:`EpisodeTracker`.
 
     Parameters
     ----------
@@ -190,22 +191,12 @@ def run_episodes(env: EnvBase, policy, *, seed: int, max_steps: int) -> dict[str
     dict of str to tensor
         As :meth:`EpisodeTracker.update`, one record per environment ordered by ``"env"``, ``[n_envs]`` each.
     """
-    num_envs = env.batch_size[0]
-    tracker = EpisodeTracker(num_envs, device=env.device)
-    parameters = getattr(policy, "parameters", None)
-    first = next(parameters(), None) if parameters is not None else None
-    policy_device = env.device if first is None else first.device
-    env.set_seed(seed)
+    rollout = run_first_episodes(env, policy, seed=seed, max_steps=max_steps)  # [n_envs, T]
+    tracker = EpisodeTracker(env.batch_size[0], device=env.device)
     records = []
-    with set_exploration_type(ExplorationType.DETERMINISTIC):
-        state = env.reset()
-        for _ in range(max_steps):
-            action = policy(state.to(policy_device)).get("action")
-            transition, state = env.step_and_maybe_reset(state.set("action", action.to(env.device)))
-            episodes = tracker.update(transition)
-            records.append({key: value[episodes["ordinal"] == 0] for key, value in episodes.items()})
-            if bool((tracker.finished > 0).all()):
-                break
+    for t in range(rollout.shape[1]):
+        episodes = tracker.update(rollout[:, t])
+        records.append({key: value[episodes["ordinal"] == 0] for key, value in episodes.items()})
     running = tracker.finished == 0
     if bool(running.any()):
         records.append(tracker.unfinished(running))

@@ -64,6 +64,8 @@ __all__ = ["cli", "main", "quote_paths", "train", "train_many"]
 
 #: Table A.1's number of training steps
 THESIS_STEPS = 500_000
+#: the evaluation video (``logger.video``): instants per macro step, frames per second (two macro steps a second)
+VIDEO_FRAMES_PER_STEP, VIDEO_FPS = 4, 8
 
 
 class _Window:
@@ -154,6 +156,13 @@ class _Run:
         # written once the checkpoint is known to fit: resume and evaluate read the config from here
         OmegaConf.save(cfg, run_dir / RUN_CONFIG, resolve=True)
         self.logger = make_logger(cfg, run_dir, None if state is None else state.get("logger"))
+        # logger.video: one scene, the same at every evaluation, played by a single environment
+        video = OmegaConf.select(cfg, "logger.video", default=False)
+        self.video_env = (
+            make_env(cfg, num_envs=1, seed=cfg.eval.seed)
+            if video and self.logger is not None and self.eval_env is not None
+            else None
+        )
         print(
             f"hvmp-train: {cfg.dataset.name} / {cfg.mp.name} / {cfg.phase.name} phase, seed {cfg.seed}: "
             f"{'resuming at' if state else 'starting'} step {self.frames} of {cfg.collector.total_frames} "
@@ -229,6 +238,8 @@ class _Run:
             self.last_success = row.get("train/success_rate", self.last_success)
         if self.eval_env is not None and (_crossed(before, frames, cfg.eval.interval) or frames == total):
             self.log(_evaluate(cfg, self.eval_env, self.actor))
+            if self.video_env is not None:
+                _log_video(cfg, self.logger, self.video_env, self.actor, step=frames)
         if frames == total and cfg.eval.test_at_end and not self.tested:
             self.test_episodes = run_test_protocol(cfg, self.actor, self.run_dir)
             self.log(episode_metrics("test", self.test_episodes))
@@ -351,6 +362,17 @@ def _evaluate(cfg: DictConfig, eval_env, actor) -> dict[str, float]:
     """``eval.episodes`` deterministic episodes from the same seeded start states, as ``eval/*`` metrics."""
     episodes = run_episodes(eval_env, actor, seed=cfg.eval.seed, max_steps=cfg.eval.max_episode_steps)
     return episode_metrics("eval", episodes)
+
+
+def _log_video(cfg: DictConfig, logger, env, actor, *, step: int) -> None:
+    """One deterministic episode on ``env`` (one environment, the scene of ``eval.seed``) as the video
+    ``eval/episode``, ``[1, T, 3, H, W]`` uint8 with ``T = 1 + VIDEO_FRAMES_PER_STEP * n_steps``."""
+    from envs.render import episode_frames, run_episode  # matplotlib only for runs that log videos
+
+    episode = run_episode(env, actor, seed=cfg.eval.seed, max_steps=cfg.eval.max_episode_steps)
+    frames = torch.from_numpy(episode_frames(env, episode, frames_per_step=VIDEO_FRAMES_PER_STEP))
+    # CSVLogger saves the tensor (logs/videos/eval/episode_<step>.pt) and ignores fps; wandb encodes an mp4
+    logger.log_video("eval/episode", frames[None], step=step, fps=VIDEO_FPS)
 
 
 def _resume_config(cfg: DictConfig, run_dir: Path, overrides: list[str] | None = None) -> DictConfig:
