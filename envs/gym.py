@@ -21,7 +21,7 @@ import torch
 from gymnasium import spaces
 from tensordict import TensorDict
 
-from envs.viapoint import OBSERVATION_LAYOUT, TERM_KEYS, make_env
+from envs.viapoint import OBSERVATION_LAYOUT, make_env
 
 __all__ = ["ENV_ID", "ViaPointGymEnv", "register"]
 
@@ -34,8 +34,9 @@ class ViaPointGymEnv(gymnasium.Env):
 
     Takes the keywords of :func:`envs.make_env` except ``num_envs`` (always one). Observations are float32
     ``(10,)`` arrays laid out as :data:`envs.viapoint.OBSERVATION_LAYOUT`, actions float32 ``(4,)`` in [-1, 1].
-    ``info`` holds the unweighted reward terms (``r_sim``, ``r_col``, ``r_goal``, ``r_speed``), ``success``,
-    ``collision``, ``n_via`` and ``dt``, as in the TorchRL environment.
+    ``info`` holds the unweighted reward terms (``r_sim``, ``r_col``, ``r_goal``, ``r_speed`` and any registered
+    ones: ``self.env.term_keys``), ``success``, ``collision``, ``n_via`` and ``dt``, as in the TorchRL
+    environment.
 
     Parameters
     ----------
@@ -84,11 +85,12 @@ class ViaPointGymEnv(gymnasium.Env):
         td = TensorDict({"action": torch.from_numpy(action)[None]}, batch_size=[1], device=self.env.device)
         out = self.env.step(td)["next"]
         # one transfer for every scalar; .tolist() gives fresh Python numbers, never views of the state
-        keys = ("reward", *TERM_KEYS, "dt", "terminated", "truncated", "success", "collision", "n_via")
+        terms = self.env.term_keys
+        keys = ("reward", *terms, "dt", "terminated", "truncated", "success", "collision", "n_via")
         values = torch.cat([out[key].reshape(1).to(torch.float64) for key in keys]).tolist()
-        reward, *terms = values[:5]
-        dt, terminated, truncated, success, collision, n_via = values[5:]
-        info = dict(zip(TERM_KEYS, terms))
+        reward, *term_values = values[: 1 + len(terms)]
+        dt, terminated, truncated, success, collision, n_via = values[1 + len(terms) :]
+        info = dict(zip(terms, term_values))
         info.update(success=bool(success), collision=bool(collision), n_via=int(n_via), dt=dt)
         return self._numpy(out["observation"]), reward, bool(terminated), bool(truncated), info
 

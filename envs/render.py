@@ -52,7 +52,7 @@ from tensordict.nn import TensorDictModuleBase
 import hvmp
 import hvmp.plot as hp
 from envs.episodes import run_first_episodes
-from envs.viapoint import OBSERVATION_LAYOUT, TERM_KEYS, ViaPointEnv
+from envs.viapoint import OBSERVATION_LAYOUT, ViaPointEnv
 
 __all__ = [
     "Episode",
@@ -275,7 +275,8 @@ class Episode:
         The actions taken, in [-1, 1] as the environment clipped them.
     rewards : dict of str to tensor
         ``"reward"`` (the weighted sum of eq. 3.1) and the unweighted terms ``"r_sim"``, ``"r_col"``,
-        ``"r_goal"``, ``"r_speed"``, each ``[n_steps]``.
+        ``"r_goal"``, ``"r_speed"`` and any registered ones (the environment's ``term_keys``), each
+        ``[n_steps]``.
     """
 
     snapshots: tuple[dict[str, torch.Tensor], ...]
@@ -418,7 +419,7 @@ def run_episode(
     return Episode(
         snapshots=tuple(snapshots),
         actions=rollout["action"].clamp(-1.0, 1.0),
-        rewards={key: rollout["next", key][:, 0] for key in ("reward", *TERM_KEYS)},
+        rewards={key: rollout["next", key][:, 0] for key in ("reward", *env.term_keys)},
     )
 
 

@@ -20,7 +20,8 @@ from __future__ import annotations
 import dataclasses
 import inspect
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
+from types import MappingProxyType
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -28,6 +29,8 @@ from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 import hvmp
+from envs import rewards
+from envs.rewards import TERM_KEYS, MacroStep
 from hvmp.data import Demonstrations
 from hvmp.phase import Phase
 
@@ -63,9 +66,6 @@ LAST_SEGMENT_KEYS = ("via_z", "via_y", "segment", "segment_t")
 
 #: phases at which the nominal mean and covariance are tabulated (spacing 2.5e-4)
 NOMINAL_TABLE_SIZE = 4001
-
-#: the unweighted reward terms, written next to ``"observation"`` so collectors carry them and trainers log them
-TERM_KEYS = ("r_sim", "r_col", "r_goal", "r_speed")
 
 #: the executed path's similarity to the demonstrations, per macro step (see ``ViaPointEnv._path_similarity``)
 PATH_KEYS = ("path_inside", "path_mahalanobis", "path_points")
@@ -138,6 +138,11 @@ class ViaPointConfig:
     k_col: float = 10.0
     k_goal: float = 1.0
     k_speed: float = 0.1
+    #: weights of registered reward terms (:func:`envs.register_reward_term`; each adds w r to the reward)
+    #: by name, replacing their registration defaults; given as a mapping
+    #: (``env.overrides.reward_weights={r_height: 0.5}``), stored as sorted ``(name, weight)`` pairs so the
+    #: config stays hashable (``dict(config.reward_weights)`` reads it)
+    reward_weights: Mapping[str, float] | tuple[tuple[str, float], ...] = ()
     #: a via point is inside the demonstrations when its squared Mahalanobis distance is at most the
     #: chi-square quantile of this confidence (eq. 3.2; 0.95: 5.99 for two dof)
     confidence: float = 0.95
@@ -179,6 +184,7 @@ class ViaPointConfig:
             positive(name)
         for name in ("k_sim", "k_col", "k_goal", "k_speed"):
             finite(name)
+        object.__setattr__(self, "reward_weights", rewards.check_reward_weights(self.reward_weights))
         # hydra hands over lists; store tuples so the config stays hashable and immutable
         radii = _pair(self.obstacle_radii, "obstacle_radii")
         if min(radii) <= 0:
@@ -248,8 +254,10 @@ class ViaPointEnv(EnvBase):
     TorchRL's ``RewardSum`` sums any of them): ``"reward"`` float32 ``[N, 1]`` and the unweighted terms below;
     ``"done"``/``"terminated"``/``"truncated"`` bool ``[N, 1]``; the unweighted reward terms ``"r_sim"`` in
     [-1, 1], ``"r_col"`` in {-1, 0}, ``"r_goal"`` in [-1, 1], ``"r_speed"`` in [-max |alpha - alpha_s|, 0],
-    float32 ``[N, 1]``; ``"success"``/``"collision"`` bool ``[N, 1]``; ``"n_via"`` int64 ``[N, 1]``, macro steps
-    in the current episode so far; ``"dt"`` float32 ``[N, 1]``, the duration of the step just taken (0 after
+    float32 ``[N, 1]``, then every term registered (:func:`envs.register_reward_term`) when the environment
+    was built, float32 ``[N, 1]`` within its registered bounds (:attr:`term_keys` lists them all, in order,
+    :attr:`reward_weights` their weights); ``"success"``/``"collision"`` bool ``[N, 1]``; ``"n_via"`` int64
+    ``[N, 1]``, macro steps in the current episode so far; ``"dt"`` float32 ``[N, 1]``, the duration of the step just taken (0 after
     a reset), for a semi-MDP discount gamma^dt (docs/environment.md gives the recipe).
 
     Termination: a collision (failure) or the phase reaching ``goal_phase`` without one (success); truncation:
@@ -306,6 +314,7 @@ class ViaPointEnv(EnvBase):
         self.phase = hvmp.make_phase(phase)
         self.demos = demos
         self.config = config
+        self._take_reward_terms()
         self._build_constants()
         self._build_specs()
         self._rng = torch.Generator(device=self.device)
@@ -314,6 +323,32 @@ class ViaPointEnv(EnvBase):
         self._allocate_state()
 
     # -- construction --------------------------------------------------------------------------------
+    def _take_reward_terms(self) -> None:
+        """Snapshot the registry of reward terms: one registered later does not change this environment."""
+        terms = dict(rewards.REWARD_TERMS)
+        # the config was validated against the registry when it was made; a term may have gone since
+        weights = dict(self.config.reward_weights)
+        gone = sorted(set(weights) - set(terms))
+        if gone:
+            raise ValueError(f"reward_weights: reward term(s) {gone} are no longer registered")
+        #: the unweighted reward terms this environment writes, in order: :data:`TERM_KEYS`, then the
+        #: terms registered when it was built (:func:`envs.register_reward_term`)
+        self.term_keys = tuple(terms)
+        self._reward_terms = terms
+        self._weights = {
+            name: getattr(self.config, term.weight_field) if term.builtin else weights.get(name, term.weight)
+            for name, term in terms.items()
+        }
+        # the registered terms, computed after the built-ins (which stay inline): (name, fn, weight)
+        self._extra_terms = tuple(
+            (name, term.fn, self._weights[name]) for name, term in terms.items() if not term.builtin
+        )
+
+    @property
+    def reward_weights(self) -> dict[str, float]:
+        """Every term's weight in the reward by name, in :attr:`term_keys` order (built-ins: ``config.k_*``)."""
+        return dict(self._weights)
+
     def _build_constants(self) -> None:
         cfg, dtype, dev = self.config, self.mp.dtype, self.device
         pos = self.demos.positions.to(device=dev, dtype=dtype)  # [n_demos, n_steps, 2]
@@ -381,12 +416,20 @@ class ViaPointEnv(EnvBase):
         )
         self.action_spec = Bounded(low=-1.0, high=1.0, shape=(n, 4), dtype=torch.float32, device=dev)
         # the reward and its unweighted terms: reward keys, so TorchRL's RewardSum and friends accept the terms
+        terms = {
+            name: Unbounded(shape=(n, 1), dtype=torch.float32, device=dev)
+            if math.isinf(term.low) and math.isinf(term.high)
+            else scalar(term.low, term.high)
+            for name, term in self._reward_terms.items()
+            if not term.builtin
+        }
         self.reward_spec = Composite(
             reward=Unbounded(shape=(n, 1), dtype=torch.float32, device=dev),
             r_sim=scalar(-1.0, 1.0),
             r_col=scalar(-1.0, 0.0),
             r_goal=scalar(-1.0, 1.0),
             r_speed=scalar(speed_low, 0.0),
+            **terms,
             shape=(n,),
             device=dev,
         )
@@ -414,7 +457,7 @@ class ViaPointEnv(EnvBase):
             "segment": zeros(k, 2),  # the last segment's sample points (visited up to the first hit)
             "segment_t": zeros(k),
             "dt": zeros(),
-            **{key: zeros() for key in (*TERM_KEYS, *PATH_KEYS)},
+            **{key: zeros() for key in (*self.term_keys, *PATH_KEYS)},
             "reward": zeros(),
             "success": zeros(dtype=torch.bool),
             "collision": zeros(dtype=torch.bool),
@@ -569,6 +612,35 @@ class ViaPointEnv(EnvBase):
         r_speed = (alpha - phase.alpha_standard).abs().neg().clamp_min(-self._speed_bound)
         reward = cfg.k_sim * r_sim + cfg.k_col * r_col + cfg.k_goal * r_goal + cfg.k_speed * r_speed
         terminated = collision | success
+        extra = {}
+        if self._extra_terms:
+            step = MacroStep(
+                env=self,
+                s=MappingProxyType({key: s[key] for key in SCENE_KEYS}),
+                action=action,
+                dt=dt,
+                alpha=alpha,
+                t0=t0,
+                dp=dp,
+                nominal=nominal,
+                via_z=via_z,
+                via_y=via_y,
+                segment=segment,
+                times=times,
+                phases=phases,
+                visited=self._sample_index <= stop,
+                position=position_new,
+                t=t_new,
+                z=z_new,
+                success=success,
+                collision=collision,
+                terms=MappingProxyType(
+                    {"r_sim": r_sim, "r_col": r_col, "r_goal": r_goal, "r_speed": r_speed}
+                ),
+            )
+            for name, fn, weight in self._extra_terms:
+                extra[name] = value = self._term_value(name, fn(step), n, reward)
+                reward = reward + weight * value
 
         out = dict(s)
         out["position"], out["t"], out["t0"], out["z"], out["alpha"] = position_new, t_new, t0, z_new, alpha
@@ -581,6 +653,7 @@ class ViaPointEnv(EnvBase):
             dt,
         )
         out["r_sim"], out["r_col"], out["r_goal"], out["r_speed"] = r_sim, r_col, r_goal, r_speed
+        out.update(extra)
         out["reward"] = reward
         out["success"], out["collision"], out["terminated"] = success, collision, terminated
         out["truncated"] = ~terminated & (t_new >= cfg.t_max)
@@ -588,6 +661,19 @@ class ViaPointEnv(EnvBase):
             visited = self._sample_index <= stop  # [M, K]: the path points the particle went through
             out.update(self._path_similarity(segment, phases, visited))
         return out
+
+    def _term_value(self, name: str, value, m: int, like: torch.Tensor) -> torch.Tensor:
+        """A registered term's ``value`` as a ``[M]`` tensor like ``like``, or an error naming the term."""
+        if not isinstance(value, torch.Tensor) or not value.is_floating_point():
+            kind = f"dtype {value.dtype}" if isinstance(value, torch.Tensor) else type(value).__name__
+            raise TypeError(f"reward term {name!r} must return a floating-point tensor, got {kind}")
+        if value.shape != (m,):
+            raise ValueError(f"reward term {name!r} must return shape [{m}], got {list(value.shape)}")
+        if value.device != like.device:
+            raise ValueError(
+                f"reward term {name!r} must return a tensor on {like.device}, got {value.device}"
+            )
+        return value.to(like.dtype)
 
     def _path_similarity(self, segment: torch.Tensor, phases: torch.Tensor, visited: torch.Tensor) -> dict:
         """How the executed path ``segment [M, K, 2]`` at ``phases [M, K]`` relates to the demonstrations.
@@ -658,7 +744,7 @@ class ViaPointEnv(EnvBase):
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         self._advance(self._check_action(tensordict.get("action")))
         out = self._outputs()
-        for key in ("reward", *TERM_KEYS):
+        for key in ("reward", *self.term_keys):
             out.set(key, self._s[key].to(torch.float32)[:, None])
         return out
 
@@ -712,7 +798,7 @@ class ViaPointEnv(EnvBase):
             raise ValueError(f"state must have batch {list(self.batch_size)}, got {list(state.batch_size)}")
         for key in ("success", "collision", "terminated", "truncated"):
             self._s[key] = torch.zeros_like(self._s[key])
-        for key in (*TERM_KEYS, *PATH_KEYS, "reward", "dt"):
+        for key in (*self.term_keys, *PATH_KEYS, "reward", "dt"):
             self._s[key] = torch.zeros_like(self._s[key])
         self._s.update({key: value.clone() for key, value in scene.items()})
 
@@ -734,7 +820,7 @@ class ViaPointEnv(EnvBase):
         Returns
         -------
         TensorDict, batch [M]
-            ``"return"`` (the undiscounted sum of rewards), every reward term summed (:data:`TERM_KEYS`),
+            ``"return"`` (the undiscounted sum of rewards), every reward term summed (:attr:`term_keys`),
             ``"steps"`` (macro steps taken), ``"success"``, ``"collision"``, ``"done"`` (the episode ended within
             ``H`` steps), all in the MP's dtype or bool. Finished rows are dropped from the batch as they end,
             so a sequence that ends early costs only its own steps.
@@ -751,14 +837,15 @@ class ViaPointEnv(EnvBase):
             raise ValueError(f"actions must be a tensor of shape [{m}, H, 4], got {shape}")
         actions = actions.to(device=self.device, dtype=self.mp.dtype)
         dtype, dev = self.mp.dtype, self.device
-        sums = torch.zeros(m, 1 + len(TERM_KEYS), dtype=dtype, device=dev)
+        keys = self.term_keys
+        sums = torch.zeros(m, 1 + len(keys), dtype=dtype, device=dev)
         steps = torch.zeros(m, dtype=torch.int64, device=dev)
         flags = torch.zeros(m, 3, dtype=torch.bool, device=dev)  # success, collision, done
         rows = torch.arange(m, device=dev)
         current = scene
         for h in range(actions.shape[1]):
             out = self._transition(current, actions[rows, h], path_metrics=False)
-            sums.index_add_(0, rows, torch.stack([out["reward"], *(out[key] for key in TERM_KEYS)], -1))
+            sums.index_add_(0, rows, torch.stack([out["reward"], *(out[key] for key in keys)], -1))
             steps[rows] += 1
             done = out["terminated"] | out["truncated"]
             flags[rows] |= torch.stack([out["success"], out["collision"], done], -1)
@@ -767,7 +854,7 @@ class ViaPointEnv(EnvBase):
             if rows.numel() == 0:
                 break
             current = {key: out[key][running] for key in SCENE_KEYS}
-        result = {"return": sums[:, 0], **{key: sums[:, i + 1] for i, key in enumerate(TERM_KEYS)}}
+        result = {"return": sums[:, 0], **{key: sums[:, i + 1] for i, key in enumerate(keys)}}
         result.update(steps=steps, success=flags[:, 0], collision=flags[:, 1], done=flags[:, 2])
         return TensorDict(result, batch_size=[m], device=dev)
 

@@ -62,6 +62,25 @@ def _fail(field: str, value, requirement: str) -> None:
     raise ValueError(f"{field} ({value!r}) must be {requirement}")
 
 
+def _check_reward_terms() -> None:
+    """Registered reward terms become episode fields, logged curves and table rows: refuse one whose name or
+    label is taken there (before training, not when its first row is logged)."""
+    from trainers.evaluate import table_rows  # evaluate imports this module
+    from trainers.factory import LOSS_KEYS
+
+    try:
+        table_rows()  # checks the names against the episode fields too
+    except ValueError as err:
+        raise ValueError(f"envs.REWARD_TERMS: {err}") from None
+    # the train/ curves that are not episode fields
+    train_only = {*LOSS_KEYS, "env_steps_per_s", "updates_per_s", "wall_clock_s"}
+    clashing = sorted(set(envs.REWARD_TERMS) & train_only)
+    if clashing:
+        raise ValueError(
+            f"envs.REWARD_TERMS: reward term(s) {clashing} clash with train/ curves; rename them"
+        )
+
+
 def _check_int(cfg: DictConfig, field: str, minimum: int) -> int:
     value = OmegaConf.select(cfg, field)
     if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
@@ -116,6 +135,7 @@ def validate_config(cfg: DictConfig) -> None:
         envs.ViaPointConfig.from_overrides(**OmegaConf.to_container(cfg.env.overrides, resolve=True))
     except (ValueError, TypeError) as err:
         raise ValueError(f"env.overrides: {err}") from None
+    _check_reward_terms()
     if not cfg.network.hidden_sizes or any(
         isinstance(n, bool) or not isinstance(n, int) or n < 1 for n in cfg.network.hidden_sizes
     ):

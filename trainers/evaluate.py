@@ -2,8 +2,9 @@
 
 The test (thesis 4.1) runs the trained policy deterministically on ``eval.test_episodes`` (300) fixed scenes
 drawn from ``eval.test_seed``, one episode each, and reports, as mean +/- std over the episodes, the rows of
-Tables 4.1-4.4: the return r, the reward terms r_sim, r_speed, r_goal and r_col (each summed over the episode),
-the success rate and the number of via points per episode. Then ``EXTRA_ROWS``: the fraction of via points
+Tables 4.1-4.4: the return r, the reward terms r_sim, r_speed, r_goal and r_col (each summed over the episode;
+then any registered with :func:`envs.register_reward_term`, labelled by their labels), the success rate and the
+number of via points per episode. Then ``EXTRA_ROWS``: the fraction of via points
 inside the nominal 95 % ellipse (outside via points are what make r_sim negative), the share of the executed
 path inside the demonstrations' 95 % band and its mean Mahalanobis distance to the nominal marginal at the
 same phase (how well the demonstrated style is kept), and the share of episodes cut off unfinished by
@@ -27,13 +28,14 @@ from __future__ import annotations
 import csv
 import math
 from collections import defaultdict
+from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
 
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-from envs import lower_layer_label
+from envs import lower_layer_label, reward_term_label
 from hvmp.phase import phase_label, phase_rank
 from trainers import checkpoint as ckpt
 from trainers.cli import arg, parse
@@ -45,7 +47,7 @@ from trainers.config import (
     resolve_device,
     validate_config,
 )
-from trainers.episodes import REWARD_TERMS, run_episodes, summarize
+from trainers.episodes import REWARD_TERMS, reward_terms, run_episodes, summarize, terms_of
 from trainers.factory import make_actor, make_env
 from trainers.plan import planner_test
 
@@ -58,17 +60,14 @@ __all__ = [
     "load_policy",
     "main",
     "run_test_protocol",
+    "table_rows",
     "test_summary",
     "test_table",
 ]
 
-#: table row label -> episode field, in the order of Tables 4.1-4.4
-TEST_ROWS = {
-    "r": "episode_return",
-    **{term: term for term in REWARD_TERMS},
-    "success rate": "success",
-    "number of via points": "episode_length",
-}
+#: the rows of Tables 4.1-4.4 around the reward terms: table row label -> episode field
+_BEFORE_TERMS = {"r": "episode_return"}
+_AFTER_TERMS = {"success rate": "success", "number of via points": "episode_length"}
 #: rows after the thesis's in every test table: how via points and executed paths relate to the demonstrations,
 #: and the episodes a step limit cut off
 EXTRA_ROWS = {
@@ -89,6 +88,35 @@ COST_ROWS = {
 TEST_CSV, TEST_MD, SUMMARY_CSV, SUMMARY_MD = "test.csv", "test.md", "summary.csv", "summary.md"
 
 
+def table_rows(terms: Iterable[str] | None = None) -> dict[str, str]:
+    """Table row label -> episode field, in the order of Tables 4.1-4.4: ``r``, the reward terms, the success
+    rate and the number of via points.
+
+    Parameters
+    ----------
+    terms : iterable of str, optional
+        Reward terms (default: every one registered now, :data:`envs.REWARD_TERMS`); a registered term's row
+        comes after the built-in ones, labelled by its label (:func:`envs.register_reward_term`).
+
+    Raises
+    ------
+    ValueError
+        For a term whose label is already another row's.
+    """
+    rows = dict(_BEFORE_TERMS)
+    others = {*_AFTER_TERMS, *EXTRA_ROWS, *GAP_ROWS, *COST_ROWS}
+    for term in reward_terms(terms):
+        label = reward_term_label(term)
+        if label in rows or label in others:
+            raise ValueError(f"reward term {term!r}: its label {label!r} is already a row of the test tables")
+        rows[label] = term
+    return {**rows, **_AFTER_TERMS}
+
+
+#: :func:`table_rows` of the built-in terms: the rows of Tables 4.1-4.4 exactly
+TEST_ROWS = table_rows(REWARD_TERMS)
+
+
 def _pm(mean: float, std: float) -> str:
     return f"{mean:.2f} ± {std:.2f}"
 
@@ -105,7 +133,8 @@ def test_summary(
     """Every row of a test table as (mean, std) over episodes; with ``planner`` (the planner's episodes on the
     same scenes, in the same order) also :data:`GAP_ROWS`."""
     per_field = summarize(episodes)
-    summary = {label: per_field[field] for label, field in {**TEST_ROWS, **EXTRA_ROWS}.items()}
+    rows = {**table_rows(terms_of(episodes)), **EXTRA_ROWS}
+    summary = {label: per_field[field] for label, field in rows.items()}
     if planner is not None:
         policy_r, planner_r = episodes["episode_return"].double(), planner["episode_return"].double()
         if policy_r.shape != planner_r.shape:
@@ -260,13 +289,22 @@ def aggregate_sweep(sweep_dir: str | Path, *, retest: bool = False, **test_kwarg
             {**_read_test(run_dir), **_read_cost(run_dir, cfg)}
         )
 
+    # the terms registered now, and after them those of test tables written where other terms were registered
+    term_rows = list(table_rows())
+    known = {*term_rows, *EXTRA_ROWS, *GAP_ROWS, *COST_ROWS}
+    written = [
+        label for by_cell in cells.values() for runs in by_cell.values() for run in runs for label in run
+    ]
+    other = [label for label in dict.fromkeys(written) if label not in known]
+    after = term_rows.index(next(iter(_AFTER_TERMS)))
+    labels = [*term_rows[:after], *other, *term_rows[after:], *EXTRA_ROWS, *GAP_ROWS, *COST_ROWS]
     markdown, csv_rows = [], []
     for dataset, by_cell in sorted(cells.items()):
         # thesis order: linear first, then the phase function; ProMP before VMP within a phase
         keys = sorted(by_cell, key=lambda cell: (phase_rank(cell[1]), cell[0]))
         header = ["metric"] + [f"{lower_layer_label(mp)} {phase_label(phase)}" for mp, phase in keys]
         rows = []
-        for label in [*TEST_ROWS, *EXTRA_ROWS, *GAP_ROWS, *COST_ROWS]:
+        for label in labels:
             row = [label]
             for key in keys:
                 # a row an older test.csv lacks is NaN: shown as n/a (python -m trainers.evaluate retest=true)

@@ -31,8 +31,9 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDictBase
 
+import envs
 from trainers.config import CONFIG_DIR, CONFIG_NAME, validate_config
-from trainers.episodes import EPISODE_FIELDS, run_episodes
+from trainers.episodes import episode_fields, run_episodes
 from trainers.factory import make_env
 
 __all__ = [
@@ -300,6 +301,15 @@ def cache_path(cfg: DictConfig, kind: str, scenes: list, cache_dir=None) -> Path
         "scenes": scenes,
         "planner": dataclasses.asdict(PlannerConfig.from_config(_planner_section(cfg))),
     }
+    # registered reward terms change what is planned (a term by its name, weight and function's name); only
+    # they enter the key, so caches of the built-in reward keep their file names
+    registered = [
+        [name, term.weight, getattr(term.fn, "__module__", ""), getattr(term.fn, "__qualname__", "")]
+        for name, term in envs.REWARD_TERMS.items()
+        if not term.builtin
+    ]
+    if registered:
+        key["reward_terms"] = registered
     digest = hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:16]
     return Path(cache_dir) / (f"{digest}.pt" if kind == "test" else f"{kind}-{digest}.pt")
 
@@ -333,7 +343,7 @@ def planner_test(cfg: DictConfig, *, cache_dir: str | Path | None = None) -> dic
     path = cache_path(cfg, "test", scenes, cache_dir)
     if path is not None and path.is_file():
         cached = torch.load(path, weights_only=True)
-        if set(EPISODE_FIELDS) <= set(cached):
+        if set(episode_fields()) <= set(cached):
             return cached
     env = make_env(cfg, num_envs=cfg.eval.test_episodes, seed=cfg.eval.test_seed)
     episodes = plan_episodes(env, config, seed=cfg.eval.test_seed, max_steps=cfg.eval.max_episode_steps)

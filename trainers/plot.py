@@ -29,6 +29,7 @@ The episode pictures need the run's ``checkpoint.pt``; a run without one gets it
     python -m trainers.plot dir=runs/angle/vmp-relu/seed=0/<time>   # one run
     python -m trainers.plot dir=<dir> cells_only=true               # curves and cell_episodes.png only
     python -m trainers.plot dir=<dir> episodes=false                # curves only (fast)
+    python -m trainers.plot dir=<dir> curves=episode_return,r_sim   # other curves (docs/training.md)
     python -m trainers.plot dir=<sweep a> dir=<sweep b> out=<dir>   # several sweeps in one set of figures
     python -m trainers.plot --help                                  # every key
 """
@@ -38,7 +39,7 @@ from __future__ import annotations
 import csv
 import sys
 from collections import defaultdict
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -48,8 +49,9 @@ import torch
 from matplotlib.ticker import EngFormatter
 from omegaconf import DictConfig, OmegaConf
 
+import envs
 import hvmp.plot as hp
-from envs import lower_layer_label
+from envs import lower_layer_label, reward_term_label
 from envs.render import Episode, plot_episode, plot_episode_path, run_episode, save_gif
 from hvmp.phase import phase_label, phase_rank
 from trainers import checkpoint as ckpt
@@ -61,6 +63,7 @@ __all__ = [
     "CURVES",
     "find_runs",
     "main",
+    "metric_label",
     "planner_reference",
     "plot_cell_episodes",
     "plot_learning_curves",
@@ -93,6 +96,16 @@ _SOURCES = {
     "train": "training episodes (exploring policy)",
     "eval": "evaluation episodes (deterministic policy)",
 }
+
+
+def metric_label(name: str) -> str:
+    """The axis label of a logged episode curve: :data:`CURVES`' own, a reward term's label (built-in or
+    registered with :func:`envs.register_reward_term`), else the name itself."""
+    if name in CURVES:
+        return CURVES[name]
+    if name in envs.REWARD_TERMS:
+        return f"{reward_term_label(name)} (summed over the episode)"
+    return name
 
 
 def _save(fig, path: Path) -> None:
@@ -234,7 +247,7 @@ def plot_learning_curves(
     axes=None,
     *,
     prefix: str = "train",
-    metrics: dict[str, str] | None = None,
+    metrics: Mapping[str, str] | Sequence[str] | None = None,
 ) -> np.ndarray:
     """Learning curves of runs over env steps, mean ± std over seeds per cell (thesis Figures A.1, A.2).
 
@@ -246,8 +259,9 @@ def plot_learning_curves(
     prefix : {"train", "eval"}
         Which rows: ``train`` averages the exploring policy's episodes since the previous row, ``eval`` the
         deterministic evaluation episodes.
-    metrics : dict, optional
-        Metric name -> axis label, a row of panels each; default :data:`CURVES`.
+    metrics : dict or sequence of str, optional
+        Metric name -> axis label, a row of panels each, or metric names labelled by :func:`metric_label` (a
+        registered reward term by its label); default :data:`CURVES`.
 
     Returns
     -------
@@ -256,6 +270,8 @@ def plot_learning_curves(
         every column) with a line for the mean and a band of ± one std over seeds.
     """
     metrics = CURVES if metrics is None else metrics
+    if not isinstance(metrics, Mapping):
+        metrics = {name: metric_label(name) for name in metrics}
     if isinstance(runs, (str, Path)):
         runs = find_runs(runs)
     runs = [Path(run) for run in runs]
@@ -433,6 +449,9 @@ class PlotArgs:
     seed: int | None = arg(None, "episode seed (default: the run's eval.seed)")
     max_steps: int | None = arg(None, "macro steps per episode at most")
     frames_per_step: int = arg(6, "GIF frames per macro step")
+    curves: str | None = arg(
+        None, "logged metrics drawn, a row each: episode_return,r_sim (default: A.1/A.2's)"
+    )
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -458,13 +477,17 @@ def main(argv: list[str] | None = None) -> None:
     if not runs:
         where = ", ".join(str(folder) for folder in dirs)
         raise SystemExit(f"{where}: no training runs there (directories with a {RUN_CONFIG})")
+    curves = (
+        None if args.curves is None else [name.strip() for name in args.curves.split(",") if name.strip()]
+    )
     out.mkdir(parents=True, exist_ok=True)
     plt.switch_backend("Agg")  # files only: no window is ever opened
     # a context, not torch.set_grad_enabled(False): main() also runs in-process (tests, notebooks)
     with torch.no_grad():
         for prefix, name in (("train", LEARNING_CURVES), ("eval", EVAL_CURVES)):
             if any(read_scalars(run, prefix) for run in runs):
-                _save(plot_learning_curves(runs, prefix=prefix)[0, 0].figure, out / name)
+                axes = plot_learning_curves(runs, prefix=prefix, metrics=curves)
+                _save(axes[0, 0].figure, out / name)
                 print(f"-> {out / name}")
             else:
                 print(f"{out}: no {prefix}/ CSV logs (logger=csv), no {name}")

@@ -173,7 +173,8 @@ class _Run:
             cfg, self.loss, self.optimizer, self.target_updater, planner_rows=planner_rows
         )
         self.optimizer_state = self.optimizer.state_dict  # replaced when the run's optimizer is shared
-        self.tracker = EpisodeTracker(cfg.env.num_envs, device=device)  # on the device: no per-step host sync
+        # on the device: no per-step host sync; the terms are the environment's (registered ones included)
+        self.tracker = EpisodeTracker(cfg.env.num_envs, device=device, terms=self.train_env.term_keys)
         self.window = _Window()
         self.last_success: float | None = None  # the latest logged train/success_rate, for the progress bar
         self.started = time.perf_counter()
