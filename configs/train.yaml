@@ -16,6 +16,9 @@ seed: 0          # seeds torch, numpy, python and the training envs: same seed, 
 device: cpu      # networks and replay buffer: cpu | cuda | cuda:N | auto (cuda when available)
 threads: 1       # torch intra-op threads: these small MLPs gain nothing from more; null: torch's default
 resume: null     # a run directory: continue that run in place from its last checkpoint
+imports: []      # Python modules imported before the config is checked, e.g. imports=[my_lab.terms]: their
+                 # register_* calls (datasets, phases, lower layers, activations, reward terms) then reach
+                 # the command line, and evaluate/plot import them again from the run's saved config
 
 env:
   num_envs: 1    # batched training environments; the thesis trains on one

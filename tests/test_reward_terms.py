@@ -5,6 +5,9 @@ Every registration is undone by the fixture's teardown, so the other test files 
 """
 
 import math
+import os
+import subprocess
+import sys
 
 import matplotlib
 import pytest
@@ -336,3 +339,42 @@ def test_a_registered_term_is_trained_logged_tested_tabled_and_plotted(register,
     axes = plot_learning_curves(run, prefix="eval", metrics=["episode_return", "r_height"])
     assert axes[1, 0].get_ylabel() == "height penalty (summed over the episode)"
     assert axes[1, 0].lines  # the run's curve
+
+
+PLUGIN = """
+import torch
+import envs
+
+def _height(step):
+    return -step.position[:, 1].square()
+
+envs.register_reward_term("r_plugin", _height, weight=0.25, high=0.0, label="plugin height")
+"""
+
+
+def test_the_command_line_imports_plugins_that_register_terms(tmp_path):
+    """``imports=[module]``: a term registered by a user's module trains through the real CLI, in a process of
+    its own, and the run's saved config imports it again for the evaluation table; a module that cannot be
+    imported is refused before training, naming the key."""
+    from test_train import ROOT, cli, overrides
+
+    (tmp_path / "hvmp_plugin_terms.py").write_text(PLUGIN)
+    env = {**os.environ, "PYTHONPATH": f"{tmp_path}{os.pathsep}{os.environ.get('PYTHONPATH', '')}"}
+    run_dir = tmp_path / "run"
+    args = [*overrides(), "imports=[hvmp_plugin_terms]", "+env.overrides.reward_weights={r_plugin:0.5}"]
+    result = cli(*args, f"hydra.run.dir={run_dir}", env=env)
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert (run_dir / "logs/scalars/test/r_plugin.csv").is_file()
+    table = subprocess.run(
+        [sys.executable, "-m", "trainers.evaluate", f"run={run_dir}", "planner=false"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=240,
+        env=env,
+    )
+    assert table.returncode == 0, table.stderr[-3000:]
+    assert "| plugin height |" in table.stdout
+    bad = cli(*overrides(), "imports=[no_such_module_here]", f"hydra.run.dir={tmp_path / 'bad'}", env=env)
+    assert bad.returncode != 0 and "imports: cannot import 'no_such_module_here'" in bad.stderr
+    assert not (tmp_path / "bad" / "checkpoint.pt").exists()

@@ -7,6 +7,7 @@ minutes into a run (an unknown dataset, a negative budget, a batch larger than t
 
 from __future__ import annotations
 
+import importlib
 import importlib.util
 from pathlib import Path
 
@@ -21,6 +22,7 @@ __all__ = [
     "CONFIG_NAME",
     "RUN_CONFIG",
     "flat_items",
+    "import_plugins",
     "load_run_config",
     "resolve_device",
     "validate_config",
@@ -110,12 +112,27 @@ def flat_items(node, prefix: str = "") -> dict[str, object]:
     return {prefix[:-1]: node}
 
 
+def import_plugins(cfg: DictConfig) -> None:
+    """Import the modules ``cfg.imports`` names, so that what they register (``hvmp.data.register_dataset``,
+    ``hvmp.phase.register_phase``, ``envs.register_lower_layer``, ``envs.register_reward_term``,
+    ``trainers.factory.register_activation``) exists in this process, a CLI's included."""
+    names = OmegaConf.select(cfg, "imports", default=None) or []
+    if isinstance(names, str) or not all(isinstance(name, str) and name for name in names):
+        _fail("imports", names, "a list of module names")
+    for name in names:
+        try:
+            importlib.import_module(name)
+        except ImportError as err:
+            raise ValueError(f"imports: cannot import {name!r} ({err}); is it on PYTHONPATH?") from None
+
+
 def validate_config(cfg: DictConfig) -> None:
     """Check a composed training config; raise ``ValueError`` naming the first bad field.
 
     Every value is resolved here, so a missing mandatory value (``dataset=lasa`` without ``dataset.name``)
-    also fails now, with OmegaConf's message naming the key.
+    also fails now, with OmegaConf's message naming the key. ``imports`` are imported first.
     """
+    import_plugins(cfg)
     OmegaConf.to_container(cfg, resolve=True, throw_on_missing=True)
     _check_choice(cfg, "mp.name", tuple(envs.LOWER_LAYERS))
     _check_int(cfg, "mp.n_basis", 2)
@@ -247,4 +264,6 @@ def load_run_config(run_dir: str | Path) -> DictConfig:
     path = Path(run_dir) / RUN_CONFIG
     if not path.is_file():
         raise FileNotFoundError(f"{path} not found: {run_dir} is not a training run directory")
-    return OmegaConf.load(path)
+    cfg = OmegaConf.load(path)
+    import_plugins(cfg)  # the run's registered datasets, terms, ...: its tables and plots need them
+    return cfg
