@@ -21,6 +21,7 @@ import math
 import torch
 
 from hvmp import _validation as V
+from hvmp._conditioning import decode
 from hvmp.promp import ProMP, _check_demos
 from hvmp.similarity import mahalanobis
 
@@ -347,7 +348,7 @@ class ProDMP:
     # -- decoding ------------------------------------------------------------------------------------
     def offset(self, z) -> torch.Tensor:
         """The initial-state term at phases ``z [*Bz, n_z]``: [*B, n_z, n_dof]."""
-        return self.basis.offset(self.shape._phases(z), self.y0, self.dy0)
+        return self.basis.offset(self.shape.check_phases(z), self.y0, self.dy0)
 
     def mean(self, z) -> torch.Tensor:
         """Mean trajectory at phases ``z``.
@@ -361,8 +362,8 @@ class ProDMP:
         -------
         mean : tensor, shape (*B, n_z, n_dof)
         """
-        z = self.shape._phases(z)
-        return self.basis.offset(z, self.y0, self.dy0) + ProMP._decode(self.basis(z), self.shape.mean_w)
+        z = self.shape.check_phases(z)
+        return self.basis.offset(z, self.y0, self.dy0) + decode(self.basis(z), self.shape.mean_w)
 
     def cov(self, z, observation_noise: bool = True) -> torch.Tensor:
         """Covariance at phases ``z`` (all of it from the weights; the initial state is deterministic),
@@ -380,7 +381,7 @@ class ProDMP:
         initial-state term adds ``rate c'`` or ``rate^2 c'' + rate_derivative c'`` to the mean."""
         mean, cov = self.shape.time_derivative(z, order, rate, rate_derivative)
         cov = self._batched(cov)
-        z = self.shape._phases(z)
+        z = self.shape.check_phases(z)
         first = self.basis.offset(z, self.y0, self.dy0, order=1)
         if order == 1:
             return mean + V.as_tensor(rate, "rate", like=z).unsqueeze(-1) * first, cov
@@ -420,13 +421,13 @@ class ProDMP:
         ProDMP
             Batch shape ``broadcast(self.batch_shape, B)``; the initial velocity unchanged.
         """
-        z_via, y_via, cov_via = self.shape._via(z_via, y_via, cov_via)
+        z_via, y_via, cov_via = self.shape.check_via(z_via, y_via, cov_via)
         at_start = (z_via == 0).to(y_via.dtype).unsqueeze(-1)  # [*B, n_via, 1]
         count = at_start.sum(-2)  # [*B, 1]
         # no host sync: a where over the batch instead of a branch on whether any via point is at z = 0
         y0 = torch.where(count > 0, (y_via * at_start).sum(-2) / count.clamp_min(1), self.y0)
         target = y_via - self.basis.offset(z_via, y0, self.dy0)
-        return type(self)(self.shape._condition(z_via, target, cov_via), y0, self.dy0)
+        return type(self)(self.shape.condition_on(z_via, target, cov_via), y0, self.dy0)
 
     def condition_initial(self, y0, dy0=None) -> ProDMP:
         """The same weight distribution from another initial state.

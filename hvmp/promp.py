@@ -24,6 +24,7 @@ import torch
 
 from hvmp import _linalg
 from hvmp import _validation as V
+from hvmp._conditioning import FastGain, Gain, Pending, decode, decode_t, regularized
 from hvmp.basis import NormalizedRBF
 from hvmp.protocols import Basis
 from hvmp.similarity import mahalanobis
@@ -131,7 +132,7 @@ class ProMP:
         obs_cov = V.as_tensor(obs_cov, "obs_cov", like=mean_w)
         if obs_cov.shape != (mean_w.shape[-2],) * 2:
             raise ValueError(f"obs_cov must have shape [n_dof, n_dof], got {tuple(obs_cov.shape)}")
-        if downdate is not None and not isinstance(downdate, _Pending):
+        if downdate is not None and not isinstance(downdate, Pending):
             downdate = V.as_tensor(downdate, "downdate", like=mean_w)
             if downdate.shape[-2] != n:
                 raise ValueError(f"downdate must have shape [*B, {n}, M], got {tuple(downdate.shape)}")
@@ -228,7 +229,7 @@ class ProMP:
     @property
     def downdate(self) -> torch.Tensor | None:
         """The posterior factor ``W`` [*B, n_dof * K, M] with ``cov_w = prior_cov_w - W W^T`` (None: prior)."""
-        if isinstance(self._downdate, _Pending):
+        if isinstance(self._downdate, Pending):
             # resolved (and cached) by the pending conditioning itself, which stays the record that sample()
             # replays: overwriting it here would silently make samples non-reparameterized. It is solved in
             # SOLVE_DTYPE; the public factor is in this primitive's dtype.
@@ -249,7 +250,7 @@ class ProMP:
             def up(x):
                 return None if x is None else x.to(wide)
 
-            downdate = self._downdate if isinstance(self._downdate, _Pending) else up(self._downdate)
+            downdate = self._downdate if isinstance(self._downdate, Pending) else up(self._downdate)
             cov, factor = up(self.prior_cov_w), None
             if self._prior_factor is not None:
                 # rebuilt from the factor: the rounded float32 matrix differs from F F^T + lam I by ~1e-8, and a
@@ -291,7 +292,7 @@ class ProMP:
             move(self.prior_cov_w),
             move(self.obs_cov),
             # the factor as solved (SOLVE_DTYPE), so a float32 -> float64 copy loses nothing
-            move(self._downdate.resolve() if isinstance(self._downdate, _Pending) else self._downdate),
+            move(self._downdate.resolve() if isinstance(self._downdate, Pending) else self._downdate),
             prior_factor=factor,
         )
 
@@ -351,7 +352,10 @@ class ProMP:
         )
 
     # -- decoding ------------------------------------------------------------------------------------
-    def _phases(self, z, name: str = "z") -> torch.Tensor:
+    # -- the conditioning interface: what primitives built on a ProMP (VMP's f, ProDMP's forcing weights) use
+    def check_phases(self, z, name: str = "z") -> torch.Tensor:
+        """``z`` as a tensor of this primitive's dtype and device, shape ``[*B, n_z]``; ``ValueError`` naming
+        ``name`` for a scalar, and (with :func:`hvmp.validation` on) for phases outside [0, 1]."""
         z = V.as_tensor(z, name, like=self.mean_w)
         if z.dim() == 0:
             raise ValueError(f"{name} must have shape [*B, n_z] (or [n_z]), got a scalar; use z.reshape(1)")
@@ -370,22 +374,12 @@ class ProMP:
         -------
         mean : tensor, shape (*B, n_z, n_dof)
         """
-        phi = self.basis(self._phases(z))  # [*Bz, n_z, K]
+        phi = self.basis(self.check_phases(z))  # [*Bz, n_z, K]
         return self._decode(phi, self.mean_w)
 
-    @staticmethod
-    def _decode_t(phi: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
-        """Decode with DoFs before phases: phi [*Bz, n_z, K], weights [*B, D, K] -> [*B', D, n_z].
-
-        The layout a shared phase grid produces with one GEMM ([B * D, K] @ [K, n_z]); callers that add more
-        terms (VMP's h) do so in it before the final transpose.
-        """
-        return torch.matmul(weights, phi.transpose(-1, -2))
-
-    @staticmethod
-    def _decode(phi: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
-        """phi [*Bz, n_z, K], weights [*B, D, K] -> [*B', n_z, D] (a transposed view of ``_decode_t``)."""
-        return ProMP._decode_t(phi, weights).transpose(-1, -2)
+    # decoding is shared with the conditioning machinery (hvmp._conditioning)
+    _decode_t = staticmethod(decode_t)
+    _decode = staticmethod(decode)
 
     def cov(self, z, observation_noise: bool = True) -> torch.Tensor:
         """Per-phase covariance between DoFs at phases ``z``.
@@ -400,7 +394,7 @@ class ProMP:
         -------
         cov : tensor, shape (*B, n_z, n_dof, n_dof)
         """
-        cov = self._cov_of(self.basis(self._phases(z)))
+        cov = self._cov_of(self.basis(self.check_phases(z)))
         return cov + self.obs_cov if observation_noise else cov
 
     def _cov_of(self, phi: torch.Tensor) -> torch.Tensor:
@@ -418,7 +412,7 @@ class ProMP:
     def _derivative_map(self, z, order: int, rate, rate_derivative) -> torch.Tensor:
         """The basis map of the ``order``-th time derivative, ``[*Bz, n_z, K]``: ``rate phi'`` (velocity) or
         ``rate^2 phi'' + rate_derivative phi'`` (acceleration), for phases ``z`` moving at ``rate = dz/dt``."""
-        z = self._phases(z)
+        z = self.check_phases(z)
         rate = V.as_tensor(rate, "rate", like=z)
         rate_derivative = V.as_tensor(rate_derivative, "rate_derivative", like=z)
         first = self.basis.derivatives(z, 1)
@@ -468,10 +462,10 @@ class ProMP:
         """
         if not isinstance(n, int) or n < 1:
             raise ValueError(f"n must be a positive integer, got {n!r}")
-        phi = self.basis(self._phases(z))
+        phi = self.basis(self.check_phases(z))
         steps = []  # the conditionings to replay, newest first
         base = self._downdate
-        while isinstance(base, _Pending):
+        while isinstance(base, Pending):
             steps.append(base)
             base = base.old
         prior_cov = self.prior_cov_w if base is None else self.prior_cov_w - base @ base.transpose(-1, -2)
@@ -519,7 +513,9 @@ class ProMP:
         return mahalanobis(y, self.mean(z), cov, squared=True)
 
     # -- conditioning ----------------------------------------------------------------------------------
-    def _via(self, z_via, y_via, cov_via):
+    def check_via(self, z_via, y_via, cov_via=None):
+        """Via points as tensors of this primitive's dtype, ``cov_via`` broadcast to ``[*B, n_via, D, D]``;
+        ``ValueError`` naming the argument for a bad shape or value (see :meth:`condition`)."""
         z_via = V.as_tensor(z_via, "z_via", like=self.mean_w)
         y_via = V.as_tensor(y_via, "y_via", like=self.mean_w)
         if z_via.dim() < 1:
@@ -566,20 +562,20 @@ class ProMP:
         ProMP
             Batch shape ``broadcast(self.batch_shape, B)``. Its mean passes through every via point.
         """
-        z_via, y_via, cov_via = self._via(z_via, y_via, cov_via)
-        return self._condition(z_via, y_via, cov_via)
+        z_via, y_via, cov_via = self.check_via(z_via, y_via, cov_via)
+        return self.condition_on(z_via, y_via, cov_via)
 
-    def _gain_terms(self, z_via) -> _Gain:
+    def via_terms(self, z_via) -> Gain:
         """What conditioning at phases ``z_via`` needs: the basis there, ``S = H Sigma_w H^T`` and products
         with the cross-covariance ``U = Sigma_w H^T`` (``H`` is the observation matrix of eq. 2.9).
         Always in :data:`SOLVE_DTYPE`."""
         wide = self._wide()
         if wide is not self:
-            return wide._gain_terms(z_via.to(wide.dtype))
+            return wide.via_terms(z_via.to(wide.dtype))
         d, k = self.n_dof, self.basis.n_basis
         n_via = z_via.shape[-1]
         if self._prior_factor is not None and self._downdate is None and self.mean_w.dim() == 2:
-            return _FastGain(self, z_via)
+            return FastGain(self, z_via)
         phi = self.basis(z_via)  # [*B, V, K]
         if self._prior_factor is not None and self._downdate is None:
             # Sigma_w = F F^T + lam I with F [DK, R], R = n_demos: every product goes through rank R
@@ -590,7 +586,7 @@ class ProMP:
             eye_d = torch.eye(d, dtype=phi.dtype, device=phi.device)
             hh = (pp[..., :, None, :, None] * eye_d[:, None, :]).reshape(*pp.shape[:-2], n_via * d, n_via * d)
             s = hf @ hf.transpose(-1, -2) + lam * hh
-            return _Gain(phi, s, hf=hf, factor=factor, lam=lam, mean_w=self.mean_w)
+            return Gain(phi, s, hf=hf, factor=factor, lam=lam, mean_w=self.mean_w)
         sig = self.prior_cov_w
         if sig.dim() == 2:
             # shared prior: one GEMM over the whole batch instead of a batched einsum with copies
@@ -609,7 +605,7 @@ class ProMP:
             .transpose(-1, -2)
             .reshape(*s.shape[:-2], n_via * d, -1)
         )
-        return _Gain(phi, 0.5 * (s + s.transpose(-1, -2)), ut=ut, mean_w=self.mean_w)
+        return Gain(phi, 0.5 * (s + s.transpose(-1, -2)), ut=ut, mean_w=self.mean_w)
 
     def _sigma_by_basis(self) -> torch.Tensor:
         """The shared prior covariance rearranged to [K, D * DK] so that ``phi @ it`` is ``H Sigma_w``."""
@@ -635,17 +631,19 @@ class ProMP:
             self._fac_k = f.reshape(d, k, -1).transpose(0, 1).reshape(k, -1).contiguous()
         return self._fac_k
 
-    def _condition(self, z_via, y_via, cov_via, terms: _Gain | _FastGain | None = None) -> ProMP:
+    def condition_on(self, z_via, y_via, cov_via=None, terms: Gain | FastGain | None = None) -> ProMP:
+        """:meth:`condition` on checked inputs (:meth:`check_via`), reusing ``terms`` from :meth:`via_terms`
+        at the same ``z_via`` when the caller needed them already (VMP's inside test does)."""
         d = self.n_dof
         n_via = z_via.shape[-1]
         wide = self._wide()  # every product and the solve in SOLVE_DTYPE; only the result is cast back
-        gain = self._gain_terms(z_via) if terms is None else terms
+        gain = self.via_terms(z_via) if terms is None else terms
         y_via = y_via.to(wide.dtype)
         cov_via = None if cov_via is None else cov_via.to(wide.dtype)
-        if isinstance(gain, _FastGain):
+        if isinstance(gain, FastGain):
             mean_w, chol = gain.solve(y_via, cov_via)
         else:
-            s = _regularized(gain.s, cov_via, n_via, d)
+            s = regularized(gain.s, cov_via, n_via, d)
             residual = (y_via - self._decode(gain.phi, wide.mean_w)).reshape(*y_via.shape[:-2], n_via * d, 1)
             chol = _linalg.cholesky(s)
             # mean += U S^-1 r; the covariance downdate U S^-1 U^T stays factored until someone needs it
@@ -656,7 +654,7 @@ class ProMP:
             mean_w.to(self.dtype),
             self.prior_cov_w,
             self.obs_cov,
-            _Pending(wide._downdate, gain, chol, cov_via),
+            Pending(wide._downdate, gain, chol, cov_via),
             prior_factor=self._prior_factor,
         )
 
@@ -665,219 +663,6 @@ class ProMP:
             f"ProMP(n_dof={self.n_dof}, basis={self.basis}, batch_shape={tuple(self.batch_shape)}, "
             f"dtype={self.dtype}, device={self.device})"
         )
-
-
-def _jitter(s: torch.Tensor, diag_mean: torch.Tensor) -> torch.Tensor:
-    """Relative diagonal jitter: keeps exact (cov_via = 0) and coincident via points solvable."""
-    rel = 1e-12 if s.dtype == torch.float64 else 1e-6
-    return rel * diag_mean.clamp_min(1e-12)
-
-
-def _via_noise(s: torch.Tensor, cov_via, n_via: int, d: int) -> torch.Tensor:
-    """The via points' noise added to ``S``: ``jitter I + blockdiag(cov_via)``, batch-first [*B, V*D, V*D]."""
-    eye = torch.eye(n_via * d, dtype=s.dtype, device=s.device)
-    noise = _jitter(s, s.diagonal(dim1=-2, dim2=-1).mean(-1))[..., None, None] * eye
-    if cov_via is not None:
-        eye_v = torch.eye(n_via, dtype=s.dtype, device=s.device)
-        r = torch.einsum("...vde,vu->...vdue", cov_via.expand(*cov_via.shape[:-3], n_via, d, d), eye_v)
-        noise = noise + r.reshape(*r.shape[:-4], n_via * d, n_via * d)
-    return noise
-
-
-def _regularized(s: torch.Tensor, cov_via, n_via: int, d: int) -> torch.Tensor:
-    """``S + jitter I + blockdiag(cov_via)``, batch-first [*B, V*D, V*D]."""
-    return s + _via_noise(s, cov_via, n_via, d)
-
-
-class _FastGain:
-    """Conditioning terms for the common case, laid out *batch-last* for speed.
-
-    When the prior is shared (unbatched mean and covariance) and has the structure ``Sigma_w = F F^T + lam I``
-    that :meth:`ProMP.from_demos` produces (``F`` has one column per demonstration), every product with
-    ``Sigma_w`` goes through rank ``R = n_demos`` and a diagonal. Arrays are kept as ``[..., B]`` with the flattened
-    batch last, so the many small per-element operations (the ``V*D x V*D`` Cholesky, the contractions over via
-    points and DoFs) each run as one contiguous kernel over the batch instead of thousands of tiny matrix calls.
-    """
-
-    def __init__(self, promp: ProMP, z_via: torch.Tensor):
-        d, k = promp.n_dof, promp.basis.n_basis
-        factor, lam = promp._prior_factor
-        r = factor.shape[-1]
-        self.promp, self.lam, self.factor = promp, lam, factor
-        self.batch = z_via.shape[:-1]
-        v = self.n_via = z_via.shape[-1]
-        # contiguous, or every op below inherits the transposed strides and runs several times slower
-        zt = z_via.reshape(-1, v).transpose(0, 1).contiguous()  # [V, B]
-        n = zt.shape[-1]
-        batch_last = getattr(promp.basis, "batch_last", None)
-        self.phi_t = batch_last(zt) if batch_last is not None else promp.basis(zt).movedim(-1, 0)  # [K, V, B]
-        flat = self.phi_t.reshape(k, v * n)
-        # H F for every via point: [V*D, R, B]
-        hf = promp._factor_by_dof() @ flat  # [D*R, V*B]
-        self.hf_t = hf.reshape(d, r, v, n).permute(2, 0, 1, 3).reshape(v * d, r, n)
-        # S = H F F^T H^T + lam H H^T, [V*D, V*D, B]
-        s = (self.hf_t.unsqueeze(1) * self.hf_t.unsqueeze(0)).sum(2)
-        pp = (self.phi_t.unsqueeze(2) * self.phi_t.unsqueeze(1)).sum(0)  # [V, V, B]
-        eye = torch.eye(d, dtype=s.dtype, device=s.device)
-        s = s + lam * (pp[:, None, :, None] * eye[None, :, None, :, None]).reshape(v * d, v * d, n)
-        self.s_t = s
-        self.mean_t = (promp.mean_w @ flat).reshape(d, v, n)  # prior mean at the via points [D, V, B]
-
-    # batch-first views for callers that inspect the terms (VMP's inside test, the lazy covariance)
-    @property
-    def phi(self) -> torch.Tensor:
-        return self.phi_t.permute(2, 1, 0).reshape(*self.batch, self.n_via, -1)
-
-    @property
-    def s(self) -> torch.Tensor:
-        m = self.s_t.shape[0]
-        return self.s_t.permute(2, 0, 1).reshape(*self.batch, m, m)
-
-    def via_mean(self) -> torch.Tensor:
-        """Prior mean at the via points, [*B, V, D]."""
-        return self.mean_t.permute(2, 1, 0).reshape(*self.batch, self.n_via, -1)
-
-    def via_cov(self) -> torch.Tensor:
-        """Prior covariance (no observation noise) at each via point, [*B, V, D, D]."""
-        v, m = self.n_via, self.s_t.shape[0]
-        d = m // v
-        blocks = self.s_t.reshape(v, d, v, d, -1).diagonal(dim1=0, dim2=2)  # [D, D, B, V]
-        return blocks.permute(2, 3, 0, 1).reshape(*self.batch, v, d, d)
-
-    def solve(self, y_via: torch.Tensor, cov_via) -> tuple[torch.Tensor, torch.Tensor]:
-        """Posterior weight mean [*B, D, K] and the Cholesky factor of S [*B, V*D, V*D]."""
-        promp, v = self.promp, self.n_via
-        d, k = promp.n_dof, promp.basis.n_basis
-        n = self.s_t.shape[-1]
-        y_t = y_via.expand(*self.batch, v, d).reshape(n, v, d).permute(1, 2, 0)  # [V, D, B]
-        resid = (y_t - self.mean_t.transpose(0, 1)).reshape(v * d, n)
-        s = self.s_t
-        s = s + _jitter(s, s.diagonal(dim1=0, dim2=1).mean(-1)) * torch.eye(
-            v * d, dtype=s.dtype, device=s.device
-        ).unsqueeze(-1)
-        if cov_via is not None:
-            cov_t = cov_via.expand(*self.batch, v, d, d).reshape(n, v, d, d).permute(1, 2, 3, 0)
-            s = s.reshape(v, d, v, d, n).clone()
-            for i in range(v):
-                s[i, :, i] = s[i, :, i] + cov_t[i]
-            s = s.reshape(v * d, v * d, n)
-        chol = _linalg.cholesky_bl(s)
-        c = _linalg.cholesky_solve_bl(resid, chol)  # [V*D, B]
-        # U c = F (HF)^T c + lam H^T c
-        low = self.factor @ (self.hf_t * c.unsqueeze(1)).sum(0)  # [D*K, B]
-        c3 = c.reshape(v, d, 1, n)
-        ht_c = c3[0] * self.phi_t[:, 0]
-        for i in range(1, v):
-            ht_c = ht_c + c3[i] * self.phi_t[:, i]  # [D, K, B]
-        delta = low.reshape(d, k, n) + self.lam * ht_c
-        # one transposing copy back to the batch-first layout that decoding (a single GEMM) wants
-        mean_w = (promp.mean_w.unsqueeze(-1) + delta).permute(2, 0, 1).contiguous().reshape(*self.batch, d, k)
-        return mean_w, chol.permute(2, 0, 1).reshape(*self.batch, v * d, v * d)
-
-    def ut(self) -> torch.Tensor:
-        """``U^T = H Sigma_w``, batch-first [*B, V*D, D*K] (for the lazy covariance only)."""
-        hf = self.hf_t.permute(2, 0, 1).reshape(*self.batch, *self.hf_t.shape[:2])
-        return _Gain(self.phi, self.s, hf=hf, factor=self.factor, lam=self.lam).ut()
-
-
-class _Gain:
-    """Conditioning terms at fixed via phases; ``U^T = H Sigma_w`` [*B, V*D, D*K] is built only on demand."""
-
-    __slots__ = ("_ut", "factor", "hf", "lam", "mean_w", "phi", "s")
-
-    def __init__(self, phi, s, ut=None, hf=None, factor=None, lam=0.0, mean_w=None):
-        self.phi, self.s, self._ut, self.hf, self.factor, self.lam = phi, s, ut, hf, factor, lam
-        self.mean_w = mean_w
-
-    def via_mean(self) -> torch.Tensor:
-        """Prior mean at the via points, [*B, V, D]."""
-        return ProMP._decode(self.phi, self.mean_w)
-
-    def via_cov(self) -> torch.Tensor:
-        """Prior covariance (no observation noise) at each via point, [*B, V, D, D]."""
-        v = self.phi.shape[-2]
-        d = self.s.shape[-1] // v
-        blocks = self.s.reshape(*self.s.shape[:-2], v, d, v, d).diagonal(dim1=-4, dim2=-2)  # [*B, D, D, V]
-        return blocks.movedim(-1, -3)
-
-    def h_matrix(self) -> torch.Tensor:
-        """The observation matrix ``H`` [*B, V*D, D*K]: ``H[(v, d), (e, k)] = delta_de phi[v, k]``."""
-        phi = self.phi
-        d = self.hf.shape[-2] // phi.shape[-2]
-        eye = torch.eye(d, dtype=phi.dtype, device=phi.device)
-        h = phi[..., :, None, None, :] * eye[:, :, None]  # [*B, V, D, D, K]
-        return h.reshape(*phi.shape[:-2], phi.shape[-2] * d, d * phi.shape[-1])
-
-    def ut(self) -> torch.Tensor:
-        if self._ut is None:
-            self._ut = self.hf @ self.factor.transpose(-1, -2) + self.lam * self.h_matrix()
-        return self._ut
-
-    def delta_mean(self, c: torch.Tensor) -> torch.Tensor:
-        """``U c`` for ``c [*B, V*D, 1]``, as weights [*B, D, K]."""
-        phi = self.phi
-        n_via, k = phi.shape[-2:]
-        if self._ut is not None:
-            d = self._ut.shape[-1] // k
-            return (self._ut * c).sum(-2).reshape(*self._ut.shape[:-2], d, k)
-        d = self.hf.shape[-2] // n_via
-        low = (self.hf * c).sum(-2) @ self.factor.transpose(-1, -2)  # F (HF)^T c, [*B, DK]
-        ht_c = (c.reshape(*c.shape[:-2], n_via, d, 1) * phi.unsqueeze(-2)).sum(-3)  # H^T c, [*B, D, K]
-        return low.reshape(*low.shape[:-1], d, k) + self.lam * ht_c
-
-
-class _Pending:
-    """A conditioning's covariance downdate ``W = [W_old, U L^-T]``, solved only when first needed.
-
-    Decoding the mean of a conditioned ProMP, the common case in an environment step, then never pays for the
-    cross-covariance against all weights nor the triangular solve.
-    """
-
-    __slots__ = ("_resolved", "chol", "cov_via", "gain", "old")
-
-    def __init__(self, old, gain: _Gain, chol, cov_via=None):
-        self.old, self.gain, self.chol, self.cov_via = old, gain, chol, cov_via
-        self._resolved: torch.Tensor | None = None
-
-    def correct(self, dev: torch.Tensor, draws: tuple[int, ...], generator, draw_dtype) -> torch.Tensor:
-        """Matheron's update of weight deviations ``dev [n, *B, DK, 1]`` drawn from the covariance before this
-        conditioning: ``dev - U S^-1 (H dev + v)``, ``v ~ N(0, noise)`` drawn ``[*draws, V*D, 1]``; the result
-        has the covariance after it, in :data:`SOLVE_DTYPE`; ``v`` is drawn in ``draw_dtype``."""
-        gain, chol = self.gain, self.chol
-        phi = gain.phi  # [*B, V, K]
-        n_via, k = phi.shape[-2:]
-        d = dev.shape[-2] // k
-        noise = _via_noise(gain.s, self.cov_via, n_via, d)
-        # drawn in the primitive's dtype (its random stream does not depend on the solve's), used in the solve's
-        eps = torch.randn(
-            *draws, noise.shape[-1], 1, dtype=draw_dtype, device=dev.device, generator=generator
-        )
-        dev, eps = dev.to(gain.s.dtype), eps.to(gain.s.dtype)
-        h_dev = ProMP._decode(phi, dev.reshape(*dev.shape[:-2], d, k))  # [n, *B, V, D]
-        # jittered: a semi-definite cov_via (a via point exact along one direction) plus the small solve jitter
-        # need not factor in float32
-        innovation = h_dev.reshape(*h_dev.shape[:-2], n_via * d, 1) + _linalg.jittered_cholesky(noise) @ eps
-        c = _linalg.cholesky_solve(innovation, chol)  # [n, *B, V*D, 1]
-        return dev - (gain.ut() * c).sum(-2).unsqueeze(-1)
-
-    @property
-    def shape(self) -> torch.Size:
-        s = self.gain.s
-        m = s.shape[-1] + (0 if self.old is None else self.old.shape[-1])
-        n = self.gain.phi.shape[-1] * (s.shape[-1] // self.gain.phi.shape[-2])
-        return torch.Size([*torch.broadcast_shapes(s.shape[:-2], self.chol.shape[:-2]), n, m])
-
-    def resolve(self) -> torch.Tensor:
-        if self._resolved is None:
-            old = self.old.resolve() if isinstance(self.old, _Pending) else self.old
-            w_new = torch.linalg.solve_triangular(self.chol, self.gain.ut(), upper=False).transpose(-1, -2)
-            if old is None:
-                self._resolved = w_new
-            else:
-                batch = torch.broadcast_shapes(w_new.shape[:-2], old.shape[:-2])
-                old = old.expand(*batch, *old.shape[-2:])
-                self._resolved = torch.cat([old, w_new.expand(*batch, *w_new.shape[-2:])], dim=-1)
-        return self._resolved
 
 
 def _fit_weights(demos: torch.Tensor, basis: NormalizedRBF, ridge: float, cov_reg: float):

@@ -22,6 +22,7 @@ from __future__ import annotations
 import torch
 
 from hvmp import _validation as V
+from hvmp._conditioning import decode_t
 from hvmp.promp import ProMP, _check_demos
 from hvmp.similarity import chi2_quantile, mahalanobis
 
@@ -223,13 +224,13 @@ class VMP:
         -------
         h : tensor, shape (*B, n_z, n_dof)
         """
-        z = self.shape._phases(z)
+        z = self.shape.check_phases(z)
         return _interp(self.knot_z, self.knot_y, z)
 
     def mean(self, z) -> torch.Tensor:
         """Mean trajectory ``h(z) + E[f(z)]``, shape (*B, n_z, n_dof)."""
-        z = self.shape._phases(z)
-        f = ProMP._decode_t(self.shape.basis(z), self.shape.mean_w)  # [*B, D, n_z]
+        z = self.shape.check_phases(z)
+        f = decode_t(self.shape.basis(z), self.shape.mean_w)  # [*B, D, n_z]
         return _interp_t(self.knot_z, self.knot_y, z, base=f).transpose(-1, -2)
 
     def cov(self, z, observation_noise: bool = True) -> torch.Tensor:
@@ -245,7 +246,7 @@ class VMP:
         is all ``f``'s (:meth:`ProMP.time_derivative`).
         """
         mean, cov = self.shape.time_derivative(z, order, rate, rate_derivative)
-        z = self.shape._phases(z)
+        z = self.shape.check_phases(z)
         slope = _slope(self.knot_z, self.knot_y, z)  # [*B', n_z, D]
         factor = V.as_tensor(rate if order == 1 else rate_derivative, "rate", like=z)
         return mean + factor.unsqueeze(-1) * slope, cov
@@ -278,7 +279,7 @@ class VMP:
         VMP
             With ``inside`` (*B,) and ``via_d2`` (*B, n_via) set.
         """
-        z_via, y_via, cov_via = self.shape._via(z_via, y_via, cov_via)
+        z_via, y_via, cov_via = self.shape.check_via(z_via, y_via, cov_via)
         # via points that share a phase: the newest (the last) wins, in both branches
         n_via = z_via.shape[-1]
         if n_via > 1:
@@ -288,7 +289,7 @@ class VMP:
             if cov_via is not None:
                 index = newest[..., None, None].expand(*newest.shape, *cov_via.shape[-2:])
                 cov_via = torch.gather(cov_via.expand(*newest.shape, *cov_via.shape[-2:]), -3, index)
-        terms = self.shape._gain_terms(z_via)  # in hvmp.promp.SOLVE_DTYPE; the inside test in ours
+        terms = self.shape.via_terms(z_via)  # in hvmp.promp.SOLVE_DTYPE; the inside test in ours
         f_mean = terms.via_mean().to(self.dtype)  # [*B, V, D]
         h_via = _interp(self.knot_z, self.knot_y, z_via)
         cov = terms.via_cov().to(self.dtype) + self.shape.obs_cov  # the nominal marginal at each via point
@@ -300,7 +301,7 @@ class VMP:
         # inside: f absorbs the via point; outside: h does, and f is pinned to its own mean there
         f_target = torch.where(mask, y_via - h_via, f_mean)
         knot_vals = torch.where(mask, h_via, y_via - f_mean)
-        shape = self.shape._condition(z_via, f_target, cov_via, terms=terms)
+        shape = self.shape.condition_on(z_via, f_target, cov_via, terms=terms)
         knot_z, knot_y = _merge_knots(self.knot_z, self.knot_y, z_via, knot_vals)
         return type(self)(shape, knot_z, knot_y, self.confidence, inside=inside, via_d2=d2)
 
