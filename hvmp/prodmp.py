@@ -28,6 +28,14 @@ from hvmp.similarity import mahalanobis
 __all__ = ["ProDMP", "ProDMPBasis"]
 
 
+def _flush_subnormal(x: torch.Tensor) -> torch.Tensor:
+    """``x`` with subnormal entries set to zero. Near z = 0 the basis is a difference of nearly equal terms and
+    ``exp(-k z)`` underflows near z = 1, which leaves float32 subnormals in it, and a GEMM that meets them runs
+    on the CPU's slow path: decoding 4096 trajectories at 200 phases took 15 ms instead of 1.4 ms. They are
+    below any tolerance the primitives keep; their gradient is dropped with them."""
+    return torch.where(x.abs() < torch.finfo(x.dtype).tiny, torch.zeros_like(x), x)
+
+
 class ProDMPBasis:
     """The position basis of a ProDMP over phase z in [0, 1]: ``[Phi_1, ..., Phi_K, G]``.
 
@@ -155,7 +163,7 @@ class ProDMPBasis:
         a, b = self._interp(z)
         y1 = torch.exp(-self.k * z)
         goal = 1.0 - (1.0 + self.k * z) * y1
-        return torch.cat([z.unsqueeze(-1) * a - b, goal.unsqueeze(-1)], -1)
+        return _flush_subnormal(torch.cat([z.unsqueeze(-1) * a - b, goal.unsqueeze(-1)], -1))
 
     def derivatives(self, z, order: int = 1) -> torch.Tensor:
         """Phase derivatives ``d^order phi / dz^order`` (order 1 or 2), shape (*S, K + 1).
@@ -176,7 +184,7 @@ class ProDMPBasis:
         else:
             phi = (k * (zk - 2.0)).unsqueeze(-1) * a - k * k * b + self.forcing(z)
             goal = k * k * (1.0 - zk) * y1
-        return torch.cat([phi, goal.unsqueeze(-1)], -1)
+        return _flush_subnormal(torch.cat([phi, goal.unsqueeze(-1)], -1))
 
     def initial(self, z, order: int = 0) -> torch.Tensor:
         """The initial-state functions ``[y1 + k y2, y2]`` (multiplying ``y0`` and ``dy0``) or their
@@ -192,7 +200,7 @@ class ProDMPBasis:
             pair = (-k * zk * y1, (1.0 - zk) * y1)
         else:
             pair = (-k * k * (1.0 - zk) * y1, k * (zk - 2.0) * y1)
-        return torch.stack(pair, -1)
+        return _flush_subnormal(torch.stack(pair, -1))
 
     def offset(self, z, y0, dy0, order: int = 0) -> torch.Tensor:
         """The initial-state term ``y0 (y1 + k y2)(z) + dy0 y2(z)`` or its ``order``-th phase derivative.
