@@ -33,7 +33,9 @@ def _flush_subnormal(x: torch.Tensor) -> torch.Tensor:
     ``exp(-k z)`` underflows near z = 1, which leaves float32 subnormals in it, and a GEMM that meets them runs
     on the CPU's slow path: decoding 4096 trajectories at 200 phases took 15 ms instead of 1.4 ms. They are
     below any tolerance the primitives keep; their gradient is dropped with them."""
-    return torch.where(x.abs() < torch.finfo(x.dtype).tiny, torch.zeros_like(x), x)
+    if x.dtype == torch.float64:  # float64 subnormals (< 2e-308) arise nowhere here
+        return x
+    return x.masked_fill(x.abs() < torch.finfo(x.dtype).tiny, 0.0)
 
 
 class ProDMPBasis:
@@ -92,6 +94,7 @@ class ProDMPBasis:
         self.centers = c[:-1]
         self.bandwidths = [self.bandwidth_factor / (c[i + 1] - c[i]) ** 2 for i in range(n_forcing)]
         self._tables: dict[tuple[torch.dtype, torch.device], torch.Tensor] = {}
+        self._cells: dict[tuple[torch.dtype, torch.device], torch.Tensor] = {}
         self._scales: dict[tuple[torch.dtype, torch.device], torch.Tensor] = {}
         self._table64, self._scale64 = self._integrate()
 
@@ -127,6 +130,25 @@ class ProDMPBasis:
             self._scales[key] = self._scale64.to(dtype=like.dtype, device=like.device)
         return self._tables[key], self._scales[key]
 
+    def _cell_table(self, like: torch.Tensor) -> torch.Tensor:
+        """``Phi = t a - b`` per grid cell as a quadratic in the cell's fraction ``u``: ``[n_grid - 1, 3K]``
+        holding ``c0, c1, c2`` with ``Phi = c0 + u (c1 + u c2)`` (built in float64, then cast).
+
+        With ``t = t_i + u h``, ``a = a_i + u da``, ``b = b_i + u db``: ``c0 = t_i a_i - b_i``,
+        ``c1 = h a_i + t_i da - db``, ``c2 = h da``; the same function as interpolating ``a`` and ``b``, but
+        one gather of 3K numbers per phase instead of two of 2K and five passes, which is what decoding on a
+        phase grid per trajectory costs.
+        """
+        key = (like.dtype, like.device)
+        if key not in self._cells:
+            k, h = self.n_forcing, 1.0 / (self.n_grid - 1)
+            a, b = self._table64[:, :k], self._table64[:, k:]
+            t = torch.linspace(0.0, 1.0, self.n_grid, dtype=torch.float64)[:-1, None]
+            da, db = a[1:] - a[:-1], b[1:] - b[:-1]
+            cells = torch.cat([t * a[:-1] - b[:-1], h * a[:-1] + t * da - db, h * da], -1)
+            self._cells[key] = cells.to(dtype=like.dtype, device=like.device)
+        return self._cells[key]
+
     def scale(self, like: torch.Tensor) -> torch.Tensor:
         """The column scales ``s_i = 1 / max Phi_i`` [K] (unscaled ``Phi_i`` times ``s_i`` is column ``i``)."""
         return self._table(like)[1]
@@ -160,10 +182,16 @@ class ProDMPBasis:
             ``[Phi_1, ..., Phi_K, G]``; all zero at ``z = 0``.
         """
         z = V.as_tensor(z, "z")
-        a, b = self._interp(z)
+        k = self.n_forcing
+        u = z.clamp(0.0, 1.0) * (self.n_grid - 1)
+        cell = u.detach().floor().clamp_max(self.n_grid - 2).long()
+        u = (u - cell).unsqueeze(-1)
+        # index_select on the flat phases: several times faster than advanced indexing for many phases
+        c = self._cell_table(z).index_select(0, cell.reshape(-1)).reshape(*cell.shape, 3 * k)  # [*S, 3K]
+        forcing = torch.addcmul(c[..., :k], u, torch.addcmul(c[..., k : 2 * k], u, c[..., 2 * k :]))
         y1 = torch.exp(-self.k * z)
         goal = 1.0 - (1.0 + self.k * z) * y1
-        return _flush_subnormal(torch.cat([z.unsqueeze(-1) * a - b, goal.unsqueeze(-1)], -1))
+        return _flush_subnormal(torch.cat([forcing, goal.unsqueeze(-1)], -1))
 
     def derivatives(self, z, order: int = 1) -> torch.Tensor:
         """Phase derivatives ``d^order phi / dz^order`` (order 1 or 2), shape (*S, K + 1).

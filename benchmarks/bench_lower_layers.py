@@ -1,0 +1,78 @@
+"""The three lower layers against each other: time per conditioned batch, ProMP = 1.
+
+Issue 12 asks VMP and ProDMP to stay within 1.5x of ProMP's time per conditioned trajectory. One unit of work
+is bench_primitives.py's (condition on two via points, decode the mean at 200 phases, under ``torch.no_grad()``
+and ``hvmp.validation(False)``), for a phase grid shared by the batch and one grid per trajectory (the layout
+the environment decodes segments in). The three primitives alternate repeat by repeat, so that a shared
+machine's load falls on all alike; the table reports medians.
+
+    .venv/bin/python benchmarks/bench_lower_layers.py                # B = 256 and 4096, 1 thread
+    .venv/bin/python benchmarks/bench_lower_layers.py --quick
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import statistics
+import time
+
+import torch
+
+import hvmp
+from hvmp.data import load_dataset
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--batches", type=int, nargs="+", default=[256, 4096], help="batch sizes B")
+    parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads (default 1)")
+    parser.add_argument("--repeats", type=int, default=7, help="alternating repeats (default 7)")
+    parser.add_argument("--n-basis", type=int, default=20, help="basis functions per DoF (default 20)")
+    parser.add_argument("--quick", action="store_true", help="a tiny run in seconds: proves the script works")
+    args = parser.parse_args()
+    if args.quick:
+        args.batches, args.repeats = [64], 2
+    torch.set_num_threads(args.threads)
+    demos = load_dataset("angle").standardize()
+    models = {
+        cls.__name__: cls.from_demos(demos, n_basis=args.n_basis).to(dtype=torch.float32)
+        for cls in (hvmp.ProMP, hvmp.VMP, hvmp.ProDMP)
+    }
+    print(
+        f"# condition on 2 via points + decode 200 phases, float32, LASA Angle, K = {args.n_basis}; torch "
+        f"{torch.__version__}, {args.threads} thread(s), {platform.processor() or platform.machine()}, load "
+        f"average {os.getloadavg()[0]:.2f}; median of {args.repeats} alternating repeats\n"
+    )
+    print("| B | phase grid | " + " | ".join(models) + " |")
+    print("|---|---|" + "---|" * len(models))
+    grid = torch.linspace(0.0, 1.0, 200)
+    for batch in args.batches:
+        generator = torch.Generator().manual_seed(0)
+        z0 = 0.5 * torch.rand(batch, generator=generator)
+        z_via = torch.stack([z0, z0 + 0.1 + 0.4 * torch.rand(batch, generator=generator)], -1)
+        layouts = {"shared [n_z]": grid, "per trajectory [B, n_z]": grid.expand(batch, -1)}
+        calls = max(3, 4000 // batch)
+        times: dict[tuple[str, str], list[float]] = {}
+        with torch.no_grad(), hvmp.validation(False):
+            targets = {name: model.mean(z_via) + 0.1 for name, model in models.items()}
+            for _ in range(args.repeats):
+                for layout, z in layouts.items():
+                    for name, model in models.items():
+                        model.condition(z_via, targets[name]).mean(z)  # warm
+                        start = time.perf_counter()
+                        for _ in range(calls):
+                            model.condition(z_via, targets[name]).mean(z)
+                        times.setdefault((layout, name), []).append((time.perf_counter() - start) / calls)
+        for layout in layouts:
+            base = statistics.median(times[(layout, "ProMP")])
+            cells = []
+            for name in models:
+                t = statistics.median(times[(layout, name)])
+                cells.append(f"{1e3 * t:.2f} ms ({t / base:.2f}x)")
+            print(f"| {batch} | {layout} | " + " | ".join(cells) + " |")
+
+
+if __name__ == "__main__":
+    main()
