@@ -33,6 +33,12 @@ from trainers import factory
 CONFIG_DIR = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "configs")
 
 
+def _record(clock: dict[str, float], *marks: float) -> None:
+    """Add the four phases' durations between consecutive ``marks`` to ``clock``."""
+    for name, start, end in zip(("forward", "backward", "adam", "target"), marks, marks[1:]):
+        clock[name] = clock.get(name, 0.0) + end - start
+
+
 def torchrl_phases(cfg, loss, optimizer, target_updater):
     """The factory's step cut into its phases, each timed with a host clock (CPU: no sync needed)."""
 
@@ -47,14 +53,7 @@ def torchrl_phases(cfg, loss, optimizer, target_updater):
         optimizer.zero_grad(set_to_none=True)
         t3 = time.perf_counter()
         target_updater.step()
-        t4 = time.perf_counter()
-        for name, (a, b) in {
-            "forward": (t0, t1),
-            "backward": (t1, t2),
-            "adam": (t2, t3),
-            "target": (t3, t4),
-        }.items():
-            clock[name] = clock.get(name, 0.0) + b - a
+        _record(clock, t0, t1, t2, t3, time.perf_counter())
 
     return step
 
@@ -114,14 +113,7 @@ class PlainSAC:
         t3 = time.perf_counter()
         with torch.no_grad():
             torch._foreach_lerp_(self.target, self.online, 1.0 - self.tau)
-        t4 = time.perf_counter()
-        for name, (a, b) in {
-            "forward": (t0, t1),
-            "backward": (t1, t2),
-            "adam": (t2, t3),
-            "target": (t3, t4),
-        }.items():
-            clock[name] = clock.get(name, 0.0) + b - a
+        _record(clock, t0, t1, t2, t3, time.perf_counter())
 
 
 def main() -> None:

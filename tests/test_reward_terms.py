@@ -12,16 +12,15 @@ import sys
 import matplotlib
 import pytest
 import torch
-from conftest import TINY_PLANNER
-from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
+from test_lower_layer import tiny_training as lower_layer_tiny_training
 from torchrl.envs import RewardSum, TransformedEnv
 from torchrl.envs.utils import check_env_specs
 
 import envs
 from envs import TERM_KEYS, ViaPointConfig, ViaPointGymEnv
 from trainers import evaluate
-from trainers.config import CONFIG_DIR, RUN_CONFIG, validate_config
+from trainers.config import RUN_CONFIG, validate_config
 from trainers.episodes import REWARD_TERMS, EpisodeTracker, episode_fields, reward_terms
 from trainers.train import train
 
@@ -270,28 +269,8 @@ def test_terms_that_clash_with_episode_fields_curves_or_rows_are_refused_before_
 
 
 def tiny_training(**changes):
-    """A training config of a few seconds: 32 env steps, tiny networks, evaluation and test on 4 scenes."""
-    overrides = {
-        "dataset": "lshape",
-        "mp.n_basis": 10,
-        "collector.total_frames": 32,
-        "env.num_envs": 4,
-        "collector.init_random_frames": 8,
-        "optim.batch_size": 8,
-        "network.hidden_sizes": "[16]",
-        "logger.interval": 16,
-        "checkpoint.interval": 16,
-        "eval.interval": 16,
-        "eval.episodes": 4,
-        "eval.max_episode_steps": 10,
-        "eval.test_episodes": 4,
-        "logger.progress_bar": "false",
-        "plan_cache_dir": "null",
-        **TINY_PLANNER,
-        **changes,
-    }
-    with initialize_config_dir(config_dir=CONFIG_DIR, version_base=None):
-        return compose("train", overrides=[f"{key}={value}" for key, value in overrides.items()])
+    """tests/test_lower_layer.py's few-second training config, on the l-shape with 10 basis functions."""
+    return lower_layer_tiny_training(**{"dataset": "lshape", "mp.n_basis": 10, **changes})
 
 
 def read_csv(path):
