@@ -60,6 +60,8 @@ RESERVED_KEYS = frozenset(
         "next",
         "_reset",
         "episode_reward",  # RewardSum's default output
+        "return",  # simulate()'s summed return, which the planner ranks by
+        "steps",  # and its step count
         "success",
         "collision",
         "n_via",

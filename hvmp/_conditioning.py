@@ -211,7 +211,7 @@ class Pending:
     def correct(self, dev: torch.Tensor, draws: tuple[int, ...], generator, draw_dtype) -> torch.Tensor:
         """Matheron's update of weight deviations ``dev [n, *B, DK, 1]`` drawn from the covariance before this
         conditioning: ``dev - U S^-1 (H dev + v)``, ``v ~ N(0, noise)`` drawn ``[*draws, V*D, 1]``; the result
-        has the covariance after it, in :data:`SOLVE_DTYPE`; ``v`` is drawn in ``draw_dtype``."""
+        has the covariance after it, in the solve's dtype (``gain``'s); ``v`` is drawn in ``draw_dtype``."""
         gain, chol = self.gain, self.chol
         phi = gain.phi  # [*B, V, K]
         n_via, k = phi.shape[-2:]

@@ -35,7 +35,8 @@ def _flush_subnormal(x: torch.Tensor) -> torch.Tensor:
     below any tolerance the primitives keep; their gradient is dropped with them."""
     if x.dtype == torch.float64:  # float64 subnormals (< 2e-308) arise nowhere here
         return x
-    return x.masked_fill(x.abs() < torch.finfo(x.dtype).tiny, 0.0)
+    # exact zeros stay out of the mask: masked_fill blocks their gradient, which need not be zero (z = 0)
+    return x.masked_fill((x != 0) & (x.abs() < torch.finfo(x.dtype).tiny), 0.0)
 
 
 class ProDMPBasis:

@@ -35,6 +35,12 @@ __all__ = ["ProMP"]
 SOLVE_DTYPE = torch.float64
 
 
+def _solve_dtype(dtype: torch.dtype, device: torch.device) -> torch.dtype:
+    """The dtype a primitive of ``dtype`` on ``device`` conditions in: never narrower than its own, and its own
+    on Apple's MPS, which has no float64."""
+    return dtype if device.type == "mps" else torch.promote_types(dtype, SOLVE_DTYPE)
+
+
 def _check_dtype(dtype: torch.dtype) -> None:
     """The phase clip, the conditioning jitter and the pivot floors lie below half precision's resolution:
     results would be silently wrong, so half precision is refused."""
@@ -133,7 +139,12 @@ class ProMP:
         if obs_cov.shape != (mean_w.shape[-2],) * 2:
             raise ValueError(f"obs_cov must have shape [n_dof, n_dof], got {tuple(obs_cov.shape)}")
         if downdate is not None and not isinstance(downdate, Pending):
-            downdate = V.as_tensor(downdate, "downdate", like=mean_w)
+            # a conditioned primitive's factor is kept as solved, in the solve dtype (state_dict, to, indexing)
+            wide = _solve_dtype(mean_w.dtype, mean_w.device)
+            if isinstance(downdate, torch.Tensor) and downdate.dtype == wide:
+                downdate = V.as_tensor(downdate, "downdate", like=mean_w.to(wide))
+            else:
+                downdate = V.as_tensor(downdate, "downdate", like=mean_w)
             if downdate.shape[-2] != n:
                 raise ValueError(f"downdate must have shape [*B, {n}, M], got {tuple(downdate.shape)}")
         self.basis = basis
@@ -154,6 +165,7 @@ class ProMP:
         self._fac_k: torch.Tensor | None = None
         self._fac_d: torch.Tensor | None = None
         self._wide_copy: ProMP | None = None
+        self._wide_key: tuple | None = None
 
     # -- construction --------------------------------------------------------------------------------
     @classmethod
@@ -234,6 +246,13 @@ class ProMP:
             # replays: overwriting it here would silently make samples non-reparameterized. It is solved in
             # SOLVE_DTYPE; the public factor is in this primitive's dtype.
             return self._downdate.resolve().to(self.dtype)
+        return None if self._downdate is None else self._downdate.to(self.dtype)
+
+    def _raw_downdate(self) -> torch.Tensor | None:
+        """The posterior factor as solved (in the solve dtype): what copies, slices and saved states keep, so
+        that conditioning them again meets the factor the prior was downdated with, not a rounded one."""
+        if isinstance(self._downdate, Pending):
+            return self._downdate.resolve()
         return self._downdate
 
     def _wide(self) -> ProMP:
@@ -242,10 +261,17 @@ class ProMP:
         It shares the pending conditionings, whose factors stay in the wide dtype, so a chain of conditionings
         never rounds its downdate to float32 in between.
         """
-        wide = torch.promote_types(self.dtype, SOLVE_DTYPE)  # never narrower than the primitive
+        wide = _solve_dtype(self.dtype, self.device)
         if wide == self.dtype:
             return self
-        if self._wide_copy is None or self._wide_copy.dtype != wide:
+        sources = [self.mean_w, self.prior_cov_w] + (
+            [] if self._prior_factor is None else [self._prior_factor[0]]
+        )
+        # rebuilt when a source changed in place (an optimizer step on nn.Parameters) and, under autograd, on
+        # every call, so that gradients reach the primitive's own tensors through a fresh cast
+        fresh = torch.is_grad_enabled() and any(t.requires_grad for t in sources)
+        key = (wide, *(t._version for t in sources))
+        if fresh or self._wide_copy is None or self._wide_key != key:
 
             def up(x):
                 return None if x is None else x.to(wide)
@@ -266,6 +292,7 @@ class ProMP:
                 downdate,
                 prior_factor=factor,
             )
+            self._wide_key = None if fresh else key
         return self._wide_copy
 
     @property
@@ -283,18 +310,18 @@ class ProMP:
         def move(x):
             return None if x is None else x.to(device=device, dtype=dtype)
 
-        factor = None
+        mean_w = move(self.mean_w)
+        cov, factor = move(self.prior_cov_w), None
         if self._prior_factor is not None:
-            factor = (move(self._prior_factor[0]), self._prior_factor[1])
-        return type(self)(
-            self.basis,
-            move(self.mean_w),
-            move(self.prior_cov_w),
-            move(self.obs_cov),
-            # the factor as solved (SOLVE_DTYPE), so a float32 -> float64 copy loses nothing
-            move(self._downdate.resolve() if isinstance(self._downdate, Pending) else self._downdate),
-            prior_factor=factor,
-        )
+            f, lam = move(self._prior_factor[0]), self._prior_factor[1]
+            # the covariance rebuilt from the factor in the new dtype, as the conditioning's own copy does: a
+            # rounded float32 matrix next to a float64 factor makes a later conditioning's system indefinite
+            cov = f @ f.T + lam * torch.eye(f.shape[0], dtype=f.dtype, device=f.device)
+            factor = (f, lam)
+        raw = self._raw_downdate()
+        if raw is not None:  # kept as solved: never narrower than the new primitive's solve dtype
+            raw = raw.to(device=mean_w.device, dtype=_solve_dtype(mean_w.dtype, mean_w.device))
+        return type(self)(self.basis, mean_w, cov, move(self.obs_cov), raw, prior_factor=factor)
 
     def state_dict(self) -> dict:
         """Everything that defines this ProMP, as plain tensors and numbers (``torch.save`` it; load with
@@ -311,7 +338,7 @@ class ProMP:
             "mean_w": self.mean_w,
             "prior_cov_w": self.prior_cov_w,
             "obs_cov": self.obs_cov,
-            "downdate": self.downdate,
+            "downdate": self._raw_downdate(),  # as solved (float64 for a float32 primitive)
             "prior_factor": None if factor is None else factor[0],
             "prior_lam": None if factor is None else factor[1],
         }
@@ -348,7 +375,7 @@ class ProMP:
         cov = self.prior_cov_w if shared_cov else take(self.prior_cov_w)
         factor = self._prior_factor if shared_cov else None
         return type(self)(
-            self.basis, take(self.mean_w), cov, self.obs_cov, take(self.downdate), prior_factor=factor
+            self.basis, take(self.mean_w), cov, self.obs_cov, take(self._raw_downdate()), prior_factor=factor
         )
 
     # -- decoding ------------------------------------------------------------------------------------
@@ -468,6 +495,8 @@ class ProMP:
         while isinstance(base, Pending):
             steps.append(base)
             base = base.old
+        if base is not None:
+            base = base.to(self.dtype)  # a plain factor is kept in the solve dtype; the draw is in ours
         prior_cov = self.prior_cov_w if base is None else self.prior_cov_w - base @ base.transpose(-1, -2)
         # every draw has the full batch shape: batch elements never share random numbers
         draws = (n, *self.batch_shape)
@@ -555,7 +584,8 @@ class ProMP:
             Positions the trajectory must pass through.
         cov_via : tensor, shape (*B, n_via, n_dof, n_dof), optional
             Uncertainty of each via point (``Sigma_y^*``); ``None`` means an exact via point. A relative jitter
-            (1e-6 of the prior variance there, 1e-10 in float64) keeps the solve regular even then.
+            (1e-12 of the mean prior variance at the via points, in the solve dtype :data:`SOLVE_DTYPE`; 1e-6
+            where the solve runs in float32) keeps the solve regular even then.
 
         Returns
         -------
@@ -568,7 +598,7 @@ class ProMP:
     def via_terms(self, z_via) -> Gain:
         """What conditioning at phases ``z_via`` needs: the basis there, ``S = H Sigma_w H^T`` and products
         with the cross-covariance ``U = Sigma_w H^T`` (``H`` is the observation matrix of eq. 2.9).
-        Always in :data:`SOLVE_DTYPE`."""
+        In the solve dtype: :data:`SOLVE_DTYPE`, or the primitive's own where that is wider (or on MPS)."""
         wide = self._wide()
         if wide is not self:
             return wide.via_terms(z_via.to(wide.dtype))

@@ -318,3 +318,12 @@ def test_bad_input_names_the_argument(prodmp):
         prodmp.mean(torch.tensor([1.5], dtype=F64))
     with pytest.raises(ValueError, match="at least 2 steps"):
         ProDMP.from_demos(torch.zeros(3, 1, 2, dtype=F64))
+
+
+def test_float32_basis_keeps_gradients_at_exact_zeros():
+    """Flushing float32 subnormals must not block the gradient of exact zeros (the basis at z = 0)."""
+    basis = hvmp.prodmp.ProDMPBasis()
+    for dtype in (torch.float32, torch.float64):
+        z = torch.zeros(1, dtype=dtype, requires_grad=True)
+        (grad,) = torch.autograd.grad(basis(z)[..., :-1].sum() + basis.initial(z)[..., 1].sum(), z)
+        assert abs(float(grad)) > 0.5, dtype  # z e^{-kz} alone has derivative 1 there

@@ -480,3 +480,51 @@ def test_solve_dtype_is_a_floor_not_a_cast(promp, monkeypatch):
     assert float((narrow.mean(z) - y.float()).abs().max()) > 1e-2
     wide = promp.condition(z.to(F64), y)
     assert wide.dtype == F64 and float((wide.mean(z.to(F64)) - y).abs().max()) < 1e-5
+
+
+def test_conditioned_float32_copies_slices_and_states_condition_and_sample_again(promp):
+    """A conditioned float32 ProMP moved (.to()), sliced, widened to float64 or saved and loaded keeps its
+    factor as solved: each conditions again to a finite mean through every via point and samples (review of
+    the float64 solve: .to() refused the float64 factor, sampling a slice mixed dtypes, and a widened copy's
+    rounded covariance next to the float64 factor gave inf means)."""
+    model = promp.to(dtype=torch.float32)
+    gen = torch.Generator().manual_seed(3)
+    z_via = separated_vias((256,), gen).float()
+    y_via = model.mean(z_via) + 0.05 * torch.randn(256, 2, 2, generator=gen)
+    cond = model.condition(z_via, y_via)
+    z_new = torch.full((256, 1), 0.3)
+    y_new = cond.mean(z_new) + 0.05
+    copies = {
+        "to()": cond.to(),
+        "to(float64)": cond.to(dtype=F64),
+        "slice": cond[:128],
+        "state_dict": ProMP.from_state_dict(cond.state_dict()),
+    }
+    for name, copy in copies.items():
+        rows = 128 if name == "slice" else 256
+        again = copy.condition(z_new[:rows].to(copy.dtype), y_new[:rows].to(copy.dtype))
+        z_all = torch.cat([z_via[:rows], z_new[:rows]], -1).to(copy.dtype)
+        y_all = torch.cat([y_via[:rows], y_new[:rows]], -2).to(copy.dtype)
+        assert bool(torch.isfinite(again.mean_w).all()), name
+        assert float((again.mean(z_all) - y_all).abs().max()) < 1e-3, name
+        assert again.sample(2, z_all, generator=gen).dtype == copy.dtype, name
+
+
+def test_conditioning_follows_in_place_updates_and_passes_gradients(demos):
+    """The solve's float64 copy is rebuilt when the primitive's tensors change in place (an optimizer step) and
+    carries gradients to them; a cached copy froze the loss of this fit."""
+    base = ProMP.from_demos(demos, n_basis=10).to(dtype=torch.float32)
+    mean_w = torch.nn.Parameter(base.mean_w.clone())
+    model = ProMP(base.basis, mean_w, base.prior_cov_w, base.obs_cov)
+    z_via, z = torch.tensor([[0.3]]), torch.linspace(0, 1, 11)
+    target = model.mean(z).detach() + 0.2
+    optimizer = torch.optim.SGD([mean_w], lr=0.5)
+    losses = []
+    for _ in range(3):
+        loss = (model.condition(z_via, model.mean(z_via).detach()).mean(z) - target).square().mean()
+        optimizer.zero_grad()
+        loss.backward()
+        assert mean_w.grad is not None and bool(mean_w.grad.abs().sum() > 0)
+        optimizer.step()
+        losses.append(float(loss))
+    assert losses[2] < losses[1] < losses[0]

@@ -26,6 +26,7 @@ from torchrl.modules import ProbabilisticActor
 from torchrl.objectives import SACLoss, group_optimizers
 
 from trainers.config import flat_items
+from trainers.factory import batch_split
 
 __all__ = ["SHARED_KEYS_FREE", "StackedSAC", "check_batchable"]
 
@@ -67,7 +68,7 @@ def check_batchable(cfgs: Sequence[DictConfig]) -> None:
             + (" ..." if len(differing) > 8 else "")
             + " (train them in separate processes, runs_per_process=1)"
         )
-    if OmegaConf.select(cfgs[0], "planner_data.scenes", default=0) and cfgs[0].planner_data.bc_weight > 0:
+    if batch_split(cfgs[0])[1] > 0 and cfgs[0].planner_data.bc_weight > 0:
         raise ValueError(
             "planner_data.bc_weight: the stacked gradient step has no behaviour-cloning term; "
             "set it 0 or train with runs_per_process=1"

@@ -252,6 +252,8 @@ class _Run:
 
     def close(self) -> None:
         self.collector.shutdown()
+        if self.video_env is not None:
+            self.video_env.close()
         if self.logger is not None:
             self.logger.close()
         total = self.cfg.collector.total_frames
