@@ -270,8 +270,6 @@ def plot_learning_curves(
         every column) with a line for the mean and a band of ± one std over seeds.
     """
     metrics = CURVES if metrics is None else metrics
-    if not isinstance(metrics, Mapping):
-        metrics = {name: metric_label(name) for name in metrics}
     if isinstance(runs, (str, Path)):
         runs = find_runs(runs)
     runs = [Path(run) for run in runs]
@@ -281,7 +279,9 @@ def plot_learning_curves(
         raise FileNotFoundError(
             f"no {prefix}/ curves found: the runs need CSV logs under <run>/logs/scalars/{prefix}/ (logger=csv)"
         )
-    cells = _cells(runs)
+    cells = _cells(runs)  # loads the runs' configs, which imports their plugins (registered terms' labels)
+    if not isinstance(metrics, Mapping):
+        metrics = {name: metric_label(name) for name in metrics}
     labels = list(dict.fromkeys(label for by_cell in cells.values() for label in by_cell))
     colors = {label: _PALETTE[i % len(_PALETTE)] for i, label in enumerate(labels)}
     if axes is None:
