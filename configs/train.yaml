@@ -47,9 +47,9 @@ loss:
   loss_function: l2      # Q regression loss: l2 | l1 | smooth_l1
   num_qvalue_nets: 2     # clipped double-Q
   # The critics in a Python loop instead of one torch.vmap (SACLoss's deactivate_vmap; same arithmetic):
-  # vmap's per-op overhead outweighs its batching for 2 small MLPs on a CPU (benchmarks/profile_update.py:
-  # 1.26x faster step at 128 x 128 and 256 x 256, 1 thread; with K runs in one process the nested vmap is
-  # slightly faster, 0.91x at K = 12). Set false where vmap wins (measure on your device).
+  # vmap's per-op overhead outweighs its batching for 2 small MLPs on a CPU (benchmarks/profile_update.py,
+  # 1 thread: 1.10x / 1.03x faster step at 256 x 256 / 128 x 128 on the quiet 2-core machine, 1.26x with the
+  # other core busy; neutral with K runs in one process). Set false where vmap wins (measure on your device).
   deactivate_vmap: true
 
 collector:
