@@ -1,0 +1,57 @@
+#!/usr/bin/env bash
+# Regenerates docs/results.md's "The cells that miss": the four ProMP cells that miss at 20k continued to
+# larger budgets, and the levers measured on the Sine ProMP cells (3 seeds each, 300 test scenes).
+#
+#   bash docs/make_results.sh runs/results      # first: the 20k runs these continue
+#   bash docs/make_misses.sh runs/results       # then: several hours on a 2-core CPU
+#
+# A run is continued in a copy of its directory (`resume=<dir>` continues every unfinished run below it, all
+# of them in one process with hydra/launcher=batched), so the 20k tables stay as they are.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+IN=${1:-runs/results}
+OUT=${2:-$IN/misses}
+PY=${PYTHON:-.venv/bin/python}
+export OMP_WAIT_POLICY=PASSIVE
+
+continue_to() { # budget, experiment, cells...: copies of those cells' runs continued to the budget
+  local budget=$1 experiment=$2
+  shift 2
+  mkdir -p "$OUT/budget$budget/$experiment"
+  for cell in "$@"; do
+    for seed in 0 1 2; do
+      cp -r "$IN/$experiment/$cell-seed$seed" "$OUT/budget$budget/$experiment/"
+    done
+  done
+  "$PY" -m trainers.train "resume=$OUT/budget$budget" hydra/launcher=batched \
+    "collector.total_frames=$budget" logger.progress_bar=false >"$OUT/budget$budget.log" 2>&1
+  "$PY" -m trainers.evaluate "sweep=$OUT/budget$budget/$experiment"
+}
+
+lever() { # name, phases, overrides...: the Sine ProMP cells at 20k with one change
+  local name=$1 phases=$2
+  shift 2
+  "$PY" -m trainers.train -m experiment=table4_4_sine preset=quality hydra/launcher=batched \
+    hydra.sweeper.params.mp=promp "hydra.sweeper.params.phase=$phases" "$@" \
+    checkpoint.interval=5000 eval.interval=5000 logger.interval=1000 logger.progress_bar=false \
+    "plan_cache_dir=$OUT/plans" "hydra.sweep.dir=$OUT/$name" \
+    'hydra.sweep.subdir=${mp.name}-${phase.name}-seed${seed}' >"$OUT/$name.log" 2>&1
+  "$PY" -m trainers.evaluate "sweep=$OUT/$name"
+}
+
+# the budgets: 40k for the four misses (docs/results.md's first table), 60k and 100k for two of them
+continue_to 40000 table4_2_bendedline promp-linear promp-sigmoid &
+continue_to 40000 table4_4_sine promp-linear promp-exp &
+wait
+IN=$OUT/budget40000 continue_to 60000 table4_2_bendedline promp-linear &
+IN=$OUT/budget40000 continue_to 100000 table4_4_sine promp-linear &
+wait
+
+# the levers on the Sine ProMP cells (20k; "both" at 30k)
+lever none linear,exp collector.total_frames=20000 &
+lever planner_data linear,exp collector.total_frames=20000 planner_data.scenes=1000 &
+wait
+lever entropy linear,exp collector.total_frames=20000 loss.target_entropy=-8 &
+lever floor linear,exp collector.total_frames=20000 env.overrides.dp_floor=0.1 &
+wait
+lever both exp collector.total_frames=30000 loss.target_entropy=-8 env.overrides.dp_floor=0.1
