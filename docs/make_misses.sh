@@ -47,11 +47,12 @@ IN=$OUT/budget40000 continue_to 60000 table4_2_bendedline promp-linear &
 IN=$OUT/budget40000 continue_to 100000 table4_4_sine promp-linear &
 wait
 
-# the levers on the Sine ProMP cells (20k; "both" at 30k)
+# the levers on the Sine ProMP cells (20k; "both" at 30k, six seeds)
 lever none linear,exp collector.total_frames=20000 &
 lever planner_data linear,exp collector.total_frames=20000 planner_data.scenes=1000 &
 wait
 lever entropy linear,exp collector.total_frames=20000 loss.target_entropy=-8 &
 lever floor linear,exp collector.total_frames=20000 env.overrides.dp_floor=0.1 &
 wait
-lever both exp collector.total_frames=30000 loss.target_entropy=-8 env.overrides.dp_floor=0.1
+lever both exp collector.total_frames=30000 loss.target_entropy=-8 env.overrides.dp_floor=0.1 \
+  "hydra.sweeper.params.seed='0,1,2,3,4,5'"   # six seeds: the first three alone overstated it
