@@ -19,7 +19,18 @@ from hvmp import _linalg
 if TYPE_CHECKING:
     from hvmp.promp import ProMP
 
-__all__ = ["FastGain", "Gain", "Pending", "decode", "decode_t", "jitter", "regularized", "via_noise"]
+__all__ = [
+    "FastGain",
+    "Gain",
+    "Pending",
+    "decode",
+    "decode_t",
+    "decode_t_rows",
+    "jitter",
+    "needs_grad",
+    "regularized",
+    "via_noise",
+]
 
 
 def decode_t(phi: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
@@ -29,6 +40,43 @@ def decode_t(phi: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
     terms (VMP's h) do so in it before the final transpose.
     """
     return torch.matmul(weights, phi.transpose(-1, -2))
+
+
+#: numbers per chunk of :func:`decode_t_rows` (2 MB in float32): a chunk's basis and output stay in the cache
+ROW_CHUNK = 524_288
+
+
+def decode_t_rows(basis, z: torch.Tensor, weights: torch.Tensor, each=None) -> torch.Tensor:
+    """:func:`decode_t` of ``basis(z)`` without autograd, a chunk of trajectories at a time: [*B', D, n_z].
+
+    At thousands of trajectories a whole [B, D, n_z] output, and on a grid per trajectory a whole
+    [B, n_z, K] basis, are megabytes of fresh pages that every later pass over them streams through memory
+    again. By chunks, a grid per trajectory builds its basis one chunk at a time, and ``each(out, rows)``
+    (VMP's ``h``) adds to a chunk's output ``out [rows, D, n_z]`` while it is in the cache.
+
+    basis: phases [*S] -> [*S, K]; z [*Bz, n_z] (a shared grid when ``Bz`` is empty); weights [*B, D, K]
+    """
+    n_z, (d, k) = z.shape[-1], weights.shape[-2:]
+    batch = torch.broadcast_shapes(z.shape[:-1], weights.shape[:-2])
+    n = batch.numel()
+    shared = z.dim() == 1
+    phi = basis(z) if shared else None  # [n_z, K]
+    z = None if shared else z.expand(*batch, n_z).reshape(n, n_z)
+    weights = weights.expand(*batch, d, k).reshape(n, d, k)
+    out = torch.empty(n, d, n_z, dtype=weights.dtype, device=weights.device)
+    rows = max(1, ROW_CHUNK // (n_z * (d if shared else max(d, k))))  # the largest block of a chunk
+    for first in range(0, n, rows):
+        chunk = slice(first, first + rows)
+        block = phi if shared else basis(z[chunk])  # [n_z, K] or [rows, n_z, K]
+        torch.matmul(weights[chunk], block.transpose(-1, -2), out=out[chunk])
+        if each is not None:
+            each(out[chunk], chunk)
+    return out.reshape(*batch, d, n_z)
+
+
+def needs_grad(*tensors) -> bool:
+    """Whether autograd would record an operation on these tensors (``None`` entries are skipped)."""
+    return torch.is_grad_enabled() and any(t is not None and t.requires_grad for t in tensors)
 
 
 def decode(phi: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:

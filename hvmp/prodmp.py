@@ -21,7 +21,7 @@ import math
 import torch
 
 from hvmp import _validation as V
-from hvmp._conditioning import decode
+from hvmp._conditioning import decode, decode_t_rows, needs_grad
 from hvmp.promp import ProMP, _check_demos
 from hvmp.similarity import mahalanobis
 
@@ -147,7 +147,14 @@ class ProDMPBasis:
             t = torch.linspace(0.0, 1.0, self.n_grid, dtype=torch.float64)[:-1, None]
             da, db = a[1:] - a[:-1], b[1:] - b[:-1]
             cells = torch.cat([t * a[:-1] - b[:-1], h * a[:-1] + t * da - db, h * da], -1)
-            self._cells[key] = cells.to(dtype=like.dtype, device=like.device)
+            cells = cells.to(dtype=like.dtype)
+            if like.dtype != torch.float64:
+                # Entries below tiny / eps (1e-31 in float32, against columns of order one) set to zero: then
+                # neither they nor their products with a cell fraction u >= eps are subnormals, which a
+                # GEMM meets on the CPU's slow path (see _flush_subnormal). The chunked basis needs no flush.
+                info = torch.finfo(like.dtype)
+                cells = cells.masked_fill(cells.abs() < info.tiny / info.eps, 0.0)
+            self._cells[key] = cells.to(device=like.device)
         return self._cells[key]
 
     def scale(self, like: torch.Tensor) -> torch.Tensor:
@@ -183,6 +190,19 @@ class ProDMPBasis:
             ``[Phi_1, ..., Phi_K, G]``; all zero at ``z = 0``.
         """
         z = V.as_tensor(z, "z")
+        if not needs_grad(z):
+            return self._call_no_grad(z)
+        return self._call(z)
+
+    def with_initial(self, z) -> torch.Tensor:
+        """The basis and the initial-state functions side by side, ``[Phi_1, ..., Phi_K, G, y1 + k y2, y2]``,
+        shape (*S, K + 3): a ProDMP's mean is one GEMM of these with ``[w; g; y0; dy0]``."""
+        z = V.as_tensor(z, "z")
+        if not needs_grad(z):
+            return self._call_no_grad(z, initial=True)
+        return torch.cat([self._call(z), self.initial(z)], -1)
+
+    def _call(self, z: torch.Tensor) -> torch.Tensor:
         k = self.n_forcing
         u = z.clamp(0.0, 1.0) * (self.n_grid - 1)
         cell = u.detach().floor().clamp_max(self.n_grid - 2).long()
@@ -190,9 +210,47 @@ class ProDMPBasis:
         # index_select on the flat phases: several times faster than advanced indexing for many phases
         c = self._cell_table(z).index_select(0, cell.reshape(-1)).reshape(*cell.shape, 3 * k)  # [*S, 3K]
         forcing = torch.addcmul(c[..., :k], u, torch.addcmul(c[..., k : 2 * k], u, c[..., 2 * k :]))
-        y1 = torch.exp(-self.k * z)
-        goal = 1.0 - (1.0 + self.k * z) * y1
-        return _flush_subnormal(torch.cat([forcing, goal.unsqueeze(-1)], -1))
+        return _flush_subnormal(torch.cat([forcing, self._goal(z).unsqueeze(-1)], -1))
+
+    #: phases per chunk of :meth:`_call_no_grad`: its [chunk, 3K] gather buffer (~4 MB at K = 20) stays in
+    #: the allocator's reuse range and near the cache
+    _CHUNK = 16384
+
+    def _call_no_grad(self, z: torch.Tensor, initial: bool = False) -> torch.Tensor:
+        """``__call__`` when no gradient flows to ``z``: the same arithmetic, in chunks of phases written into
+        one output buffer.
+
+        On a phase grid per trajectory (thousands of trajectories x hundreds of phases) the one-shot version
+        allocates a [*S, 3K] gather and four [*S, K]-sized temporaries, hundreds of megabytes of fresh pages
+        the kernel faults in one by one; chunked, the temporaries are reused and the basis costs about a sixth
+        (4096 x 200 phases, 1 thread: 1.27 s -> 0.19 s, benchmarks/bench_lower_layers.py).
+        """
+        k, flat = self.n_forcing, z.reshape(-1)
+        cells = self._cell_table(z)
+        out = torch.empty(flat.numel(), k + 1 + 2 * initial, dtype=z.dtype, device=z.device)
+        buffer = torch.empty(min(self._CHUNK, flat.numel()), 3 * k, dtype=z.dtype, device=z.device)
+        eps = torch.finfo(z.dtype).eps
+        for start in range(0, flat.numel(), self._CHUNK):
+            u = flat[start : start + self._CHUNK].clamp(0.0, 1.0).mul_(self.n_grid - 1)
+            cell = u.floor().clamp_max_(self.n_grid - 2)
+            # u is 0 or at least eps beyond the first cell (the ulp of z (n_grid - 1) >= 1); below eps in the
+            # first one (z < 1e-10 in float32, Phi ~ z^2 there) it is zero too, so that u times a table entry
+            # (0 or >= tiny / eps) is never subnormal
+            u = u.sub_(cell).masked_fill_(u < eps, 0.0).unsqueeze_(-1)
+            c = buffer[: u.shape[0]]
+            torch.index_select(cells, 0, cell.long(), out=c)
+            c0, c1, c2 = c[:, :k], c[:, k : 2 * k], c[:, 2 * k :]
+            torch.addcmul(c1, u, c2, out=c2)
+            torch.addcmul(c0, u, c2, out=c0)
+            out[start : start + u.shape[0], :k] = c0
+        out[:, k] = _flush_subnormal(self._goal(flat))
+        if initial:
+            out[:, k + 1 :] = self.initial(flat)
+        return out.reshape(*z.shape, out.shape[-1])
+
+    def _goal(self, z: torch.Tensor) -> torch.Tensor:
+        """The goal column ``G = 1 - (1 + k z) exp(-k z)`` [*S]."""
+        return 1.0 - (1.0 + self.k * z) * torch.exp(-self.k * z)
 
     def derivatives(self, z, order: int = 1) -> torch.Tensor:
         """Phase derivatives ``d^order phi / dz^order`` (order 1 or 2), shape (*S, K + 1).
@@ -400,7 +458,15 @@ class ProDMP:
         mean : tensor, shape (*B, n_z, n_dof)
         """
         z = self.shape.check_phases(z)
-        return self.basis.offset(z, self.y0, self.dy0) + decode(self.basis(z), self.shape.mean_w)
+        # one GEMM for the weights and the initial state: [w; g; y0; dy0] against the basis beside c(z)
+        mean_w, y0, dy0 = self.shape.mean_w, self.y0, self.dy0
+        batch = torch.broadcast_shapes(mean_w.shape[:-2], y0.shape[:-1], dy0.shape[:-1])
+        d = self.n_dof
+        initial = torch.stack([y0.expand(*batch, d), dy0.expand(*batch, d)], -1)
+        weights = torch.cat([mean_w.expand(*batch, *mean_w.shape[-2:]), initial], -1)  # [*B, D, K + 3]
+        if z.dim() > 1 and not needs_grad(z, weights):  # a grid per trajectory: its basis by chunks
+            return decode_t_rows(self.basis.with_initial, z, weights).transpose(-1, -2)
+        return decode(self.basis.with_initial(z), weights)
 
     def cov(self, z, observation_noise: bool = True) -> torch.Tensor:
         """Covariance at phases ``z`` (all of it from the weights; the initial state is deterministic),

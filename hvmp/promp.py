@@ -24,7 +24,16 @@ import torch
 
 from hvmp import _linalg
 from hvmp import _validation as V
-from hvmp._conditioning import FastGain, Gain, Pending, decode, decode_t, regularized
+from hvmp._conditioning import (
+    FastGain,
+    Gain,
+    Pending,
+    decode,
+    decode_t,
+    decode_t_rows,
+    needs_grad,
+    regularized,
+)
 from hvmp.basis import NormalizedRBF
 from hvmp.protocols import Basis
 from hvmp.similarity import mahalanobis
@@ -401,8 +410,10 @@ class ProMP:
         -------
         mean : tensor, shape (*B, n_z, n_dof)
         """
-        phi = self.basis(self.check_phases(z))  # [*Bz, n_z, K]
-        return self._decode(phi, self.mean_w)
+        z = self.check_phases(z)
+        if z.dim() > 1 and not needs_grad(z, self.mean_w):  # a grid per trajectory: its basis by chunks
+            return decode_t_rows(self.basis, z, self.mean_w).transpose(-1, -2)
+        return self._decode(self.basis(z), self.mean_w)  # basis [*Bz, n_z, K]
 
     # decoding is shared with the conditioning machinery (hvmp._conditioning)
     _decode_t = staticmethod(decode_t)

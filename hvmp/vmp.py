@@ -22,7 +22,7 @@ from __future__ import annotations
 import torch
 
 from hvmp import _validation as V
-from hvmp._conditioning import decode_t
+from hvmp._conditioning import decode_t, decode_t_rows, needs_grad
 from hvmp.promp import ProMP, _check_demos
 from hvmp.similarity import chi2_quantile, mahalanobis
 
@@ -230,8 +230,22 @@ class VMP:
     def mean(self, z) -> torch.Tensor:
         """Mean trajectory ``h(z) + E[f(z)]``, shape (*B, n_z, n_dof)."""
         z = self.shape.check_phases(z)
-        f = decode_t(self.shape.basis(z), self.shape.mean_w)  # [*B, D, n_z]
-        return _interp_t(self.knot_z, self.knot_y, z, base=f).transpose(-1, -2)
+        mean_w, knot_z, knot_y = self.shape.mean_w, self.knot_z, self.knot_y
+        if needs_grad(z, mean_w, knot_z, knot_y):
+            f = decode_t(self.shape.basis(z), mean_w)  # [*B, D, n_z]
+            return _interp_t(knot_z, knot_y, z, base=f).transpose(-1, -2)
+        # without autograd: f decoded and h added a chunk of trajectories at a time, in the cache
+        batch = torch.broadcast_shapes(self.batch_shape, z.shape[:-1])
+        (m, d), n_z = knot_y.shape[-2:], z.shape[-1]
+        knot_z = knot_z.expand(*batch, m).reshape(-1, m)
+        knot_y = knot_y.expand(*batch, m, d).reshape(-1, m, d)
+        flat_z = z if z.dim() == 1 else z.expand(*batch, n_z).reshape(-1, n_z)
+
+        def add_h(out, rows):
+            _add_h_(knot_z[rows], knot_y[rows], flat_z if flat_z.dim() == 1 else flat_z[rows], out)
+
+        weights = mean_w.expand(*batch, *mean_w.shape[-2:])
+        return decode_t_rows(self.shape.basis, z, weights, each=add_h).transpose(-1, -2)
 
     def cov(self, z, observation_noise: bool = True) -> torch.Tensor:
         """Covariance at phases ``z`` (all of it from ``f``; ``h`` is deterministic), (*B, n_z, n_dof, n_dof)."""
@@ -326,11 +340,8 @@ def _interp_t(knot_z: torch.Tensor, knot_y: torch.Tensor, z: torch.Tensor, base=
     inv = (knot_z[..., 1:, None] - z0).clamp_min(torch.finfo(knot_z.dtype).tiny ** 0.5).reciprocal()
     steps = (knot_y[..., 1:, :] - knot_y[..., :-1, :]).transpose(-1, -2)  # [*B, D, M-1]
     start = knot_y[..., 0, :, None]  # [*B, D, 1]
-    ramp = z.unsqueeze(-2) - z0  # [*B', M-1, n_z]
-    grad = torch.is_grad_enabled() and any(
-        x.requires_grad for x in (knot_z, knot_y, z, base) if x is not None
-    )
-    if grad:
+    if needs_grad(knot_z, knot_y, z, base):
+        ramp = z.unsqueeze(-2) - z0  # [*B', M-1, n_z]
         x = ramp * inv
         # One-sided derivatives at the knots: clamp passes gradient on [0, 1], so at a knot both the segment
         # that ends there (x = 1) and the one that starts there (x = 0) would count. A ramp passes gradient
@@ -341,18 +352,21 @@ def _interp_t(knot_z: torch.Tensor, knot_y: torch.Tensor, z: torch.Tensor, base=
         x = torch.where((x > 0) | starts_here, x, x.detach())
         base = start if base is None else base + start
         return base + steps @ x.clamp(0.0, 1.0)
-    # Without autograd, work in place: at thousands of trajectories every fresh [B, D, n_z] buffer is
-    # megabytes of new pages the kernel has to fault in, which costs more than the arithmetic.
-    ramp.mul_(inv).clamp_(0.0, 1.0)
-    if (
-        base is None
-        or not base.dim() == steps.dim() == ramp.dim() == 3
-        or base.shape[0] < max(steps.shape[0], ramp.shape[0])
-    ):
-        base = start if base is None else base + start
-        return base + steps @ ramp
-    n = base.shape[0]
-    return base.add_(start).baddbmm_(steps.expand(n, -1, -1), ramp.expand(n, -1, -1))
+    ramp = (z.unsqueeze(-2) - z0).mul_(inv).clamp_(0.0, 1.0)
+    base = start if base is None else base + start
+    return base + steps @ ramp
+
+
+def _add_h_(knot_z: torch.Tensor, knot_y: torch.Tensor, z: torch.Tensor, out: torch.Tensor) -> None:
+    """``out += h(z)`` in place, DoFs before phases (:func:`_interp_t`'s sum of ramps, without autograd).
+
+    knot_z [R, M], knot_y [R, M, D], z [n_z] or [R, n_z], out [R, D, n_z]
+    """
+    z0 = knot_z[:, :-1, None]  # [R, M-1, 1]
+    inv = (knot_z[:, 1:, None] - z0).clamp_min(torch.finfo(knot_z.dtype).tiny ** 0.5).reciprocal_()
+    steps = (knot_y[:, 1:] - knot_y[:, :-1]).transpose(-1, -2)  # [R, D, M-1]
+    ramp = (z.unsqueeze(-2) - z0).mul_(inv).clamp_(0.0, 1.0)  # [R, M-1, n_z]
+    out.add_(knot_y[:, 0, :, None]).baddbmm_(steps, ramp)
 
 
 def _slope(knot_z: torch.Tensor, knot_y: torch.Tensor, z: torch.Tensor) -> torch.Tensor:

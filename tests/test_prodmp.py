@@ -327,3 +327,30 @@ def test_float32_basis_keeps_gradients_at_exact_zeros():
         z = torch.zeros(1, dtype=dtype, requires_grad=True)
         (grad,) = torch.autograd.grad(basis(z)[..., :-1].sum() + basis.initial(z)[..., 1].sum(), z)
         assert abs(float(grad)) > 0.5, dtype  # z e^{-kz} alone has derivative 1 there
+
+
+# -- the chunked paths without autograd -----------------------------------------------------------------
+@pytest.mark.parametrize("dtype", [torch.float32, F64])
+def test_basis_and_mean_without_autograd_equal_the_autograd_path(dtype):
+    """Without a gradient to ``z`` the basis is built in chunks of phases (and a per-trajectory mean a chunk of
+    trajectories at a time); across several chunks it equals the one-shot, differentiable path to within the
+    subnormal range (phases below eps / (n_grid - 1) decode as 0: float32 1e-10, where the basis is ~1e-12)."""
+    g = torch.Generator().manual_seed(3)
+    batch, n_z = 5 * ProDMPBasis._CHUNK // 200 + 7, 200  # 5 full chunks and a ragged one
+    z = torch.rand(batch, n_z, dtype=dtype, generator=g)
+    z[0, :4] = torch.tensor([0.0, 1e-30, 1.0, 0.5])
+    model = random_prodmp(seed=4, batch=(batch,)).to(dtype=dtype)
+    assert ProDMPBasis._CHUNK < batch * n_z
+    tol = 1e-11 if dtype == torch.float32 else 1e-20
+    with torch.no_grad():
+        phi, mean = BASIS.with_initial(z), model.mean(z)
+    zg = z.clone().requires_grad_()
+    torch.testing.assert_close(phi, BASIS.with_initial(zg).detach(), rtol=0, atol=tol)
+    torch.testing.assert_close(BASIS(z), phi[..., :-2], rtol=0, atol=0)
+    reference = model.offset(zg) + hvmp._conditioning.decode(BASIS(zg), model.shape.mean_w)
+    torch.testing.assert_close(
+        mean, reference.detach(), rtol=1e-6 if dtype == torch.float32 else 1e-12, atol=1e-6
+    )
+    if dtype == torch.float32:
+        info = torch.finfo(dtype)
+        assert not ((phi != 0) & (phi.abs() < info.tiny)).any(), "a subnormal reached the GEMM"

@@ -528,3 +528,25 @@ def test_conditioning_follows_in_place_updates_and_passes_gradients(demos):
         optimizer.step()
         losses.append(float(loss))
     assert losses[2] < losses[1] < losses[0]
+
+
+def test_mean_on_a_grid_per_trajectory_without_autograd_equals_the_one_shot_decode(promp):
+    """Without autograd a grid per trajectory is decoded a chunk of trajectories at a time (its basis built
+    per chunk); over several chunks and a ragged last one that equals the one-shot differentiable decode,
+    leading batch dimensions and a broadcast grid included."""
+    from hvmp._conditioning import ROW_CHUNK, decode
+
+    g = torch.Generator().manual_seed(6)
+    n_z = 150
+    batch = 2 * ROW_CHUNK // (n_z * promp.basis.n_basis) + 5
+    z_via = torch.rand(batch, 2, generator=g, dtype=torch.float64)
+    cond = promp.condition(z_via, promp.mean(z_via) + 0.1)
+    z = torch.rand(batch, n_z, generator=g, dtype=torch.float64).sort(-1).values
+    with torch.no_grad():
+        fast = cond.mean(z)
+        folded = cond[None].mean(z.reshape(1, batch, n_z))  # [1, B, n_z]: a leading batch dimension
+        broadcast = cond.mean(z[:1])  # [1, n_z] against B trajectories
+    reference = decode(promp.basis(z.clone().requires_grad_()), cond.mean_w).detach()
+    torch.testing.assert_close(fast, reference, rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(folded[0], reference, rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(broadcast, decode(promp.basis(z[:1]), cond.mean_w), rtol=1e-12, atol=1e-12)

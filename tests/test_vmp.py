@@ -334,3 +334,26 @@ def test_the_newest_via_point_wins_at_a_shared_phase(vmp, dtype, first, second):
     at_once = model.condition(torch.cat([zz, zz]), torch.cat([older, newer]))
     for cond in (chained, at_once):
         torch.testing.assert_close(cond.mean(zz), newer, atol=VIA_TOL[dtype] * 10, rtol=0)
+
+
+@pytest.mark.parametrize("layout", ["shared", "per trajectory"])
+def test_mean_without_autograd_equals_the_autograd_path(vmp, layout):
+    """Without autograd ``f`` is decoded and ``h`` added in place a chunk of trajectories at a time; over
+    several chunks (and a ragged last one) that equals the differentiable one-shot path."""
+    from hvmp._conditioning import ROW_CHUNK
+
+    g = torch.Generator().manual_seed(5)
+    n_z = 200
+    batch = 3 * ROW_CHUNK // (n_z * vmp.shape.basis.n_basis) + 11  # three full chunks and a ragged one
+    z0 = 0.5 * torch.rand(batch, generator=g, dtype=F64)
+    z_via = torch.stack([z0, z0 + 0.1 + 0.4 * torch.rand(batch, generator=g, dtype=F64)], -1)
+    scale = torch.where(torch.arange(batch) % 2 == 0, 1e-3, 1.0).to(F64)[:, None, None]  # both branches
+    y_via = vmp.mean(z_via) + scale * torch.randn(batch, 2, 2, generator=g, dtype=F64)
+    cond = vmp.condition(z_via, y_via)
+    assert 0 < cond.inside.sum() < batch
+    grid = torch.linspace(0.0, 1.0, n_z, dtype=F64)
+    z = grid if layout == "shared" else grid.expand(batch, -1).contiguous()
+    with torch.no_grad():
+        fast = cond.mean(z)
+    slow = cond.mean(z.clone().requires_grad_()).detach()
+    torch.testing.assert_close(fast, slow, rtol=1e-12, atol=1e-12)
