@@ -1,10 +1,12 @@
-"""The three lower layers against each other: time per conditioned batch, ProMP = 1.
+"""The three lower layers against each other and against plain batched torch: time per conditioned batch.
 
-Issue 12 asks VMP and ProDMP to stay within 1.5x of ProMP's time per conditioned trajectory. One unit of work
-is bench_primitives.py's (condition on two via points, decode the mean at 200 phases, under ``torch.no_grad()``
-and ``hvmp.validation(False)``), for a phase grid shared by the batch and one grid per trajectory (the layout
-the environment decodes segments in). The three primitives alternate repeat by repeat, so that a shared
-machine's load falls on all alike; the table reports medians.
+Issue 12 asks VMP and ProDMP to stay within 1.5x of ProMP's time per conditioned trajectory, and each to be at
+least as fast as a plain batched torch implementation of the same conditioning (benchmarks/plain_torch.py:
+explicit observation matrix, ``torch.linalg.solve``, ``searchsorted``; checked against hvmp's means before
+anything is timed). One unit of work is bench_primitives.py's (condition on two via points, decode the mean
+at 200 phases, under ``torch.no_grad()`` and ``hvmp.validation(False)``), for a phase grid shared by the batch
+and one grid per trajectory (the layout the environment decodes segments in). All six implementations
+alternate repeat by repeat, so that a shared machine's load falls on all alike; the tables report medians.
 
     .venv/bin/python benchmarks/bench_lower_layers.py                # B = 256 and 4096, 1 thread
     .venv/bin/python benchmarks/bench_lower_layers.py --quick
@@ -22,6 +24,18 @@ import torch
 
 import hvmp
 from hvmp.data import load_dataset
+
+try:  # run as a script from the project root or from benchmarks/
+    from benchmarks import plain_torch
+except ImportError:
+    import plain_torch
+
+
+def conditioned_mean(impl, model, name, z_via, y_via, z):
+    """One unit of work: hvmp's ``condition(...).mean(z)`` or the plain torch version of it."""
+    if impl == "hvmp":
+        return model.condition(z_via, y_via).mean(z)
+    return plain_torch.MEANS[name](model, z_via, y_via, z)
 
 
 def main() -> None:
@@ -45,9 +59,10 @@ def main() -> None:
         f"{torch.__version__}, {args.threads} thread(s), {platform.processor() or platform.machine()}, load "
         f"average {os.getloadavg()[0]:.2f}; median of {args.repeats} alternating repeats\n"
     )
-    print("| B | phase grid | " + " | ".join(models) + " |")
-    print("|---|---|" + "---|" * len(models))
     grid = torch.linspace(0.0, 1.0, 200)
+    plain_torch.check_against_hvmp(models, grid)
+    plain_torch.check_against_hvmp(models, grid.expand(64, -1))
+    lines = {"hvmp": [], "plain": []}
     for batch in args.batches:
         generator = torch.Generator().manual_seed(0)
         z0 = 0.5 * torch.rand(batch, generator=generator)
@@ -60,18 +75,34 @@ def main() -> None:
             for _ in range(args.repeats):
                 for layout, z in layouts.items():
                     for name, model in models.items():
-                        model.condition(z_via, targets[name]).mean(z)  # warm
-                        start = time.perf_counter()
-                        for _ in range(calls):
-                            model.condition(z_via, targets[name]).mean(z)
-                        times.setdefault((layout, name), []).append((time.perf_counter() - start) / calls)
+                        for impl in ("hvmp", "plain"):
+                            args_ = (impl, model, name, z_via, targets[name], z)
+                            conditioned_mean(*args_)  # warm
+                            start = time.perf_counter()
+                            for _ in range(calls):
+                                conditioned_mean(*args_)
+                            times.setdefault((impl, layout, name), []).append(
+                                (time.perf_counter() - start) / calls
+                            )
         for layout in layouts:
-            base = statistics.median(times[(layout, "ProMP")])
-            cells = []
+            base = statistics.median(times[("hvmp", layout, "ProMP")])
+            hvmp_cells, plain_cells = [], []
             for name in models:
-                t = statistics.median(times[(layout, name)])
-                cells.append(f"{1e3 * t:.2f} ms ({t / base:.2f}x)")
-            print(f"| {batch} | {layout} | " + " | ".join(cells) + " |")
+                ours, plain = (statistics.median(times[(impl, layout, name)]) for impl in ("hvmp", "plain"))
+                hvmp_cells.append(f"{1e3 * ours:.2f} ms ({ours / base:.2f}x)")
+                plain_cells.append(f"{1e3 * plain:.2f} ms ({plain / ours:.2f}x)")
+            lines["hvmp"].append(f"| {batch} | {layout} | " + " | ".join(hvmp_cells) + " |")
+            lines["plain"].append(f"| {batch} | {layout} | " + " | ".join(plain_cells) + " |")
+    print("hvmp, time per call (in brackets: / hvmp ProMP's on the same layout)\n")
+    print("| B | phase grid | " + " | ".join(models) + " |")
+    print("|---|---|" + "---|" * len(models))
+    print("\n".join(lines["hvmp"]))
+    print(
+        "\nplain batched torch, time per call (in brackets: / hvmp's for the same layer; > 1: hvmp is faster)\n"
+    )
+    print("| B | phase grid | " + " | ".join(models) + " |")
+    print("|---|---|" + "---|" * len(models))
+    print("\n".join(lines["plain"]))
 
 
 if __name__ == "__main__":

@@ -15,6 +15,7 @@ from typing import TYPE_CHECKING
 import torch
 
 from hvmp import _linalg
+from hvmp import _validation as V
 
 if TYPE_CHECKING:
     from hvmp.promp import ProMP
@@ -57,14 +58,16 @@ def decode_t_rows(basis, z: torch.Tensor, weights: torch.Tensor, each=None) -> t
     basis: phases [*S] -> [*S, K]; z [*Bz, n_z] (a shared grid when ``Bz`` is empty); weights [*B, D, K]
     """
     n_z, (d, k) = z.shape[-1], weights.shape[-2:]
-    batch = torch.broadcast_shapes(z.shape[:-1], weights.shape[:-2])
+    batch = V.broadcast_shapes(z.shape[:-1], weights.shape[:-2])
     n = batch.numel()
     shared = z.dim() == 1
     phi = basis(z) if shared else None  # [n_z, K]
-    z = None if shared else z.expand(*batch, n_z).reshape(n, n_z)
-    weights = weights.expand(*batch, d, k).reshape(n, d, k)
-    out = torch.empty(n, d, n_z, dtype=weights.dtype, device=weights.device)
     rows = max(1, ROW_CHUNK // (n_z * (d if shared else max(d, k))))  # the largest block of a chunk
+    if n <= rows and each is None:  # one chunk: the plain decode, without the reshapes
+        return decode_t(phi if shared else basis(z), weights)
+    weights = weights.expand(*batch, d, k).reshape(n, d, k)
+    z = None if shared else z.expand(*batch, n_z).reshape(n, n_z)
+    out = torch.empty(n, d, n_z, dtype=weights.dtype, device=weights.device)
     for first in range(0, n, rows):
         chunk = slice(first, first + rows)
         block = phi if shared else basis(z[chunk])  # [n_z, K] or [rows, n_z, K]
@@ -282,7 +285,7 @@ class Pending:
         s = self.gain.s
         m = s.shape[-1] + (0 if self.old is None else self.old.shape[-1])
         n = self.gain.phi.shape[-1] * (s.shape[-1] // self.gain.phi.shape[-2])
-        return torch.Size([*torch.broadcast_shapes(s.shape[:-2], self.chol.shape[:-2]), n, m])
+        return torch.Size([*V.broadcast_shapes(s.shape[:-2], self.chol.shape[:-2]), n, m])
 
     def resolve(self) -> torch.Tensor:
         if self._resolved is None:
@@ -291,7 +294,7 @@ class Pending:
             if old is None:
                 self._resolved = w_new
             else:
-                batch = torch.broadcast_shapes(w_new.shape[:-2], old.shape[:-2])
+                batch = V.broadcast_shapes(w_new.shape[:-2], old.shape[:-2])
                 old = old.expand(*batch, *old.shape[-2:])
                 self._resolved = torch.cat([old, w_new.expand(*batch, *w_new.shape[-2:])], dim=-1)
         return self._resolved

@@ -12,13 +12,26 @@ from __future__ import annotations
 
 import torch
 
+from hvmp import _validation as V
+
 #: unrolled code runs for systems up to this size; LAPACK above it
 UNROLL_MAX_N = 8
+#: on the CPU, batches up to this size go to LAPACK too: there the unrolled code's ~n^3 / 3 tiny kernels cost
+#: more in dispatch than LAPACK's loop over the batch (B = 16, n = 4: 0.33 ms -> 0.05 ms per factor and solve)
+LAPACK_MAX_BATCH = 64
+
+
+def _small_cpu(x: torch.Tensor, batch_dims: int) -> bool:
+    return x.device.type == "cpu" and x.shape[x.dim() - batch_dims :].numel() <= LAPACK_MAX_BATCH
 
 
 def cholesky_bl(s: torch.Tensor) -> torch.Tensor:
     """Lower Cholesky factor of a batch-last symmetric positive (semi-)definite ``s [n, n, *B]``."""
     n = s.shape[0]
+    if _small_cpu(s, s.dim() - 2):
+        chol, info = torch.linalg.cholesky_ex(s.movedim((0, 1), (-2, -1)))
+        if not info.any():  # else the clamped pivots below: finite where LAPACK gives up
+            return chol.movedim((-2, -1), (0, 1))
     tiny = torch.finfo(s.dtype).tiny ** 0.5
     rows: list[list[torch.Tensor]] = [[] for _ in range(n)]
     for j in range(n):
@@ -40,6 +53,9 @@ def cholesky_bl(s: torch.Tensor) -> torch.Tensor:
 def cholesky_solve_bl(b: torch.Tensor, chol: torch.Tensor) -> torch.Tensor:
     """Solve ``(L L^T) x = b`` for batch-last ``b [n, *B]`` given the lower factor ``L [n, n, *B]``."""
     n = chol.shape[0]
+    if _small_cpu(chol, chol.dim() - 2) and b.shape[1:] == chol.shape[2:]:
+        x = torch.cholesky_solve(b.movedim(0, -1).unsqueeze(-1), chol.movedim((0, 1), (-2, -1)))
+        return x.squeeze(-1).movedim(-1, 0)
     y: list[torch.Tensor] = []
     for i in range(n):  # forward: L y = b
         acc = b[i]
@@ -80,7 +96,7 @@ def cholesky_solve(b: torch.Tensor, chol: torch.Tensor) -> torch.Tensor:
     """Solve ``(L L^T) x = b`` for batch-first ``b [*B, n, m]`` and ``L [*B, n, n]``."""
     if chol.shape[-1] > UNROLL_MAX_N:
         return torch.cholesky_solve(b, chol)
-    batch = torch.broadcast_shapes(b.shape[:-2], chol.shape[:-2])
+    batch = V.broadcast_shapes(b.shape[:-2], chol.shape[:-2])
     b = b.expand(*batch, *b.shape[-2:]).movedim(-2, 0)  # [n, *B, m]
     chol = chol.movedim((-2, -1), (0, 1)).unsqueeze(-1)  # [n, n, *B, 1]
     return cholesky_solve_bl(b, chol).movedim(0, -2)

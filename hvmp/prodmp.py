@@ -361,7 +361,7 @@ class ProDMP:
                 raise ValueError(f"{name} must have shape [*B, {d}] (n_dof = {d}), got {tuple(value.shape)}")
             V.check_finite(value, name)
         try:
-            torch.broadcast_shapes(shape.batch_shape, y0.shape[:-1], dy0.shape[:-1])
+            V.broadcast_shapes(shape.batch_shape, y0.shape[:-1], dy0.shape[:-1])
         except RuntimeError:
             raise ValueError(
                 f"y0 {tuple(y0.shape)}, dy0 {tuple(dy0.shape)} and the shape's batch shape "
@@ -422,7 +422,7 @@ class ProDMP:
 
     @property
     def batch_shape(self) -> torch.Size:
-        return torch.broadcast_shapes(self.shape.batch_shape, self.y0.shape[:-1], self.dy0.shape[:-1])
+        return V.broadcast_shapes(self.shape.batch_shape, self.y0.shape[:-1], self.dy0.shape[:-1])
 
     @property
     def dtype(self) -> torch.dtype:
@@ -460,7 +460,7 @@ class ProDMP:
         z = self.shape.check_phases(z)
         # one GEMM for the weights and the initial state: [w; g; y0; dy0] against the basis beside c(z)
         mean_w, y0, dy0 = self.shape.mean_w, self.y0, self.dy0
-        batch = torch.broadcast_shapes(mean_w.shape[:-2], y0.shape[:-1], dy0.shape[:-1])
+        batch = V.broadcast_shapes(mean_w.shape[:-2], y0.shape[:-1], dy0.shape[:-1])
         d = self.n_dof
         initial = torch.stack([y0.expand(*batch, d), dy0.expand(*batch, d)], -1)
         weights = torch.cat([mean_w.expand(*batch, *mean_w.shape[-2:]), initial], -1)  # [*B, D, K + 3]
@@ -476,7 +476,7 @@ class ProDMP:
     def _batched(self, cov: torch.Tensor) -> torch.Tensor:
         """``cov [*B', n_z, D, D]`` expanded (a view) to this ProDMP's batch shape, which a batched initial
         state can give it beyond the shape's."""
-        return cov.expand(*torch.broadcast_shapes(cov.shape[:-3], self.batch_shape), *cov.shape[-3:])
+        return cov.expand(*V.broadcast_shapes(cov.shape[:-3], self.batch_shape), *cov.shape[-3:])
 
     def time_derivative(self, z, order: int = 1, rate=1.0, rate_derivative=0.0):
         """Mean and covariance of the velocity (``order=1``) or acceleration (``order=2``) in time, for phases

@@ -86,6 +86,10 @@ def _check_demos(demos) -> torch.Tensor:
     return demos
 
 
+#: classes whose instances passed the Basis protocol check
+_BASIS_CLASSES: set[type] = set()
+
+
 class ProMP:
     """A (batch of) ProMP(s).
 
@@ -126,10 +130,12 @@ class ProMP:
         downdate: torch.Tensor | None = None,
         prior_factor: tuple[torch.Tensor, float] | None = None,
     ):
-        if not isinstance(basis, Basis):
+        # a runtime protocol check costs ~0.1 ms, as much as conditioning a small batch: once per basis class
+        if type(basis) not in _BASIS_CLASSES and not isinstance(basis, Basis):
             raise TypeError(
                 f"basis must have the hvmp.Basis protocol (n_basis, __call__, derivatives), got {type(basis).__name__}"
             )
+        _BASIS_CLASSES.add(type(basis))
         mean_w = V.as_tensor(mean_w, "mean_w")
         _check_dtype(mean_w.dtype)
         cov_w = V.as_tensor(cov_w, "cov_w", like=mean_w)
@@ -237,7 +243,7 @@ class ProMP:
         shapes = [self.mean_w.shape[:-2], self.prior_cov_w.shape[:-2]]
         if self._downdate is not None:
             shapes.append(self._downdate.shape[:-2])
-        return torch.broadcast_shapes(*shapes)
+        return V.broadcast_shapes(*shapes)
 
     @property
     def dtype(self) -> torch.dtype:
@@ -566,7 +572,7 @@ class ProMP:
                 f"got {tuple(y_via.shape)}"
             )
         try:
-            torch.broadcast_shapes(z_via.shape, y_via.shape[:-1])
+            V.broadcast_shapes(z_via.shape, y_via.shape[:-1])
         except RuntimeError:
             raise ValueError(
                 f"z_via {tuple(z_via.shape)} and y_via {tuple(y_via.shape)} disagree on [*B, n_via]"

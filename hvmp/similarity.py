@@ -48,7 +48,7 @@ def mahalanobis(
             f"expected (*B, {d}), (*B, {d}), (*B, {d}, {d})"
         )
     diff = y - mean
-    batch = torch.broadcast_shapes(diff.shape[:-1], cov.shape[:-2])
+    batch = _validation.broadcast_shapes(diff.shape[:-1], cov.shape[:-2])
     # The arithmetic never depends on hvmp.validation (a check must only check): the few-DoF path is always
     # the unrolled, batch-last factorization; validation adds a checked LAPACK factorization that raises for
     # an indefinite covariance instead of returning a number.

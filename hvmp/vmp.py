@@ -131,7 +131,7 @@ class VMP:
 
     @property
     def batch_shape(self) -> torch.Size:
-        return torch.broadcast_shapes(self.shape.batch_shape, self.knot_z.shape[:-1], self.knot_y.shape[:-2])
+        return V.broadcast_shapes(self.shape.batch_shape, self.knot_z.shape[:-1], self.knot_y.shape[:-2])
 
     @property
     def dtype(self) -> torch.dtype:
@@ -235,7 +235,7 @@ class VMP:
             f = decode_t(self.shape.basis(z), mean_w)  # [*B, D, n_z]
             return _interp_t(knot_z, knot_y, z, base=f).transpose(-1, -2)
         # without autograd: f decoded and h added a chunk of trajectories at a time, in the cache
-        batch = torch.broadcast_shapes(self.batch_shape, z.shape[:-1])
+        batch = V.broadcast_shapes(self.batch_shape, z.shape[:-1])
         (m, d), n_z = knot_y.shape[-2:], z.shape[-1]
         knot_z = knot_z.expand(*batch, m).reshape(-1, m)
         knot_y = knot_y.expand(*batch, m, d).reshape(-1, m, d)
@@ -393,7 +393,7 @@ def _merge_knots(knot_z, knot_y, z_via, y_via):
     conditioning) all take the value of the newest among them, so ``h`` passes through the newest via point
     at that phase and has no step there.
     """
-    batch = torch.broadcast_shapes(knot_z.shape[:-1], knot_y.shape[:-2], z_via.shape[:-1], y_via.shape[:-2])
+    batch = V.broadcast_shapes(knot_z.shape[:-1], knot_y.shape[:-2], z_via.shape[:-1], y_via.shape[:-2])
     d = knot_y.shape[-1]
 
     def ex(x, tail):
