@@ -12,6 +12,7 @@ from conftest import TINY_PLANNER
 from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
+from trainers import checkpoint as ckpt
 from trainers.config import CONFIG_DIR, RUN_CONFIG
 from trainers.evaluate import (
     EXTRA_ROWS,
@@ -148,7 +149,14 @@ def test_sweep_aggregate_is_laid_out_like_the_thesis_tables(trained_run, tmp_pat
             for seed in (0, 1):
                 run = sweep / f"mp={mp},phase={phase},seed={seed}"
                 run.mkdir(parents=True)
-                shutil.copy(trained_run / "checkpoint.pt", run)
+                # ProMP: a checkpoint as if stopped at 24 env steps after 90 s; VMP: one without a wall clock
+                state = ckpt.load_checkpoint(trained_run / ckpt.CHECKPOINT)
+                state.pop("format_version")
+                if mp == "promp":
+                    state.update(frames=24, wall_clock_s=90.0)
+                else:
+                    state.pop("wall_clock_s")
+                ckpt.save_checkpoint(state, run / ckpt.CHECKPOINT)
                 cfg.mp.name, cfg.phase.name, cfg.seed = mp, phase, seed
                 OmegaConf.save(cfg, run / RUN_CONFIG)
                 # r = 1 + 2 * seed (+ 10 for VMP): mean over seeds 2 (12), std 1
@@ -172,9 +180,10 @@ def test_sweep_aggregate_is_laid_out_like_the_thesis_tables(trained_run, tmp_pat
         "wall-clock (min)",
     ]
     assert rows[0] == "| r | 2.00 ± 1.00 | 12.00 ± 1.00 | 2.00 ± 1.00 | 12.00 ± 1.00 |"
-    # what the runs cost: their budget, and minutes where the run logged its wall clock (2 and 3 min)
-    assert rows[-2] == f"| env steps | {' | '.join(['40'] * 4)} |"
-    assert rows[-1] == "| wall-clock (min) | n/a | n/a | n/a | 2.50 ± 0.50 |"
+    # what the tested policies cost: where their checkpoint stopped (ProMP: 24 steps, 1.5 min); from a
+    # checkpoint without those, the budget and minutes where the run logged its wall clock (2 and 3 min)
+    assert rows[-2] == "| env steps | 24 | 40 | 24 | 40 |"
+    assert rows[-1] == "| wall-clock (min) | 1.50 ± 0.00 | n/a | 1.50 ± 0.00 | 2.50 ± 0.50 |"
     # rows an older test.csv lacks are n/a
     for label, row in zip(NEW_ROWS, rows[len(THESIS_ROWS) : -2]):
         assert row == f"| {label} | n/a | n/a | n/a | 12.00 ± 1.00 |"

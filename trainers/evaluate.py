@@ -257,7 +257,14 @@ def _read_test(run_dir: Path) -> dict[str, float]:
 
 
 def _read_cost(run_dir: Path, cfg: DictConfig) -> dict[str, float]:
-    """What a run cost: its budget and, from its CSV log, its wall-clock minutes (NaN when not logged)."""
+    """What the tested policy cost: env steps and wall-clock minutes at its checkpoint, the one the test loads
+    (a run stopped before its budget reports where it stopped). Without a readable checkpoint: the budget and
+    the CSV log's last wall-clock (NaN when not logged)."""
+    try:
+        state = ckpt.load_checkpoint(run_dir / ckpt.CHECKPOINT)
+        return {"env steps": float(state["frames"]), "wall-clock (min)": float(state["wall_clock_s"]) / 60.0}
+    except (ckpt.CheckpointError, KeyError):
+        pass
     wall = run_dir / "logs" / "scalars" / "train" / "wall_clock_s.csv"
     minutes = float("nan")
     if wall.is_file() and (lines := wall.read_text().split()):
