@@ -63,8 +63,11 @@ def decode_t_rows(basis, z: torch.Tensor, weights: torch.Tensor, each=None) -> t
     shared = z.dim() == 1
     phi = basis(z) if shared else None  # [n_z, K]
     rows = max(1, ROW_CHUNK // (n_z * (d if shared else max(d, k))))  # the largest block of a chunk
-    if n <= rows and each is None:  # one chunk: the plain decode, without the reshapes
-        return decode_t(phi if shared else basis(z), weights)
+    if n <= rows:  # one chunk: the plain decode, without the reshapes
+        out = decode_t(phi if shared else basis(z), weights)  # [*B', D, n_z], contiguous
+        if each is not None:
+            each(out.view(n, d, n_z), slice(0, n))
+        return out
     weights = weights.expand(*batch, d, k).reshape(n, d, k)
     z = None if shared else z.expand(*batch, n_z).reshape(n, n_z)
     out = torch.empty(n, d, n_z, dtype=weights.dtype, device=weights.device)
