@@ -46,7 +46,9 @@ def condition_weights(mean_w, cov_w, phi_via, target):
     h = torch.einsum("bvk,de->bvdek", phi_via, eye).reshape(b, v * d, d * k)  # [B, V*D, D*K]
     cross = cov_w @ h.transpose(-1, -2)  # [B, D*K, V*D]
     s = h @ cross
-    s = s + 1e-6 * s.diagonal(dim1=-2, dim2=-1).mean(-1)[:, None, None] * torch.eye(v * d, dtype=s.dtype)
+    s = s + 1e-6 * s.diagonal(dim1=-2, dim2=-1).mean(-1)[:, None, None] * torch.eye(
+        v * d, dtype=s.dtype, device=s.device
+    )
     residual = target.reshape(b, v * d) - h @ mean_w.reshape(d * k)
     gain = torch.linalg.solve(s, residual.unsqueeze(-1))  # [B, V*D, 1]
     return mean_w + (cross @ gain).reshape(b, d, k)
@@ -78,7 +80,7 @@ def vmp_mean(model: hvmp.VMP, z_via, y_via, z):
     # inside: condition f on y - h; outside: f keeps its mean and h bends through y - f
     conditioned = condition_weights(shape.mean_w, shape.prior_cov_w, phi_via, y_via - h_via)
     weights = torch.where(inside[:, None, None], conditioned, shape.mean_w)
-    knot_z = torch.cat([torch.zeros(b, 1), z_via, torch.ones(b, 1)], -1).to(z_via)  # [B, V + 2]
+    knot_z = torch.cat([z_via.new_zeros(b, 1), z_via, z_via.new_ones(b, 1)], -1)  # [B, V + 2]
     knot_y = torch.cat([start.expand(b, 1, d), y_via - f_via, goal.expand(b, 1, d)], -2)
     knot_z, order = knot_z.sort(-1)
     knot_y = knot_y.gather(-2, order.unsqueeze(-1).expand(-1, -1, d))

@@ -56,24 +56,29 @@ def decode_t_rows(basis, z: torch.Tensor, weights: torch.Tensor, each=None) -> t
     (VMP's ``h``) adds to a chunk's output ``out [rows, D, n_z]`` while it is in the cache.
 
     basis: phases [*S] -> [*S, K]; z [*Bz, n_z] (a shared grid when ``Bz`` is empty); weights [*B, D, K]
+
+    Returns None, having done nothing else, when the basis's output needs a gradient (a basis with trainable
+    tensors): the caller then decodes on the differentiable path.
     """
     n_z, (d, k) = z.shape[-1], weights.shape[-2:]
     batch = V.broadcast_shapes(z.shape[:-1], weights.shape[:-2])
     n = batch.numel()
     shared = z.dim() == 1
-    phi = basis(z) if shared else None  # [n_z, K]
-    rows = max(1, ROW_CHUNK // (n_z * (d if shared else max(d, k))))  # the largest block of a chunk
-    if n <= rows:  # one chunk: the plain decode, without the reshapes
-        out = decode_t(phi if shared else basis(z), weights)  # [*B', D, n_z], contiguous
-        if each is not None:
-            each(out.view(n, d, n_z), slice(0, n))
-        return out
+    rows = max(1, ROW_CHUNK // max(1, n_z * (d if shared else max(d, k))))  # the largest block of a chunk
+    z = z if shared else z.expand(*batch, n_z).reshape(n, n_z)
+    first = basis(z if shared else z[:rows])  # [n_z, K] or [rows, n_z, K]
+    if needs_grad(first):
+        return None
     weights = weights.expand(*batch, d, k).reshape(n, d, k)
-    z = None if shared else z.expand(*batch, n_z).reshape(n, n_z)
+    if n <= rows:  # one chunk: the plain decode, without the copies
+        out = decode_t(first, weights)  # [n, D, n_z], contiguous
+        if each is not None:
+            each(out, slice(0, n))
+        return out.reshape(*batch, d, n_z)
     out = torch.empty(n, d, n_z, dtype=weights.dtype, device=weights.device)
-    for first in range(0, n, rows):
-        chunk = slice(first, first + rows)
-        block = phi if shared else basis(z[chunk])  # [n_z, K] or [rows, n_z, K]
+    for start in range(0, n, rows):
+        chunk = slice(start, start + rows)
+        block = first if shared or start == 0 else basis(z[chunk])
         torch.matmul(weights[chunk], block.transpose(-1, -2), out=out[chunk])
         if each is not None:
             each(out[chunk], chunk)

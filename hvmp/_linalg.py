@@ -21,7 +21,11 @@ UNROLL_MAX_N = 8
 LAPACK_MAX_BATCH = 64
 
 
-def _small_cpu(x: torch.Tensor, batch_dims: int) -> bool:
+def _small_cpu(x: torch.Tensor, batch_dims: int, *others: torch.Tensor) -> bool:
+    """A small CPU batch that needs no gradient: LAPACK's backward would symmetrize the gradient with respect
+    to ``s``, the unrolled code's reads its lower triangle, and a gradient must not depend on the batch size."""
+    if torch.is_grad_enabled() and any(t.requires_grad for t in (x, *others)):
+        return False
     return x.device.type == "cpu" and x.shape[x.dim() - batch_dims :].numel() <= LAPACK_MAX_BATCH
 
 
@@ -53,7 +57,7 @@ def cholesky_bl(s: torch.Tensor) -> torch.Tensor:
 def cholesky_solve_bl(b: torch.Tensor, chol: torch.Tensor) -> torch.Tensor:
     """Solve ``(L L^T) x = b`` for batch-last ``b [n, *B]`` given the lower factor ``L [n, n, *B]``."""
     n = chol.shape[0]
-    if _small_cpu(chol, chol.dim() - 2) and b.shape[1:] == chol.shape[2:]:
+    if _small_cpu(chol, chol.dim() - 2, b) and b.shape[1:] == chol.shape[2:]:
         x = torch.cholesky_solve(b.movedim(0, -1).unsqueeze(-1), chol.movedim((0, 1), (-2, -1)))
         return x.squeeze(-1).movedim(-1, 0)
     y: list[torch.Tensor] = []

@@ -148,7 +148,7 @@ class ProDMPBasis:
             da, db = a[1:] - a[:-1], b[1:] - b[:-1]
             cells = torch.cat([t * a[:-1] - b[:-1], h * a[:-1] + t * da - db, h * da], -1)
             cells = cells.to(dtype=like.dtype)
-            if like.dtype != torch.float64:
+            if like.dtype == torch.float32:  # (float16's tiny / eps, 0.06, would erase the table)
                 # Entries below tiny / eps (1e-31 in float32, against columns of order one) set to zero: then
                 # neither they nor their products with a cell fraction u >= eps are subnormals, which a
                 # GEMM meets on the CPU's slow path (see _flush_subnormal). The chunked basis needs no flush.
@@ -236,7 +236,10 @@ class ProDMPBasis:
             # u is 0 or at least eps beyond the first cell (the ulp of z (n_grid - 1) >= 1); below eps in the
             # first one (z < 1e-10 in float32, Phi ~ z^2 there) it is zero too, so that u times a table entry
             # (0 or >= tiny / eps) is never subnormal
-            u = u.sub_(cell).masked_fill_(u < eps, 0.0).unsqueeze_(-1)
+            u = u.sub_(cell)
+            if z.dtype == torch.float32:
+                u.masked_fill_(u < eps, 0.0)
+            u = u.unsqueeze_(-1)
             c = buffer[: u.shape[0]]
             torch.index_select(cells, 0, cell.long(), out=c)
             c0, c1, c2 = c[:, :k], c[:, k : 2 * k], c[:, 2 * k :]
@@ -465,7 +468,9 @@ class ProDMP:
         initial = torch.stack([y0.expand(*batch, d), dy0.expand(*batch, d)], -1)
         weights = torch.cat([mean_w.expand(*batch, *mean_w.shape[-2:]), initial], -1)  # [*B, D, K + 3]
         if z.dim() > 1 and not needs_grad(z, weights):  # a grid per trajectory: its basis by chunks
-            return decode_t_rows(self.basis.with_initial, z, weights).transpose(-1, -2)
+            out = decode_t_rows(self.basis.with_initial, z, weights)
+            if out is not None:
+                return out.transpose(-1, -2)
         return decode(self.basis.with_initial(z), weights)
 
     def cov(self, z, observation_noise: bool = True) -> torch.Tensor:

@@ -131,7 +131,8 @@ class ProMP:
         prior_factor: tuple[torch.Tensor, float] | None = None,
     ):
         # a runtime protocol check costs ~0.1 ms, as much as conditioning a small batch: once per basis class
-        if type(basis) not in _BASIS_CLASSES and not isinstance(basis, Basis):
+        known = type(basis) in _BASIS_CLASSES and hasattr(basis, "n_basis")  # methods are the class's
+        if not known and not isinstance(basis, Basis):
             raise TypeError(
                 f"basis must have the hvmp.Basis protocol (n_basis, __call__, derivatives), got {type(basis).__name__}"
             )
@@ -418,7 +419,9 @@ class ProMP:
         """
         z = self.check_phases(z)
         if z.dim() > 1 and not needs_grad(z, self.mean_w):  # a grid per trajectory: its basis by chunks
-            return decode_t_rows(self.basis, z, self.mean_w).transpose(-1, -2)
+            out = decode_t_rows(self.basis, z, self.mean_w)
+            if out is not None:
+                return out.transpose(-1, -2)
         return self._decode(self.basis(z), self.mean_w)  # basis [*Bz, n_z, K]
 
     # decoding is shared with the conditioning machinery (hvmp._conditioning)

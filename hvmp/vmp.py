@@ -231,21 +231,25 @@ class VMP:
         """Mean trajectory ``h(z) + E[f(z)]``, shape (*B, n_z, n_dof)."""
         z = self.shape.check_phases(z)
         mean_w, knot_z, knot_y = self.shape.mean_w, self.knot_z, self.knot_y
-        if needs_grad(z, mean_w, knot_z, knot_y):
-            f = decode_t(self.shape.basis(z), mean_w)  # [*B, D, n_z]
-            return _interp_t(knot_z, knot_y, z, base=f).transpose(-1, -2)
-        # without autograd: f decoded and h added a chunk of trajectories at a time, in the cache
-        batch = V.broadcast_shapes(self.batch_shape, z.shape[:-1])
-        (m, d), n_z = knot_y.shape[-2:], z.shape[-1]
-        knot_z = knot_z.expand(*batch, m).reshape(-1, m)
-        knot_y = knot_y.expand(*batch, m, d).reshape(-1, m, d)
-        flat_z = z if z.dim() == 1 else z.expand(*batch, n_z).reshape(-1, n_z)
+        if not needs_grad(z, mean_w, knot_z, knot_y):
+            # without autograd: f decoded and h added a chunk of trajectories at a time, in the cache
+            batch = V.broadcast_shapes(self.batch_shape, z.shape[:-1])
+            (m, d), n_z, n = knot_y.shape[-2:], z.shape[-1], batch.numel()
+            flat_knot_z = knot_z.expand(*batch, m).reshape(n, m)
+            flat_knot_y = knot_y.expand(*batch, m, d).reshape(n, m, d)
+            flat_z = z if z.dim() == 1 else z.expand(*batch, n_z).reshape(n, n_z)
 
-        def add_h(out, rows):
-            _add_h_(knot_z[rows], knot_y[rows], flat_z if flat_z.dim() == 1 else flat_z[rows], out)
+            def add_h(out, rows):
+                _add_h_(
+                    flat_knot_z[rows], flat_knot_y[rows], flat_z if flat_z.dim() == 1 else flat_z[rows], out
+                )
 
-        weights = mean_w.expand(*batch, *mean_w.shape[-2:])
-        return decode_t_rows(self.shape.basis, z, weights, each=add_h).transpose(-1, -2)
+            weights = mean_w.expand(*batch, *mean_w.shape[-2:])
+            out = decode_t_rows(self.shape.basis, z, weights, each=add_h)
+            if out is not None:  # None: the basis needs gradients
+                return out.transpose(-1, -2)
+        f = decode_t(self.shape.basis(z), mean_w)  # [*B, D, n_z]
+        return _interp_t(knot_z, knot_y, z, base=f).transpose(-1, -2)
 
     def cov(self, z, observation_noise: bool = True) -> torch.Tensor:
         """Covariance at phases ``z`` (all of it from ``f``; ``h`` is deterministic), (*B, n_z, n_dof, n_dof)."""

@@ -4,7 +4,7 @@ import pytest
 import torch
 
 import hvmp
-from hvmp import VMP, ProMP
+from hvmp import VMP, ProDMP, ProMP
 
 F64 = torch.float64
 Z = torch.linspace(0.0, 1.0, 41, dtype=F64)
@@ -550,3 +550,33 @@ def test_mean_on_a_grid_per_trajectory_without_autograd_equals_the_one_shot_deco
     torch.testing.assert_close(fast, reference, rtol=1e-12, atol=1e-12)
     torch.testing.assert_close(folded[0], reference, rtol=1e-12, atol=1e-12)
     torch.testing.assert_close(broadcast, decode(promp.basis(z[:1]), cond.mean_w), rtol=1e-12, atol=1e-12)
+
+
+def test_fast_paths_fall_back_for_a_trainable_basis_and_handle_empty_grids(demos):
+    """A basis with trainable tensors needs the differentiable decode even when z and the weights need no
+    gradient (the chunked path's ``out=`` matmul cannot record it); an empty phase grid decodes to an empty
+    mean on every layout, as the one-shot path does."""
+    from hvmp._conditioning import ROW_CHUNK
+
+    class TrainableRBF:
+        n_basis = 4
+
+        def __init__(self):
+            self.centers = torch.linspace(0.0, 1.0, 4, dtype=torch.float64).requires_grad_()
+
+        def __call__(self, z):
+            return torch.softmax(-50.0 * (z[..., None] - self.centers) ** 2, -1)
+
+        def derivatives(self, z, order=1):
+            raise NotImplementedError
+
+    basis = TrainableRBF()
+    promp = ProMP(basis, torch.randn(2, 4, dtype=torch.float64), torch.eye(8, dtype=torch.float64))
+    batch = 2 * ROW_CHUNK // (100 * 4) + 1  # more than one chunk
+    mean = promp.mean(torch.rand(batch, 100, dtype=torch.float64))
+    mean.sum().backward()
+    assert basis.centers.grad is not None and basis.centers.grad.abs().sum() > 0
+    for model in (promp, VMP.from_demos(demos, n_basis=6), ProDMP.from_demos(demos, n_basis=6)):
+        for z, shape in (((3, 0), (3, 0, 2)), ((0,), (0, 2))):
+            with torch.no_grad():
+                assert model.mean(torch.rand(*z, dtype=torch.float64)).shape == shape

@@ -118,3 +118,19 @@ def test_the_validation_switch_only_checks(dtype):
         with hvmp.validation(False):
             unchecked = hvmp.mahalanobis(y, mean, cov, squared=True)
         torch.testing.assert_close(checked, unchecked, rtol=0, atol=0)
+
+
+def test_mahalanobis_gradient_in_the_covariance_does_not_depend_on_the_batch_size():
+    """Small CPU batches factor with LAPACK only without gradients: LAPACK's backward symmetrizes the gradient
+    in the covariance, the unrolled factorization's reads its lower triangle, and the gradient one gets must
+    not change between a batch of 64 and one of 65."""
+    from hvmp._linalg import LAPACK_MAX_BATCH
+
+    a = torch.tensor([[2.0, 0.5], [0.5, 1.0]], dtype=torch.float64)
+    grads = []
+    for batch in (LAPACK_MAX_BATCH, LAPACK_MAX_BATCH + 1):
+        cov = a.expand(batch, 2, 2).clone().requires_grad_()
+        y = torch.ones(batch, 2, dtype=torch.float64)
+        mahalanobis(y, torch.zeros_like(y), cov).sum().backward()
+        grads.append(cov.grad[0])
+    torch.testing.assert_close(grads[0], grads[1], rtol=0, atol=1e-14)

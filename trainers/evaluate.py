@@ -258,18 +258,20 @@ def _read_test(run_dir: Path) -> dict[str, float]:
 
 def _read_cost(run_dir: Path, cfg: DictConfig) -> dict[str, float]:
     """What the tested policy cost: env steps and wall-clock minutes at its checkpoint, the one the test loads
-    (a run stopped before its budget reports where it stopped). Without a readable checkpoint: the budget and
-    the CSV log's last wall-clock (NaN when not logged)."""
+    (a run stopped before its budget reports where it stopped). What an older or unreadable checkpoint lacks
+    comes from the budget and the CSV log's last wall-clock (NaN when not logged)."""
     try:
         state = ckpt.load_checkpoint(run_dir / ckpt.CHECKPOINT)
-        return {"env steps": float(state["frames"]), "wall-clock (min)": float(state["wall_clock_s"]) / 60.0}
-    except (ckpt.CheckpointError, KeyError):
-        pass
+    except ckpt.CheckpointError:
+        state = {}
+    frames = state.get("frames", cfg.collector.total_frames)
+    if "wall_clock_s" in state:
+        return {"env steps": float(frames), "wall-clock (min)": float(state["wall_clock_s"]) / 60.0}
     wall = run_dir / "logs" / "scalars" / "train" / "wall_clock_s.csv"
     minutes = float("nan")
     if wall.is_file() and (lines := wall.read_text().split()):
         minutes = float(lines[-1].split(",")[1]) / 60.0
-    return {"env steps": float(cfg.collector.total_frames), "wall-clock (min)": minutes}
+    return {"env steps": float(frames), "wall-clock (min)": minutes}
 
 
 def aggregate_sweep(sweep_dir: str | Path, *, retest: bool = False, **test_kwargs) -> str:
