@@ -56,3 +56,24 @@ lever floor linear,exp collector.total_frames=20000 env.overrides.dp_floor=0.1 &
 wait
 lever both exp collector.total_frames=30000 loss.target_entropy=-8 env.overrides.dp_floor=0.1 \
   "hydra.sweeper.params.seed='0,1,2,3,4,5'"   # six seeds: the first three alone overstated it
+
+# session 6, from scratch: six seeds to 60k on Sine ProMP-exp ("Six seeds, longer budgets, ..."); the
+# both-levers sweep was stopped at 25k (kill it when its evaluation curves have been flat for 10k steps,
+# then `python -m trainers.evaluate sweep=$OUT/both60` tests its last checkpoint)
+lever entropy60 exp collector.total_frames=60000 loss.target_entropy=-8 "hydra.sweeper.params.seed='0,1,2,3,4,5'" &
+lever both60 exp collector.total_frames=60000 loss.target_entropy=-8 env.overrides.dp_floor=0.1 \
+  "hydra.sweeper.params.seed='0,1,2,3,4,5'" &
+wait
+
+# the entropy target on whole tables (20k, 3 seeds; all cells of each experiment in one process)
+table_entropy() { # experiment, name
+  "$PY" -m trainers.train -m "experiment=$1" preset=quality hydra/launcher=batched loss.target_entropy=-8 \
+    collector.total_frames=20000 checkpoint.interval=5000 eval.interval=5000 logger.interval=1000 \
+    logger.progress_bar=false "plan_cache_dir=$OUT/plans" "hydra.sweep.dir=$OUT/$2" \
+    'hydra.sweep.subdir=${mp.name}-${phase.name}-seed${seed}' >"$OUT/$2.log" 2>&1
+  "$PY" -m trainers.evaluate "sweep=$OUT/$2"
+}
+table_entropy table4_3_angle angle_entropy
+table_entropy table4_4_sine sine_entropy &
+table_entropy table4_2_bendedline bendedline_entropy &
+wait
