@@ -223,7 +223,7 @@ class ProDMPBasis:
         On a phase grid per trajectory (thousands of trajectories x hundreds of phases) the one-shot version
         allocates a [*S, 3K] gather and four [*S, K]-sized temporaries, hundreds of megabytes of fresh pages
         the kernel faults in one by one; chunked, the temporaries are reused and the basis costs about a sixth
-        (4096 x 200 phases, 1 thread: 1.27 s -> 0.19 s, benchmarks/bench_lower_layers.py).
+        (the basis alone on 4096 x 200 phases, 1 thread, a training job on the other core: 1.27 s -> 0.19 s).
         """
         k, flat = self.n_forcing, z.reshape(-1)
         cells = self._cell_table(z)
