@@ -20,6 +20,8 @@ from hvmp import _validation as V
 if TYPE_CHECKING:
     from hvmp.promp import ProMP
 
+needs_grad = V.needs_grad  # the conditioning and decoding modules import it from here
+
 __all__ = [
     "FastGain",
     "Gain",
@@ -67,7 +69,7 @@ def decode_t_rows(basis, z: torch.Tensor, weights: torch.Tensor, each=None) -> t
     rows = max(1, ROW_CHUNK // max(1, n_z * (d if shared else max(d, k))))  # the largest block of a chunk
     z = z if shared else z.expand(*batch, n_z).reshape(n, n_z)
     first = basis(z if shared else z[:rows])  # [n_z, K] or [rows, n_z, K]
-    if needs_grad(first):
+    if V.needs_grad(first):
         return None
     weights = weights.expand(*batch, d, k).reshape(n, d, k)
     if n <= rows:  # one chunk: the plain decode, without the copies
@@ -83,11 +85,6 @@ def decode_t_rows(basis, z: torch.Tensor, weights: torch.Tensor, each=None) -> t
         if each is not None:
             each(out[chunk], chunk)
     return out.reshape(*batch, d, n_z)
-
-
-def needs_grad(*tensors) -> bool:
-    """Whether autograd would record an operation on these tensors (``None`` entries are skipped)."""
-    return torch.is_grad_enabled() and any(t is not None and t.requires_grad for t in tensors)
 
 
 def decode(phi: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:

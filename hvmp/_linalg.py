@@ -24,7 +24,7 @@ LAPACK_MAX_BATCH = 64
 def _small_cpu(x: torch.Tensor, batch_dims: int, *others: torch.Tensor) -> bool:
     """A small CPU batch that needs no gradient: LAPACK's backward would symmetrize the gradient with respect
     to ``s``, the unrolled code's reads its lower triangle, and a gradient must not depend on the batch size."""
-    if torch.is_grad_enabled() and any(t.requires_grad for t in (x, *others)):
+    if V.needs_grad(x, *others):
         return False
     return x.device.type == "cpu" and x.shape[x.dim() - batch_dims :].numel() <= LAPACK_MAX_BATCH
 

@@ -13,6 +13,11 @@ import torch
 _FLOATS = (torch.float16, torch.bfloat16, torch.float32, torch.float64)
 
 
+def needs_grad(*tensors) -> bool:
+    """Whether autograd would record an operation on these tensors (``None`` entries are skipped)."""
+    return torch.is_grad_enabled() and any(t is not None and t.requires_grad for t in tensors)
+
+
 def broadcast_shapes(*shapes) -> torch.Size:
     """``torch.broadcast_shapes`` for plain shapes, in a tenth of its time: the primitives call it several times
     per conditioning, where torch's version (its reference implementation) was 16 % of a small batch's cost.

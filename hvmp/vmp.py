@@ -340,10 +340,7 @@ def _interp_t(knot_z: torch.Tensor, knot_y: torch.Tensor, z: torch.Tensor, base=
 
     knot_z [*B, M], knot_y [*B, M, D], z [*Bz, n_z]
     """
-    z0 = knot_z[..., :-1, None]  # [*B, M-1, 1]
-    inv = (knot_z[..., 1:, None] - z0).clamp_min(torch.finfo(knot_z.dtype).tiny ** 0.5).reciprocal()
-    steps = (knot_y[..., 1:, :] - knot_y[..., :-1, :]).transpose(-1, -2)  # [*B, D, M-1]
-    start = knot_y[..., 0, :, None]  # [*B, D, 1]
+    z0, inv, steps, start = _segments(knot_z, knot_y)
     if needs_grad(knot_z, knot_y, z, base):
         ramp = z.unsqueeze(-2) - z0  # [*B', M-1, n_z]
         x = ramp * inv
@@ -366,11 +363,18 @@ def _add_h_(knot_z: torch.Tensor, knot_y: torch.Tensor, z: torch.Tensor, out: to
 
     knot_z [R, M], knot_y [R, M, D], z [n_z] or [R, n_z], out [R, D, n_z]
     """
-    z0 = knot_z[:, :-1, None]  # [R, M-1, 1]
-    inv = (knot_z[:, 1:, None] - z0).clamp_min(torch.finfo(knot_z.dtype).tiny ** 0.5).reciprocal_()
-    steps = (knot_y[:, 1:] - knot_y[:, :-1]).transpose(-1, -2)  # [R, D, M-1]
+    z0, inv, steps, start = _segments(knot_z, knot_y)
     ramp = (z.unsqueeze(-2) - z0).mul_(inv).clamp_(0.0, 1.0)  # [R, M-1, n_z]
-    out.add_(knot_y[:, 0, :, None]).baddbmm_(steps, ramp)
+    out.add_(start).baddbmm_(steps, ramp)
+
+
+def _segments(knot_z: torch.Tensor, knot_y: torch.Tensor):
+    """The segments of ``h``: their start phases ``z0 [*B, M-1, 1]``, inverse lengths ``inv [*B, M-1, 1]``,
+    value steps ``steps [*B, D, M-1]`` and the value at phase 0, ``start [*B, D, 1]``."""
+    z0 = knot_z[..., :-1, None]
+    inv = (knot_z[..., 1:, None] - z0).clamp_min(torch.finfo(knot_z.dtype).tiny ** 0.5).reciprocal()
+    steps = (knot_y[..., 1:, :] - knot_y[..., :-1, :]).transpose(-1, -2)
+    return z0, inv, steps, knot_y[..., 0, :, None]
 
 
 def _slope(knot_z: torch.Tensor, knot_y: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
