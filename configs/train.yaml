@@ -107,8 +107,9 @@ plan_cache_dir: runs/plans  # planner results per cell, scene seed and planner s
 compile:
   enabled: false        # torch.compile the gradient step: true | false | auto (runs of >= min_updates steps).
                         # Off: measured on the 2-core CPU (benchmarks/bench_runs_per_process.py --compile, quiet,
-                        # 1 thread) it gains nothing, 1.00x on Table A.1's 256 x 256 after 37 s of compiling and
-                        # 1.01x on 128 x 128; measure on your device before turning it on
+                        # 1 thread) it costs time, 0.72x on Table A.1's 256 x 256 after 45 s of compiling and
+                        # 1.01x on 128 x 128; measure on your device before turning it on. A compiled step uses
+                        # SACLoss's vmap whatever loss.deactivate_vmap says (trainers/factory.py says why)
   min_updates: 100_000  # auto: compile runs of at least this many gradient steps
   mode: null            # torch.compile mode: null (default) | reduce-overhead | max-autotune
 

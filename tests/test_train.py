@@ -376,6 +376,36 @@ def test_the_semi_mdp_discount_and_layer_norm_critics_are_wired_as_configured():
         torch.testing.assert_close(values, batch["next", "reward"] + gamma * not_done, atol=1e-6, rtol=0)
 
 
+def test_a_compiled_gradient_step_compiles_once_and_takes_the_eager_step(monkeypatch):
+    """compile.enabled=true must run compiled: with SACLoss's pseudo-vmap (loss.deactivate_vmap) dynamo
+    recompiled on every call and silently fell back to eager. Dynamo's eager backend keeps this test fast; the
+    guards and recompilations it checks are the same under inductor."""
+    import functools
+
+    from trainers.factory import make_env, make_loss, make_optimizer, make_sac_agent, make_update
+
+    real_compile = torch.compile
+    monkeypatch.setattr(torch, "compile", functools.partial(real_compile, backend="eager"))
+    torch._dynamo.reset()
+    results = {}
+    for enabled in ("false", "true"):
+        cfg = compose_tiny(**{"compile.enabled": enabled, "network.hidden_sizes": "[8,8]"})
+        env = make_env(cfg, num_envs=16, seed=0)
+        torch.manual_seed(0)
+        actor, critic = make_sac_agent(cfg, env, torch.device("cpu"))
+        loss, target = make_loss(cfg, actor, critic)
+        update = make_update(cfg, loss, make_optimizer(cfg, loss), target)
+        batch = env.rollout(4, break_when_any_done=False).reshape(-1).exclude("loc", "scale")
+        torch.manual_seed(1)
+        # one graph per optimizer group plus one recompilation after the first step are expected; one per
+        # call (the bug) exceeds a limit of 4 by the eighth call and raises
+        with torch._dynamo.config.patch(recompile_limit=4, fail_on_recompile_limit_hit=True):
+            results[enabled] = torch.stack([update(batch) for _ in range(8)])
+    torch._dynamo.reset()
+    # the same eight steps: same losses, up to float rounding (vmap against the critics' loop)
+    torch.testing.assert_close(results["true"], results["false"], rtol=1e-4, atol=1e-5)
+
+
 def test_resume_of_a_sweep_directory_continues_every_unfinished_run(tmp_path):
     sweep = tmp_path / "sweep"
     quick = {"collector.total_frames": 20, "eval.interval": 0, "eval.test_at_end": "false"}

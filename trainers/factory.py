@@ -148,13 +148,23 @@ def make_loss(
         target_entropy=target_entropy if target_entropy == "auto" else float(target_entropy),
         delay_actor=False,
         delay_qvalue=True,
-        deactivate_vmap=bool(OmegaConf.select(cfg, "loss.deactivate_vmap", default=False)),
+        deactivate_vmap=_deactivate_vmap(cfg),
     )
     loss.make_value_estimator(gamma=cfg.loss.gamma)
     if OmegaConf.select(cfg, "loss.discount", default="step") == "time":
         # the semi-MDP discount gamma^dt: TorchRL's TD(0) raises gamma to the power of this key per transition
         loss.value_estimator.set_keys(steps_to_next_obs=("next", "dt"))
     return loss, SoftUpdate(loss, tau=cfg.loss.tau)
+
+
+def _deactivate_vmap(cfg: DictConfig) -> bool:
+    """SACLoss's ``deactivate_vmap``: as configured, except under ``torch.compile``, which needs the vmap.
+
+    The loop that replaces vmap (torchrl's ``pseudo_vmap``) removes TensorDict from torch's pytree registry
+    and puts it back on every call; dynamo guards on that dict's version, so a compiled step recompiles on
+    every call and falls back to eager at the recompile limit (8): it would run eager and report "compiled".
+    """
+    return bool(OmegaConf.select(cfg, "loss.deactivate_vmap", default=False)) and not compile_enabled(cfg)
 
 
 def make_optimizer(cfg: DictConfig, loss: SACLoss) -> torch.optim.Optimizer:
