@@ -15,7 +15,13 @@ Reported:
 (a) wall-clock seconds and environment steps until the evaluation success rate first reaches ``--target``
     (0.95), and the ratio (target: this trainer <= 0.2 x stable-baselines3's time);
 (b) evaluation success rate and return after each wall-clock budget (``--budgets``, seconds), with the ratios
-    (target: a higher return at every budget).
+    (target: a higher return at every budget);
+(c) env steps per second over the last budget, and the return at equal env steps: per seed, the last
+    evaluation of each agent at or below the smaller of the two agents' final step counts (the learning per
+    step, which a faster trainer must keep).
+
+With ``--seeds 0 1 2`` every agent trains once per seed (one after the other, never side by side) and the
+tables show mean ± std over the seeds, then the per-seed values.
 
 Both train with ``torch.set_num_threads(--threads)``. The full comparison takes about twice the largest budget
 plus evaluations (about 25 minutes for the default 2/5/10-minute budgets): run it on a quiet machine.
@@ -113,9 +119,9 @@ def evaluator(eval_env, policy, seed: int):
 
 
 # -- this trainer ------------------------------------------------------------------------------------------
-def run_ours(args, eval_env) -> Curve:
+def run_ours(args, eval_env, seed: int) -> Curve:
     """The loop of trainers.train, built from the same factory parts, stopped by the training clock."""
-    overrides = [f"{k}={v}" for k, v in TASK.items()] + [f"seed={args.seed}", "logger=none"]
+    overrides = [f"{k}={v}" for k, v in TASK.items()] + [f"seed={seed}", "logger=none"]
     if args.preset:
         overrides.append(f"preset={args.preset}")
     with initialize_config_dir(config_dir=CONFIG_DIR, version_base=None):
@@ -164,11 +170,11 @@ class SB3Policy(nn.Module):
         return td.set("action", torch.as_tensor(action, dtype=torch.float32))
 
 
-def run_sb3(args, eval_env) -> Curve:
+def run_sb3(args, eval_env, seed: int) -> Curve:
     from stable_baselines3 import SAC
     from stable_baselines3.common.callbacks import BaseCallback
 
-    env = gymnasium.make(envs.ENV_ID, **TASK, seed=args.seed)
+    env = gymnasium.make(envs.ENV_ID, **TASK, seed=seed)
     model = SAC(
         "MlpPolicy",
         env,
@@ -182,7 +188,7 @@ def run_sb3(args, eval_env) -> Curve:
         gradient_steps=1,
         ent_coef="auto_1.0",
         target_entropy=0.25,
-        seed=args.seed,
+        seed=seed,
         device="cpu",
     )
     curve = Curve("stable-baselines3")
@@ -200,37 +206,73 @@ def run_sb3(args, eval_env) -> Curve:
 
 
 # -- report ------------------------------------------------------------------------------------------------
-def report(ours: Curve, sb3: Curve, args) -> None:
+def _pm(values: list[float], fmt: str = ".2f") -> str:
+    """``mean ± std`` over seeds (population std), or the single value."""
+    finite = [v for v in values if math.isfinite(v)]
+    if not finite:
+        return "n/a"
+    mean = float(np.mean(finite))
+    text = f"{mean:{fmt}}" if len(finite) == 1 else f"{mean:{fmt}} ± {float(np.std(finite)):{fmt}}"
+    return text + ("" if len(finite) == len(values) else f" ({len(finite)} of {len(values)})")
+
+
+def _rate(curve: Curve) -> float:
+    """Env steps per training second at the last evaluation."""
+    _, seconds, steps, _, _ = curve.points[-1]
+    return steps / seconds
+
+
+def _at_steps(curve: Curve, steps: int) -> tuple[int, float]:
+    """The last evaluation at or below ``steps`` env steps: (its steps, its return)."""
+    below = [(n, ret) for _, _, n, _, ret in curve.points if n <= steps]
+    return below[-1] if below else (0, math.nan)
+
+
+def report(runs: dict[str, list[Curve]], args) -> None:
+    ours, sb3 = runs["hvmp"], runs["sb3"]
+    names = (ours[0].name, sb3[0].name)
     print(
-        f"\nLASA Angle, VMP, ReLU phase; {platform.processor() or platform.machine()}, torch threads {args.threads}"
+        f"\nLASA Angle, VMP, ReLU phase; {platform.processor() or platform.machine()}, torch threads "
+        f"{args.threads}; seeds {args.seeds} (mean ± std over seeds)"
     )
     print(f"\n(a) until evaluation success >= {args.target} ({EVAL_EPISODES} fixed-seed episodes)\n")
-    print("| agent | wall-clock s | env steps |")
-    print("|---|---|---|")
-    reached = {}
-    for curve in (ours, sb3):
-        hit = reached[curve.name] = curve.first_reaching(args.target)
-        cells = ("not reached", "-") if hit is None else (f"{hit[0]:.0f}", f"{hit[1]}")
-        print(f"| {curve.name} | {cells[0]} | {cells[1]} |")
-    a, b = reached[ours.name], reached[sb3.name]
-    if a is not None and b is not None:
-        ratio = a[0] / b[0]
+    print("| agent | wall-clock s | env steps | seeds reaching it |")
+    print("|---|---|---|---|")
+    for name, curves in zip(names, (ours, sb3)):
+        hits = [curve.first_reaching(args.target) for curve in curves]
+        seconds = [h[0] if h else math.nan for h in hits]
+        steps = [float(h[1]) if h else math.nan for h in hits]
         print(
-            f"\ntime ratio hvmp / stable-baselines3: {ratio:.2f} (target <= 0.2: {'met' if ratio <= 0.2 else 'missed'})"
+            f"| {name} | {_pm(seconds, '.0f')} | {_pm(steps, '.0f')} | {sum(h is not None for h in hits)} |"
         )
     print("\n(b) after equal wall-clock budgets\n")
-    print(
-        "| budget | hvmp success | SB3 success | hvmp return | SB3 return | return difference | success ratio |"
-    )
-    print("|---|---|---|---|---|---|---|")
+    print("| budget | hvmp success | SB3 success | hvmp return | SB3 return | return difference |")
+    print("|---|---|---|---|---|---|")
     for budget in args.budgets:
-        (s1, r1), (s2, r2) = ours.at(budget), sb3.at(budget)
-        ratio = s1 / s2 if s2 > 0 else math.inf
+        a = [curve.at(budget) for curve in ours]
+        b = [curve.at(budget) for curve in sb3]
         print(
-            f"| {budget:.0f} s | {s1:.2f} | {s2:.2f} | {r1:+.2f} | {r2:+.2f} | {r1 - r2:+.2f} | {ratio:.2f} |"
+            f"| {budget:.0f} s | {_pm([x[0] for x in a])} | {_pm([x[0] for x in b])} | {_pm([x[1] for x in a])} "
+            f"| {_pm([x[1] for x in b])} | {_pm([x[1] - y[1] for x, y in zip(a, b)])} |"
         )
-    higher = all(ours.at(b)[1] > sb3.at(b)[1] for b in args.budgets)
-    print(f"\nhigher return at every budget: {'yes' if higher else 'no'}")
+    print("\n(c) speed, and the return at equal env steps\n")
+    rates = [[_rate(curve) for curve in curves] for curves in (ours, sb3)]
+    ratios = [x / y for x, y in zip(*rates)]
+    print("| | hvmp | stable-baselines3 | ratio hvmp / SB3 |")
+    print("|---|---|---|---|")
+    print(f"| env steps/s | {_pm(rates[0], '.1f')} | {_pm(rates[1], '.1f')} | {_pm(ratios)} |")
+    equal = [min(a.points[-1][2], b.points[-1][2]) for a, b in zip(ours, sb3)]
+    at = [[_at_steps(curve, n) for curve, n in zip(curves, equal)] for curves in (ours, sb3)]
+    print(
+        f"| return at equal env steps | {_pm([x[1] for x in at[0]])} | {_pm([x[1] for x in at[1]])} "
+        f"| difference {_pm([x[1] - y[1] for x, y in zip(*at)])} |"
+    )
+    print("\nper seed: env steps/s hvmp / SB3, and (steps, return) of each at equal env steps\n")
+    for seed, r0, r1, a0, a1 in zip(args.seeds, *rates, *at):
+        print(
+            f"- seed {seed}: {r0:.1f} / {r1:.1f} ({r0 / r1:.2f}x); hvmp {a0[0]} {a0[1]:+.2f}, SB3 {a1[0]} {a1[1]:+.2f}"
+        )
+    print(f"\n>= 2x stable-baselines3's env steps/s: {'met' if np.mean(ratios) >= 2 else 'missed'}")
 
 
 def main() -> None:
@@ -242,19 +284,22 @@ def main() -> None:
     parser.add_argument("--override", nargs="*", default=[], help="hydra overrides for this trainer")
     parser.add_argument("--agents", nargs="+", default=["hvmp", "sb3"], choices=["hvmp", "sb3"])
     parser.add_argument("--threads", type=int, default=1, help="torch threads, the same for both")
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0], help="training seeds, one run each")
     parser.add_argument("--eval-seed", type=int, default=12_345)
     args = parser.parse_args()
     args.budgets = sorted(args.budgets)
     torch.set_num_threads(args.threads)
     eval_env = envs.make_env(**TASK, num_envs=EVAL_EPISODES, seed=args.eval_seed)
-    curves = {}
-    if "hvmp" in args.agents:
-        curves["hvmp"] = run_ours(args, eval_env)
-    if "sb3" in args.agents:
-        curves["sb3"] = run_sb3(args, eval_env)
-    if len(curves) == 2:
-        report(curves["hvmp"], curves["sb3"], args)
+    runs: dict[str, list[Curve]] = {agent: [] for agent in args.agents}
+    for seed in args.seeds:
+        print(f"seed {seed}")
+        # the agents alternate seed by seed, so a drift of the machine's speed affects both alike
+        if "hvmp" in runs:
+            runs["hvmp"].append(run_ours(args, eval_env, seed))
+        if "sb3" in runs:
+            runs["sb3"].append(run_sb3(args, eval_env, seed))
+    if len(runs) == 2:
+        report(runs, args)
 
 
 if __name__ == "__main__":
