@@ -101,6 +101,8 @@ planner_data:
   scenes: 0              # training scenes the planner solves before training; their transitions join every batch
   ratio: 0.5             # share of every gradient step's batch drawn from the planner's transitions
   bc_weight: 0.0         # weight of behaviour cloning (policy mode vs planner action) in the actor loss
+  pretrain_steps: 0      # gradient steps on planner batches alone before online training (needs scenes > 0)
+  pretrain_bc_weight: 1.0  # behaviour-cloning weight of those steps (on every row of their batches)
   seed_offset: 1_000_000 # the planner's scenes come from seed + this: never the evaluation or test scenes
 plan_cache_dir: runs/plans  # planner results per cell, scene seed and planner settings (null: never cached)
 

@@ -146,6 +146,14 @@ def test_run_directories_are_named_after_the_cell_and_resume_reuses_its_own():
         (["+planner.horizn=3"], r"unknown planner field\(s\) \['horizn'\]"),
         (["planner_data.ratio=1.5"], r"planner_data\.ratio"),
         (["planner_data.bc_weight=-1"], r"planner_data\.bc_weight"),
+        (
+            ["planner_data.pretrain_steps=5"],
+            r"planner_data\.pretrain_steps \(5\) must be 0 unless planner_data\.scenes",
+        ),
+        (
+            ["planner_data.scenes=2", "planner_data.pretrain_bc_weight=-1"],
+            r"planner_data\.pretrain_bc_weight",
+        ),
         (["loss.deactivate_vmap=sometimes"], r"loss\.deactivate_vmap \('sometimes'\) must be true or false"),
     ],
 )

@@ -100,10 +100,12 @@ def test_runs_that_cannot_share_a_step_are_refused():
 
 def test_runs_with_planner_data_train_together(tmp_path: Path):
     """RLPD-style planner data in one process: every run draws the last rows of each batch from its own
-    planner buffer (its seed's scenes), the stacked step trains on them, and each run finishes and tests."""
+    planner buffer (its seed's scenes), the stacked step trains on them, and each run finishes and tests.
+    Pretrained runs (planner_data.pretrain_steps) hand their optimizer's moments to the stacked step."""
     data = {
         "planner_data.scenes": 2,
         "planner_data.ratio": 0.5,
+        "planner_data.pretrain_steps": 3,
         **TINY_PLANNER,
         "plan_cache_dir": str(tmp_path),
     }

@@ -486,6 +486,36 @@ def test_planner_data_fills_the_last_rows_of_every_batch_and_is_cloned_on(tmp_pa
         assert (values[-1] > 0) == positive, weight
 
 
+def test_pretraining_on_planner_data_clones_the_planners_actions(tmp_path):
+    """planner_data.pretrain_steps: SAC steps with behaviour cloning on planner batches alone, before any env
+    step; the actor's mode moves onto the planner's actions (MSE at most a third of the untrained actor's)."""
+    settings = {
+        "planner_data.scenes": 4,
+        "optim.batch_size": 16,
+        "network.hidden_sizes": "[32,32]",
+        "planner_data.pretrain_bc_weight": 10.0,
+        "optim.lr": 3e-3,  # a few hundred steps suffice to fit the few planner transitions
+    }
+    data = None
+    errors = {}
+    for steps in (0, 300):
+        cfg = compose_cell(tmp_path, **settings, **{"planner_data.pretrain_steps": steps})
+        env = make_env(cfg, num_envs=4, seed=0)
+        torch.manual_seed(0)
+        actor, critic = make_sac_agent(cfg, env, torch.device("cpu"))
+        loss, target_updater = make_loss(cfg, actor, critic)
+        values = planner_data.pretrain(
+            cfg, loss, make_optimizer(cfg, loss), target_updater, torch.device("cpu")
+        )
+        assert (values is None) == (steps == 0)
+        if data is None:
+            data = planner_data.planner_transitions(cfg, seed=cfg.seed + cfg.planner_data.seed_offset)
+        with torch.no_grad():
+            mode = torch.tanh(actor.module[0](data.select("observation").clone())["loc"])
+        errors[steps] = (mode - data["action"]).square().sum(-1).mean().item()
+    assert errors[300] < errors[0] / 3, errors
+
+
 def test_receding_plans_do_not_depend_on_resets_elsewhere_in_the_batch():
     """A scene's re-plan uses replan_iterations whether or not another environment of the batch just reset."""
     config = PlannerConfig(**MODERATE, receding=True)

@@ -232,6 +232,16 @@ def validate_config(cfg: DictConfig) -> None:
             _fail("planner_data.ratio", cfg.planner_data.ratio, "in [0, 1]")
         if not cfg.planner_data.bc_weight >= 0:
             _fail("planner_data.bc_weight", cfg.planner_data.bc_weight, ">= 0")
+        if "pretrain_steps" in cfg.planner_data:
+            _check_int(cfg, "planner_data.pretrain_steps", 0)
+            if cfg.planner_data.pretrain_steps > 0 and cfg.planner_data.scenes == 0:
+                _fail(
+                    "planner_data.pretrain_steps",
+                    cfg.planner_data.pretrain_steps,
+                    "0 unless planner_data.scenes > 0 (there is nothing to pretrain on)",
+                )
+            if not cfg.planner_data.pretrain_bc_weight >= 0:
+                _fail("planner_data.pretrain_bc_weight", cfg.planner_data.pretrain_bc_weight, ">= 0")
     _check_int(cfg, "eval.test_episodes", 1)
     _check_int(cfg, "eval.test_seed", 0)
     if "planner" in cfg:

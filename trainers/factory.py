@@ -196,17 +196,20 @@ def make_update(
     target_updater: SoftUpdate,
     *,
     planner_rows: int = 0,
+    bc_weight: float | None = None,
 ) -> Callable[[TensorDictBase], torch.Tensor]:
     """One SAC gradient step: batch of transitions -> :data:`LOSS_KEYS` values ``[6]`` (detached).
 
     Actor, critics and entropy coefficient step together on the sum of their losses (their parameters are
     disjoint), then the target Q networks move a fraction ``loss.tau`` towards the online ones. With
     ``planner_rows`` (the last rows of every batch are planner data, see :mod:`trainers.planner_data`) and
-    ``planner_data.bc_weight > 0`` the actor loss adds that weight times the mean squared distance between the
-    policy's mode and the planner's action on those rows (``loss_bc``, logged; 0 without). ``compile.enabled``
-    (see :func:`compile_enabled`) wraps the step in ``torch.compile``.
+    ``planner_data.bc_weight > 0`` (or ``bc_weight``, which replaces it) the actor loss adds that weight times the
+    mean squared distance between the policy's mode and the planner's action on those rows (``loss_bc``, logged;
+    0 without). ``compile.enabled`` (see :func:`compile_enabled`) wraps the step in ``torch.compile``.
     """
-    bc_weight = float(OmegaConf.select(cfg, "planner_data.bc_weight", default=0.0)) if planner_rows else 0.0
+    if bc_weight is None:
+        bc_weight = float(OmegaConf.select(cfg, "planner_data.bc_weight", default=0.0))
+    bc_weight = bc_weight if planner_rows else 0.0
     # the actor's first module maps observations to the pre-tanh location; tanh(loc) is the policy's mode
     locate = loss.actor_network.module[0]
 

@@ -5,7 +5,10 @@ transitions sit in a replay buffer of their own, and every gradient step draws t
 ``planner_data.ratio`` of its batch from it and the rest from the online buffer ("symmetric sampling": the
 critic always sees how high the task's returns go, however little the policy has found by itself).
 ``planner_data.bc_weight`` adds a behaviour-cloning term on the planner rows to the actor loss, which pulls the
-policy's mode towards the planner's actions while the critic catches up. The scenes are drawn from their own
+policy's mode towards the planner's actions while the critic catches up. ``planner_data.pretrain_steps``
+gradient steps on the planner's transitions alone, before the first env step (:func:`pretrain`), start the
+actor at the planner's behaviour and the critic at its values ("offline-to-online"): the online phase then
+begins in the planner's basin instead of having to find it by exploration. The scenes are drawn from their own
 seed (``seed + planner_data.seed_offset``), never the evaluation or test scenes, and their transitions are
 cached with the planner's results (``plan_cache_dir``), so a resumed run or a second seed of the same scenes
 does not plan again.
@@ -14,14 +17,14 @@ does not plan again.
 from __future__ import annotations
 
 import torch
-from omegaconf import DictConfig
+from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
-from trainers.factory import batch_split, make_env
+from trainers.factory import batch_split, make_env, make_update
 from trainers.plan import PlannerConfig, PlannerPolicy, cache_path, save_atomically
 
-__all__ = ["SAC_KEYS", "make_batch_sampler", "planner_transitions"]
+__all__ = ["SAC_KEYS", "make_batch_sampler", "planner_transitions", "pretrain"]
 
 #: what SACLoss (and the optional semi-MDP discount) reads of a transition; both buffers are sampled as these
 SAC_KEYS = (
@@ -94,3 +97,34 @@ def make_batch_sampler(cfg: DictConfig, replay_buffer: TensorDictReplayBuffer, d
         return torch.cat([replay_buffer.sample().select(*SAC_KEYS).to(device), planner])
 
     return sample, planner_rows
+
+
+def pretrain(cfg: DictConfig, loss, optimizer, target_updater, device: torch.device) -> torch.Tensor | None:
+    """``planner_data.pretrain_steps`` gradient steps on batches of planner transitions alone.
+
+    Each step is the run's SAC step (critic, actor, entropy coefficient, target update) on ``optim.batch_size``
+    planner rows, with behaviour cloning on all of them at ``planner_data.pretrain_bc_weight``: the critic
+    learns the planner's returns while the actor's mode is pulled onto the planner's actions. The optimizer's
+    state carries on into online training. Returns the last step's :data:`trainers.factory.LOSS_KEYS` values,
+    or None when ``pretrain_steps`` is 0.
+    """
+    steps = OmegaConf.select(cfg, "planner_data.pretrain_steps", default=0)
+    if not steps:
+        return None
+    data = planner_transitions(cfg, seed=cfg.seed + cfg.planner_data.seed_offset)
+    buffer = TensorDictReplayBuffer(
+        storage=LazyTensorStorage(data.numel(), device=device), batch_size=cfg.optim.batch_size
+    )
+    buffer.extend(data.select(*SAC_KEYS).to(device))
+    update = make_update(
+        cfg,
+        loss,
+        optimizer,
+        target_updater,
+        planner_rows=cfg.optim.batch_size,
+        bc_weight=float(cfg.planner_data.pretrain_bc_weight),
+    )
+    values = None
+    for _ in range(steps):
+        values = update(buffer.sample().select(*SAC_KEYS))
+    return values

@@ -58,7 +58,7 @@ from trainers.factory import (
     make_update,
 )
 from trainers.multirun import StackedSAC, check_batchable
-from trainers.planner_data import make_batch_sampler
+from trainers.planner_data import make_batch_sampler, pretrain
 
 __all__ = ["cli", "main", "quote_paths", "train", "train_many"]
 
@@ -172,6 +172,13 @@ class _Run:
         self.update = make_update(
             cfg, self.loss, self.optimizer, self.target_updater, planner_rows=planner_rows
         )
+        self.pretrained = False
+        if state is None:  # a resumed run was pretrained before its first checkpoint
+            pretrained = pretrain(cfg, self.loss, self.optimizer, self.target_updater, device)
+            self.pretrained = pretrained is not None
+            if pretrained is not None:
+                values = ", ".join(f"{key} {value:.3g}" for key, value in zip(LOSS_KEYS, pretrained.tolist()))
+                print(f"hvmp-train: {cfg.planner_data.pretrain_steps} steps on planner data: {values}")
         self.optimizer_state = self.optimizer.state_dict  # replaced when the run's optimizer is shared
         # on the device: no per-step host sync; the terms are the environment's (registered ones included)
         self.tracker = EpisodeTracker(cfg.env.num_envs, device=device, terms=self.train_env.term_keys)
@@ -318,6 +325,8 @@ def train_many(jobs: list[tuple[DictConfig, Path]]) -> list[dict[str, torch.Tens
         )
         if runs[0].state is not None:
             stacked.load_optimizer_states([run.state["optimizer"] for run in runs])
+        elif runs[0].pretrained:  # the pretraining's Adam moments carry on, as in a run trained alone
+            stacked.load_optimizer_states([run.optimizer.state_dict() for run in runs])
         for k, run in enumerate(runs):
             run.optimizer_state = functools.partial(stacked.optimizer_state, k)
     if cfg.collector.total_frames < THESIS_STEPS:
