@@ -16,9 +16,9 @@ Reported:
     (0.95), and the ratio (target: this trainer <= 0.2 x stable-baselines3's time);
 (b) evaluation success rate and return after each wall-clock budget (``--budgets``, seconds), with the ratios
     (target: a higher return at every budget);
-(c) env steps per second over the last budget, and the return at equal env steps: per seed, the last
-    evaluation of each agent at or below the smaller of the two agents' final step counts (the learning per
-    step, which a faster trainer must keep).
+(c) env steps per second over the last budget, and the return at equal env steps: both agents are also
+    evaluated when they reach each of ``--eval-steps`` env steps (the learning per step, which a faster
+    trainer must keep; a mark an agent does not reach within the budget is n/a).
 
 With ``--seeds 0 1 2`` every agent trains once per seed (one after the other, never side by side) and the
 tables show mean ± std over the seeds, then the per-seed values.
@@ -68,6 +68,7 @@ class Curve:
 
     name: str
     points: list[tuple[float, float, int, float, float]] = field(default_factory=list)
+    at_steps: dict[int, float] = field(default_factory=dict)  # env-step mark -> mean return
 
     def first_reaching(self, target: float) -> tuple[float, int] | None:
         """Training seconds and env steps of the first evaluation with success >= ``target``."""
@@ -85,17 +86,28 @@ class Curve:
 
 
 class Schedule:
-    """Training clock with evaluations every ``every`` s and at each budget; stops after the last budget."""
+    """Training clock with evaluations every ``every`` s and at each budget; stops after the last budget.
 
-    def __init__(self, curve: Curve, evaluate, every: float, budgets: list[float]):
+    ``step_marks`` add evaluations at fixed env-step counts (the first tick at or past each), recorded in
+    ``curve.at_steps``: the same step counts for both agents, whatever their speed.
+    """
+
+    def __init__(self, curve: Curve, evaluate, every: float, budgets: list[float], step_marks=()):
         self.curve, self.evaluate = curve, evaluate
         self.marks = sorted({*budgets, *np.arange(every, max(budgets), every).tolist()})
+        self.step_marks = sorted(step_marks)
         self.trained = 0.0
         self.resumed = time.perf_counter()
 
     def tick(self, steps: int) -> bool:
         """Call between training iterations; evaluates when due. False once the last budget is reached."""
         elapsed = self.trained + time.perf_counter() - self.resumed
+        if self.step_marks and steps >= self.step_marks[0]:
+            self.trained = elapsed
+            while self.step_marks and self.step_marks[0] <= steps:
+                mark = self.step_marks.pop(0)
+            self.curve.at_steps[mark] = self.evaluate()[1]
+            self.resumed = time.perf_counter()
         if elapsed < self.marks[0]:
             return True
         self.trained = elapsed
@@ -142,7 +154,9 @@ def run_ours(args, eval_env, seed: int) -> Curve:
         f"utd {cfg.optim.utd_ratio}, compile {cfg.compile.enabled}"
     )
     curve = Curve(label)
-    schedule = Schedule(curve, evaluator(eval_env, actor, args.eval_seed), args.eval_every, args.budgets)
+    schedule = Schedule(
+        curve, evaluator(eval_env, actor, args.eval_seed), args.eval_every, args.budgets, args.eval_steps
+    )
     frames = updates = 0
     for batch in collector:
         frames += batch.numel()
@@ -193,7 +207,11 @@ def run_sb3(args, eval_env, seed: int) -> Curve:
     )
     curve = Curve("stable-baselines3")
     schedule = Schedule(
-        curve, evaluator(eval_env, SB3Policy(model), args.eval_seed), args.eval_every, args.budgets
+        curve,
+        evaluator(eval_env, SB3Policy(model), args.eval_seed),
+        args.eval_every,
+        args.budgets,
+        args.eval_steps,
     )
 
     class Clock(BaseCallback):
@@ -220,12 +238,6 @@ def _rate(curve: Curve) -> float:
     """Env steps per training second at the last evaluation."""
     _, seconds, steps, _, _ = curve.points[-1]
     return steps / seconds
-
-
-def _at_steps(curve: Curve, steps: int) -> tuple[int, float]:
-    """The last evaluation at or below ``steps`` env steps: (its steps, its return)."""
-    below = [(n, ret) for _, _, n, _, ret in curve.points if n <= steps]
-    return below[-1] if below else (0, math.nan)
 
 
 def report(runs: dict[str, list[Curve]], args) -> None:
@@ -261,17 +273,19 @@ def report(runs: dict[str, list[Curve]], args) -> None:
     print("| | hvmp | stable-baselines3 | ratio hvmp / SB3 |")
     print("|---|---|---|---|")
     print(f"| env steps/s | {_pm(rates[0], '.1f')} | {_pm(rates[1], '.1f')} | {_pm(ratios)} |")
-    equal = [min(a.points[-1][2], b.points[-1][2]) for a, b in zip(ours, sb3)]
-    at = [[_at_steps(curve, n) for curve, n in zip(curves, equal)] for curves in (ours, sb3)]
-    print(
-        f"| return at equal env steps | {_pm([x[1] for x in at[0]])} | {_pm([x[1] for x in at[1]])} "
-        f"| difference {_pm([x[1] - y[1] for x, y in zip(*at)])} |"
-    )
-    print("\nper seed: env steps/s hvmp / SB3, and (steps, return) of each at equal env steps\n")
-    for seed, r0, r1, a0, a1 in zip(args.seeds, *rates, *at):
+    for mark in args.eval_steps:
+        a = [curve.at_steps.get(mark, math.nan) for curve in ours]
+        b = [curve.at_steps.get(mark, math.nan) for curve in sb3]
         print(
-            f"- seed {seed}: {r0:.1f} / {r1:.1f} ({r0 / r1:.2f}x); hvmp {a0[0]} {a0[1]:+.2f}, SB3 {a1[0]} {a1[1]:+.2f}"
+            f"| return at {mark} env steps | {_pm(a)} | {_pm(b)} | difference {_pm([x - y for x, y in zip(a, b)])} |"
         )
+    print("\nper seed: env steps/s hvmp / SB3; return at each env-step mark, hvmp / SB3\n")
+    for k, seed in enumerate(args.seeds):
+        marks = ", ".join(
+            f"{mark}: {ours[k].at_steps.get(mark, math.nan):+.2f} / {sb3[k].at_steps.get(mark, math.nan):+.2f}"
+            for mark in args.eval_steps
+        )
+        print(f"- seed {seed}: {rates[0][k]:.1f} / {rates[1][k]:.1f} ({ratios[k]:.2f}x); {marks}")
     print(f"\n>= 2x stable-baselines3's env steps/s: {'met' if np.mean(ratios) >= 2 else 'missed'}")
 
 
@@ -279,6 +293,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--budgets", type=float, nargs="+", default=[120.0, 300.0, 600.0], help="seconds")
     parser.add_argument("--eval-every", type=float, default=15.0, help="training seconds between evaluations")
+    parser.add_argument(
+        "--eval-steps", type=int, nargs="*", default=[1000, 2000], help="env-step counts evaluated for (c)"
+    )
     parser.add_argument("--target", type=float, default=0.95, help="evaluation success rate for (a)")
     parser.add_argument("--preset", default="fast", help="configs/preset/ of this trainer ('' for Table A.1)")
     parser.add_argument("--override", nargs="*", default=[], help="hydra overrides for this trainer")
