@@ -77,3 +77,19 @@ table_entropy table4_3_angle angle_entropy
 table_entropy table4_4_sine sine_entropy &
 table_entropy table4_2_bendedline bendedline_entropy &
 wait
+
+# session 7 on Sine ProMP-exp ("The one-step optimum is an edge"): planner data with the lower entropy target
+# (both sweeps were stopped at 15k, their evaluation curves flat since 10k), a still lower target from scratch
+# and continued from entropy60's 60k checkpoints, and pretraining on planner data
+lever pd50 exp collector.total_frames=30000 loss.target_entropy=-8 planner_data.scenes=1000 planner_data.ratio=0.5 &
+lever pd25 exp collector.total_frames=30000 loss.target_entropy=-8 planner_data.scenes=1000 planner_data.ratio=0.25 &
+wait
+lever e16 exp collector.total_frames=30000 loss.target_entropy=-16 "hydra.sweeper.params.seed='0,1,2,3,4,5'" &
+cp -r "$OUT/entropy60" "$OUT/e16cont"
+"$PY" -m trainers.train "resume=$OUT/e16cont" hydra/launcher=batched collector.total_frames=80000 \
+  loss.target_entropy=-16 >"$OUT/e16cont.log" 2>&1 && "$PY" -m trainers.evaluate "sweep=$OUT/e16cont" retest=true &
+wait
+lever pre exp collector.total_frames=30000 loss.target_entropy=-8 planner_data.scenes=1000 planner_data.ratio=0.5 \
+  planner_data.pretrain_steps=3000 planner_data.pretrain_bc_weight=10
+# the return around the first action of e16's seed 5 (the slice table)
+"$PY" docs/action_slice.py "$OUT/e16/promp-exp-seed5" --add --rows -0.1 0 0.05 --values -0.3 -0.2 -0.1 -0.05 0 0.05 0.1
