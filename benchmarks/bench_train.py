@@ -13,15 +13,18 @@ the deterministic policy on a batched environment of 100 reseeded with ``--eval-
 Reported:
 
 (a) wall-clock seconds and environment steps until the evaluation success rate first reaches ``--target``
-    (0.95), and the ratio (target: this trainer <= 0.2 x stable-baselines3's time);
-(b) evaluation success rate and return after each wall-clock budget (``--budgets``, seconds), with the ratios
-    (target: a higher return at every budget);
-(c) env steps per second over the last budget, and the return at equal env steps: both agents are also
-    evaluated when they reach each of ``--eval-steps`` env steps (the learning per step, which a faster
-    trainer must keep; a mark an agent does not reach within the budget is n/a).
+    (0.95), and how many seeds reach it;
+(b) evaluation success rate and return after each wall-clock budget (``--budgets``, seconds), and the
+    difference of the returns;
+(c) env steps per training second (all steps over all training time, evaluations excluded), the ratio, and
+    the return at equal env steps: both agents are also evaluated when they first reach each of
+    ``--eval-steps`` env steps (the learning per step, which a faster trainer must keep; a mark an agent
+    does not reach within the budget is n/a; with batched environments a mark is evaluated at the first
+    batch at or past it).
 
 With ``--seeds 0 1 2`` every agent trains once per seed (one after the other, never side by side) and the
-tables show mean ± std over the seeds, then the per-seed values.
+tables show mean ± population std over the seeds (numpy's default, as the test tables), then the per-seed
+values.
 
 Both train with ``torch.set_num_threads(--threads)``. The full comparison takes about twice the largest budget
 plus evaluations (about 25 minutes for the default 2/5/10-minute budgets): run it on a quiet machine.
@@ -104,9 +107,12 @@ class Schedule:
         elapsed = self.trained + time.perf_counter() - self.resumed
         if self.step_marks and steps >= self.step_marks[0]:
             self.trained = elapsed
+            passed = []
             while self.step_marks and self.step_marks[0] <= steps:
-                mark = self.step_marks.pop(0)
-            self.curve.at_steps[mark] = self.evaluate()[1]
+                passed.append(self.step_marks.pop(0))
+            episode_return = self.evaluate()[1]
+            for mark in passed:  # one batch can pass several marks: the same evaluation stands for each
+                self.curve.at_steps[mark] = episode_return
             self.resumed = time.perf_counter()
         if elapsed < self.marks[0]:
             return True

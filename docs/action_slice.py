@@ -62,7 +62,8 @@ def main() -> None:
     )
     args = parser.parse_args()
     torch.set_num_threads(1)
-    cfg, _, actor = load_policy(args.run_dir)
+    cfg, _, actor = load_policy(args.run_dir, device="cpu")  # the wrapper below has no device of its own
+    cfg.env.device = "cpu"
     env = make_env(cfg, num_envs=cfg.eval.test_episodes, seed=cfg.eval.test_seed)
 
     def play(values):

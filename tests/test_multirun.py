@@ -115,7 +115,11 @@ def test_runs_with_planner_data_train_together(tmp_path: Path):
     assert all(result is not None for result in results)
     assert len(list(tmp_path.glob("transitions-*.pt"))) == 2  # one data set per run's scene seed, cached
     for run_dir in (tmp_path / "a", tmp_path / "b"):
-        assert ckpt.load_checkpoint(run_dir / ckpt.CHECKPOINT)["tested"]
+        saved = ckpt.load_checkpoint(run_dir / ckpt.CHECKPOINT)
+        assert saved["tested"]
+        # Adam's step counts: the 3 pretraining steps, then every stacked update (the moments moved over)
+        counts = {float(entry["step"]) for entry in saved["optimizer"]["state"].values()}
+        assert counts == {3.0 + saved["updates"]}, (counts, saved["updates"])
 
 
 def test_runs_at_different_steps_are_not_continued_together(tmp_path: Path):

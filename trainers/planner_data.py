@@ -69,7 +69,13 @@ def planner_transitions(cfg: DictConfig, *, seed: int) -> TensorDict:
     return data
 
 
-def make_batch_sampler(cfg: DictConfig, replay_buffer: TensorDictReplayBuffer, device: torch.device):
+def make_batch_sampler(
+    cfg: DictConfig,
+    replay_buffer: TensorDictReplayBuffer,
+    device: torch.device,
+    *,
+    data: TensorDict | None = None,
+):
     """``sample() -> TensorDict [optim.batch_size]``: the online buffer alone, or mixed with planner data.
 
     With ``planner_data.scenes > 0`` the last rows of every batch (:func:`trainers.factory.batch_split`) come
@@ -84,7 +90,8 @@ def make_batch_sampler(cfg: DictConfig, replay_buffer: TensorDictReplayBuffer, d
     online_rows, planner_rows = batch_split(cfg)
     if planner_rows == 0:
         return (lambda: replay_buffer.sample().to(device)), 0
-    data = planner_transitions(cfg, seed=cfg.seed + cfg.planner_data.seed_offset)
+    if data is None:
+        data = planner_transitions(cfg, seed=cfg.seed + cfg.planner_data.seed_offset)
     planner_buffer = TensorDictReplayBuffer(
         storage=LazyTensorStorage(data.numel(), device=device), batch_size=planner_rows
     )
@@ -99,19 +106,22 @@ def make_batch_sampler(cfg: DictConfig, replay_buffer: TensorDictReplayBuffer, d
     return sample, planner_rows
 
 
-def pretrain(cfg: DictConfig, loss, optimizer, target_updater, device: torch.device) -> torch.Tensor | None:
+def pretrain(
+    cfg: DictConfig, loss, optimizer, target_updater, device: torch.device, *, data: TensorDict | None = None
+) -> torch.Tensor | None:
     """``planner_data.pretrain_steps`` gradient steps on batches of planner transitions alone.
 
     Each step is the run's SAC step (critic, actor, entropy coefficient, target update) on ``optim.batch_size``
     planner rows, with behaviour cloning on all of them at ``planner_data.pretrain_bc_weight``: the critic
     learns the planner's returns while the actor's mode is pulled onto the planner's actions. The optimizer's
     state carries on into online training. Returns the last step's :data:`trainers.factory.LOSS_KEYS` values,
-    or None when ``pretrain_steps`` is 0.
+    or None when ``pretrain_steps`` is 0. ``data``: the planner's transitions if already at hand.
     """
     steps = OmegaConf.select(cfg, "planner_data.pretrain_steps", default=0)
     if not steps:
         return None
-    data = planner_transitions(cfg, seed=cfg.seed + cfg.planner_data.seed_offset)
+    if data is None:
+        data = planner_transitions(cfg, seed=cfg.seed + cfg.planner_data.seed_offset)
     buffer = TensorDictReplayBuffer(
         storage=LazyTensorStorage(data.numel(), device=device), batch_size=cfg.optim.batch_size
     )

@@ -47,6 +47,7 @@ from trainers.episodes import EpisodeTracker, episode_metrics, run_episodes
 from trainers.evaluate import TEST_MD, run_test_protocol
 from trainers.factory import (
     LOSS_KEYS,
+    batch_split,
     logger_state,
     make_collector,
     make_env,
@@ -58,7 +59,7 @@ from trainers.factory import (
     make_update,
 )
 from trainers.multirun import StackedSAC, check_batchable
-from trainers.planner_data import make_batch_sampler, pretrain
+from trainers.planner_data import make_batch_sampler, planner_transitions, pretrain
 
 __all__ = ["cli", "main", "quote_paths", "train", "train_many"]
 
@@ -168,13 +169,17 @@ class _Run:
             f"{'resuming at' if state else 'starting'} step {self.frames} of {cfg.collector.total_frames} "
             f"-> {run_dir}"
         )
-        self.sample, planner_rows = make_batch_sampler(cfg, self.replay_buffer, device)
+        # the planner's transitions, planned (or read from the cache) once for the batches and the pretraining
+        pretrain_steps = OmegaConf.select(cfg, "planner_data.pretrain_steps", default=0)
+        needs_data = batch_split(cfg)[1] > 0 or (state is None and pretrain_steps > 0)
+        data = planner_transitions(cfg, seed=cfg.seed + cfg.planner_data.seed_offset) if needs_data else None
+        self.sample, planner_rows = make_batch_sampler(cfg, self.replay_buffer, device, data=data)
         self.update = make_update(
             cfg, self.loss, self.optimizer, self.target_updater, planner_rows=planner_rows
         )
         self.pretrained = False
         if state is None:  # a resumed run was pretrained before its first checkpoint
-            pretrained = pretrain(cfg, self.loss, self.optimizer, self.target_updater, device)
+            pretrained = pretrain(cfg, self.loss, self.optimizer, self.target_updater, device, data=data)
             self.pretrained = pretrained is not None
             if pretrained is not None:
                 values = ", ".join(f"{key} {value:.3g}" for key, value in zip(LOSS_KEYS, pretrained.tolist()))
@@ -301,6 +306,10 @@ def train_many(jobs: list[tuple[DictConfig, Path]]) -> list[dict[str, torch.Tens
         validate_config(cfg)
     if len(jobs) > 1:
         check_batchable(cfgs)
+        # compile.enabled=auto is off with several runs (the stacked step is not compiled): saying so in each
+        # run's config keeps its loss on the configured critics' loop and its pretraining eager too
+        cfgs = [OmegaConf.merge(run_cfg, {"compile": {"enabled": False}}) for run_cfg in cfgs]
+        jobs = [(run_cfg, run_dir) for run_cfg, (_, run_dir) in zip(cfgs, jobs)]
     cfg = cfgs[0]
     np.random.seed(cfg.seed)  # noqa: NPY002  (the legacy global RNG, for libraries that draw from it)
     random.seed(cfg.seed)
