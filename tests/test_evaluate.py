@@ -219,3 +219,20 @@ def test_evaluate_refuses_bad_arguments(trained_run, tmp_path):
         main([f"run={trained_run}", "seed=-1"])
     with pytest.raises(FileNotFoundError, match="not a training run directory"):
         main([f"run={tmp_path}"])
+
+
+def test_action_slice_without_a_shift_replays_the_actors_own_return(trained_run, monkeypatch, capsys):
+    """docs/action_slice.py: a zero shift of the first action is the actor's own episode on every scene."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("action_slice", ROOT / "docs" / "action_slice.py")
+    action_slice = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(action_slice)
+    argv = ["action_slice.py", str(trained_run), "--add", "--rows", "0", "--values", "0", "0.5"]
+    monkeypatch.setattr(sys, "argv", argv)
+    action_slice.main()
+    out = capsys.readouterr().out
+    own = float(re.search(r"; return (-?[\d.]+), success", out).group(1))
+    cells = re.search(r"^\| 0 \| (-?[\d.]+) \([\d.]+\) \| (-?[\d.]+) \([\d.]+\) \|$", out, re.M)
+    assert cells is not None, out
+    assert float(cells.group(1)) == pytest.approx(own, abs=0.006)  # printed to 3 and 2 decimals
