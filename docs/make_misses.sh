@@ -93,3 +93,11 @@ lever pre exp collector.total_frames=30000 loss.target_entropy=-8 planner_data.s
   planner_data.pretrain_steps=3000 planner_data.pretrain_bc_weight=10
 # the return around the first action of e16's seed 5 (the slice table)
 "$PY" docs/action_slice.py "$OUT/e16/promp-exp-seed5" --add --rows -0.1 0 0.05 --values -0.3 -0.2 -0.1 -0.05 0 0.05 0.1
+
+# session 7: the entropy target on Table 4.1 (20k), and Angle's ProMP cells with it continued to 40k
+table_entropy table4_1_lshape lshape_entropy &
+mkdir -p "$OUT/angle_e8_40k"
+cp -r "$OUT"/angle_entropy/promp-*-seed* "$OUT/angle_e8_40k/"
+"$PY" -m trainers.train "resume=$OUT/angle_e8_40k" hydra/launcher=batched collector.total_frames=40000 \
+  >"$OUT/angle_e8_40k.log" 2>&1 && "$PY" -m trainers.evaluate "sweep=$OUT/angle_e8_40k" &
+wait
