@@ -228,7 +228,12 @@ def make_update(
         target_updater.step()
         return torch.stack([*(losses[key].detach() for key in LOSS_KEYS[:-1]), bc.detach()])
 
-    return torch.compile(update, mode=cfg.compile.mode) if compile_enabled(cfg) else update
+    if not compile_enabled(cfg):
+        return update
+    # SACLoss computes its target entropy on first use and stores it: done inside the compiled step, that write
+    # makes dynamo trace the loss a second time
+    _ = loss.target_entropy
+    return torch.compile(update, mode=cfg.compile.mode)
 
 
 def make_replay_buffer(cfg: DictConfig, device: torch.device, run_dir: Path | None) -> TensorDictReplayBuffer:
