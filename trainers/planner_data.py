@@ -24,7 +24,7 @@ from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from trainers.factory import batch_split, make_env, make_update
 from trainers.plan import PlannerConfig, PlannerPolicy, cache_path, save_atomically
 
-__all__ = ["SAC_KEYS", "make_batch_sampler", "planner_transitions", "pretrain"]
+__all__ = ["SAC_KEYS", "make_batch_sampler", "planner_transitions", "pretrain", "run_transitions"]
 
 #: what SACLoss (and the optional semi-MDP discount) reads of a transition; both buffers are sampled as these
 SAC_KEYS = (
@@ -69,6 +69,11 @@ def planner_transitions(cfg: DictConfig, *, seed: int) -> TensorDict:
     return data
 
 
+def run_transitions(cfg: DictConfig) -> TensorDict:
+    """The planner's transitions on a run's own scenes (seed ``seed + planner_data.seed_offset``)."""
+    return planner_transitions(cfg, seed=cfg.seed + cfg.planner_data.seed_offset)
+
+
 def make_batch_sampler(
     cfg: DictConfig,
     replay_buffer: TensorDictReplayBuffer,
@@ -91,7 +96,7 @@ def make_batch_sampler(
     if planner_rows == 0:
         return (lambda: replay_buffer.sample().to(device)), 0
     if data is None:
-        data = planner_transitions(cfg, seed=cfg.seed + cfg.planner_data.seed_offset)
+        data = run_transitions(cfg)
     planner_buffer = TensorDictReplayBuffer(
         storage=LazyTensorStorage(data.numel(), device=device), batch_size=planner_rows
     )
@@ -121,7 +126,7 @@ def pretrain(
     if not steps:
         return None
     if data is None:
-        data = planner_transitions(cfg, seed=cfg.seed + cfg.planner_data.seed_offset)
+        data = run_transitions(cfg)
     buffer = TensorDictReplayBuffer(
         storage=LazyTensorStorage(data.numel(), device=device), batch_size=cfg.optim.batch_size
     )

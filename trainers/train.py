@@ -59,7 +59,7 @@ from trainers.factory import (
     make_update,
 )
 from trainers.multirun import StackedSAC, check_batchable
-from trainers.planner_data import make_batch_sampler, planner_transitions, pretrain
+from trainers.planner_data import make_batch_sampler, pretrain, run_transitions
 
 __all__ = ["cli", "main", "quote_paths", "train", "train_many"]
 
@@ -172,7 +172,7 @@ class _Run:
         # the planner's transitions, planned (or read from the cache) once for the batches and the pretraining
         pretrain_steps = OmegaConf.select(cfg, "planner_data.pretrain_steps", default=0)
         needs_data = batch_split(cfg)[1] > 0 or (state is None and pretrain_steps > 0)
-        data = planner_transitions(cfg, seed=cfg.seed + cfg.planner_data.seed_offset) if needs_data else None
+        data = run_transitions(cfg) if needs_data else None
         self.sample, planner_rows = make_batch_sampler(cfg, self.replay_buffer, device, data=data)
         self.update = make_update(
             cfg, self.loss, self.optimizer, self.target_updater, planner_rows=planner_rows
