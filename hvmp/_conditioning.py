@@ -244,7 +244,8 @@ class Gain:
         n_via, k = phi.shape[-2:]
         if self._ut is not None:
             d = self._ut.shape[-1] // k
-            return (self._ut * c).sum(-2).reshape(*self._ut.shape[:-2], d, k)
+            delta = (c.transpose(-1, -2) @ self._ut).squeeze(-2)  # [*B, DK]
+            return delta.reshape(*delta.shape[:-1], d, k)
         d = self.hf.shape[-2] // n_via
         low = (self.hf * c).sum(-2) @ self.factor.transpose(-1, -2)  # F (HF)^T c, [*B, DK]
         ht_c = (c.reshape(*c.shape[:-2], n_via, d, 1) * phi.unsqueeze(-2)).sum(-3)  # H^T c, [*B, D, K]

@@ -42,6 +42,10 @@ __all__ = ["ProMP"]
 
 #: the dtype every conditioning is solved in; float32 primitives keep float32 means, covariances and samples
 SOLVE_DTYPE = torch.float64
+#: CPU batches up to this many trajectories condition densely, without autograd (:meth:`ProMP._small_cpu_batch`;
+#: measured at LASA Angle, K = 20, two via points: 0.33 against 0.57 ms at B = 64, 0.63 against 0.94 ms at 256,
+#: 1.97 against 1.75 ms at 1024)
+DENSE_MAX_BATCH = 512
 
 
 def _solve_dtype(dtype: torch.dtype, device: torch.device) -> torch.dtype:
@@ -624,10 +628,12 @@ class ProMP:
             return wide.via_terms(z_via.to(wide.dtype))
         d, k = self.n_dof, self.basis.n_basis
         n_via = z_via.shape[-1]
-        if self._prior_factor is not None and self._downdate is None and self.mean_w.dim() == 2:
+        shared = self._downdate is None and self.mean_w.dim() == 2
+        dense = shared and self.prior_cov_w.dim() == 2 and self._small_cpu_batch(z_via)
+        if shared and self._prior_factor is not None and not dense:
             return FastGain(self, z_via)
         phi = self.basis(z_via)  # [*B, V, K]
-        if self._prior_factor is not None and self._downdate is None:
+        if self._prior_factor is not None and self._downdate is None and not dense:
             # Sigma_w = F F^T + lam I with F [DK, R], R = n_demos: every product goes through rank R
             factor, lam = self._prior_factor
             r = factor.shape[-1]
@@ -655,7 +661,20 @@ class ProMP:
             .transpose(-1, -2)
             .reshape(*s.shape[:-2], n_via * d, -1)
         )
-        return Gain(phi, 0.5 * (s + s.transpose(-1, -2)), ut=ut, mean_w=self.mean_w)
+        if not dense:  # LAPACK reads the lower triangle only, and the dense path never differentiates
+            s = 0.5 * (s + s.transpose(-1, -2))
+        return Gain(phi, s, ut=ut, mean_w=self.mean_w)
+
+    def _small_cpu_batch(self, z_via: torch.Tensor) -> bool:
+        """Whether conditioning at ``z_via`` takes the dense path: a CPU batch of at most
+        :data:`DENSE_MAX_BATCH` trajectories that needs no gradient. There ``U^T = H Sigma_w`` is one small GEMM
+        and LAPACK factors each ``S``: a quarter of the operations of the batch-last low-rank path
+        (:class:`~hvmp._conditioning.FastGain`), which pays off only from about a thousand trajectories, and
+        keeps the gradients of the unrolled factorization (independent of the batch size) where they matter."""
+        if z_via.device.type != "cpu" or z_via.shape[:-1].numel() > DENSE_MAX_BATCH:
+            return False
+        factor = None if self._prior_factor is None else self._prior_factor[0]
+        return not needs_grad(z_via, self.mean_w, self.prior_cov_w, factor)
 
     def _sigma_by_basis(self) -> torch.Tensor:
         """The shared prior covariance rearranged to [K, D * DK] so that ``phi @ it`` is ``H Sigma_w``."""
@@ -693,11 +712,17 @@ class ProMP:
         if isinstance(gain, FastGain):
             mean_w, chol = gain.solve(y_via, cov_via)
         else:
-            s = regularized(gain.s, cov_via, n_via, d)
             residual = (y_via - self._decode(gain.phi, wide.mean_w)).reshape(*y_via.shape[:-2], n_via * d, 1)
-            chol = _linalg.cholesky(s)
+            s = regularized(gain.s, cov_via, n_via, d)
+            if gain._ut is not None and wide._small_cpu_batch(z_via):
+                chol, info = torch.linalg.cholesky_ex(s)  # LAPACK, one call for the batch
+                if info.any():  # the clamped pivots of the unrolled factor: finite where LAPACK gives up
+                    chol = _linalg.cholesky(s)
+                c = torch.cholesky_solve(residual, chol)
+            else:
+                chol = _linalg.cholesky(s)
+                c = _linalg.cholesky_solve(residual, chol)  # [*B, V*D, 1]
             # mean += U S^-1 r; the covariance downdate U S^-1 U^T stays factored until someone needs it
-            c = _linalg.cholesky_solve(residual, chol)  # [*B, V*D, 1]
             mean_w = wide.mean_w + gain.delta_mean(c)
         return type(self)(
             self.basis,

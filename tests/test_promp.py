@@ -11,6 +11,8 @@ Z = torch.linspace(0.0, 1.0, 41, dtype=F64)
 #: how close a conditioned mean must come to its via points: the solve carries a relative jitter of 1e-10
 #: (float64) / 1e-6 (float32) of the prior variance, times residuals of order one in canonical units
 VIA_TOL = {torch.float32: 1e-4, F64: 1e-8}
+#: a batch beyond the dense small-batch path: conditioning takes the batch-last one (FastGain, unrolled solver)
+BIG = (hvmp.promp.DENSE_MAX_BATCH + 1,)
 
 
 def observation_matrix(phi, n_dof=2):
@@ -205,7 +207,8 @@ def test_to_converts_dtype(promp, dtype):
 
 # -- conditioning ----------------------------------------------------------------------------------
 @pytest.mark.parametrize("dtype", [torch.float32, F64])
-@pytest.mark.parametrize("batch", [(), (5,), (100,)])  # (100,): large enough for the unrolled solver
+# (5,): the dense path (LAPACK); BIG: the batch-last path with the unrolled solver
+@pytest.mark.parametrize("batch", [(), (5,), BIG])
 def test_conditioned_mean_passes_through_vias_and_cov_collapses(promp, dtype, batch):
     gen = torch.Generator().manual_seed(1)
     z_via = separated_vias(batch, gen)
@@ -319,17 +322,44 @@ def test_factored_prior_equals_dense_prior(promp):
 # -- batching -----------------------------------------------------------------------------------------
 def test_batched_conditioning_equals_separate_calls(promp):
     gen = torch.Generator().manual_seed(2)
-    b = 80  # >= 64: the batched call takes the unrolled solver, the separate calls LAPACK
+    b = BIG[
+        0
+    ]  # the batched call takes the batch-last path and the unrolled solver, the separate calls LAPACK
     z_via = separated_vias((b,), gen)
     y_via = offsets(promp, z_via, 2.0, gen)
     cov_via = 1e-4 * torch.eye(2, dtype=F64).expand(b, 2, 2, 2)
     batched = promp.condition(z_via, y_via, cov_via)
-    for i in range(0, b, 7):
+    for i in range(0, b, 53):
         single = promp.condition(z_via[i], y_via[i], cov_via[i])
         # same math, different solvers, float64
         torch.testing.assert_close(batched.mean(Z)[i], single.mean(Z), atol=1e-10, rtol=0)
         torch.testing.assert_close(batched.cov(Z)[i], single.cov(Z), atol=1e-10, rtol=0)
         torch.testing.assert_close(batched[i].mean(Z), single.mean(Z), atol=1e-10, rtol=0)
+
+
+@pytest.mark.parametrize("kind", ["promp", "vmp", "prodmp"])
+def test_the_dense_small_batch_path_equals_the_batch_last_path(request, kind, monkeypatch):
+    # small CPU batches without autograd condition densely (U^T = H Sigma_w, LAPACK); the same batch forced
+    # through the batch-last low-rank path must give the same primitive, samples included
+    demos = request.getfixturevalue("demos")
+    model = {"promp": ProMP, "vmp": VMP, "prodmp": ProDMP}[kind].from_demos(demos).to(dtype=torch.float32)
+    gen = torch.Generator().manual_seed(5)
+    z_via = separated_vias((24,), gen).float()
+    shape = model if kind == "promp" else model.shape
+    y_via = model.mean(z_via) + 0.5 * torch.randn(24, 2, 2, generator=gen)
+    cov_via = 1e-3 * torch.eye(2).expand(24, 2, 2, 2)
+    z = Z.float()
+    results = []
+    for limit in (hvmp.promp.DENSE_MAX_BATCH, 0):
+        monkeypatch.setattr(hvmp.promp, "DENSE_MAX_BATCH", limit)
+        assert shape._small_cpu_batch(z_via.to(shape._wide().dtype)) == (limit > 0)
+        with torch.no_grad():
+            exact, noisy = model.condition(z_via, y_via), model.condition(z_via, y_via, cov_via)
+            results.append([exact.mean(z), noisy.mean(z), noisy.cov(z)])
+            results[-1].append(noisy.sample(3, z, generator=torch.Generator().manual_seed(0)))
+    for dense, batch_last in zip(*results):
+        # float32 results of two float64 solves; the exact via points amplify rounding by 1 / jitter
+        torch.testing.assert_close(dense, batch_last, atol=2e-5, rtol=0)
 
 
 def test_leading_batch_dims(promp):
@@ -387,7 +417,7 @@ def test_unrolled_solver_gradients_equal_lapack_gradients(promp):
 
 # -- hard but valid via points (issue section 3) --------------------------------------------------------
 @pytest.mark.parametrize("dtype", [torch.float32, F64])
-@pytest.mark.parametrize("batch", [(), (100,)])
+@pytest.mark.parametrize("batch", [(), (5,), BIG])
 def test_vias_at_start_and_goal(promp, dtype, batch):
     # the environment's first step conditions on the start position at z = 0
     model = promp.to(dtype=dtype)
@@ -399,7 +429,7 @@ def test_vias_at_start_and_goal(promp, dtype, batch):
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, F64])
-@pytest.mark.parametrize("batch", [(), (100,)])
+@pytest.mark.parametrize("batch", [(), (5,), BIG])
 def test_two_vias_at_nearly_the_same_phase(promp, dtype, batch):
     model = promp.to(dtype=dtype)
     z_via = torch.tensor([0.4, 0.4 + 1e-6], dtype=dtype).expand(*batch, 2)
@@ -417,7 +447,7 @@ def test_two_vias_at_nearly_the_same_phase(promp, dtype, batch):
     )
 
 
-@pytest.mark.parametrize("batch", [(), (100,)])
+@pytest.mark.parametrize("batch", [(), (5,), BIG])
 def test_far_via_point_float32_is_finite(promp, batch):
     model = promp.to(dtype=torch.float32)
     z_via = torch.tensor([0.5], dtype=torch.float32).expand(*batch, 1)
@@ -456,7 +486,8 @@ def test_float32_hits_via_points_close_in_phase(request, kind, gap):
     and 0.3 apart in space: float32 primitives hit both as float64 does, in one call and chained. The solve
     runs in hvmp.promp.SOLVE_DTYPE; solving in float32 missed the second point by 0.14 at gap 1e-3 (float64
     misses by 2e-6: the relative jitter against an eigenvalue ~ gap^2)."""
-    model = request.getfixturevalue(kind).to(dtype=torch.float32)
+    demos = request.getfixturevalue("demos")
+    model = {"promp": ProMP, "vmp": VMP, "prodmp": ProDMP}[kind].from_demos(demos).to(dtype=torch.float32)
     z = torch.tensor([0.99, 0.99 + gap], dtype=torch.float32).expand(16, 2)
     y = model.mean(z) + torch.tensor([[0.0, 0.0], [0.3, -0.2]])
     at_once = model.condition(z, y)

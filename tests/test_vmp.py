@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 import torch
 
+import hvmp
 from hvmp import VMP, ProMP, chi2_quantile
 
 F64 = torch.float64
@@ -144,7 +145,7 @@ def test_via_uncertainty_widens_the_inside_test(vmp):
 
 # -- batching -----------------------------------------------------------------------------------------
 def test_batched_branches_equal_separate_calls(vmp):
-    b = 80  # >= 64 takes the unrolled solver; separate calls take LAPACK
+    b = hvmp.promp.DENSE_MAX_BATCH + 1  # the batch-last path and the unrolled solver; separate calls: LAPACK
     gen = torch.Generator().manual_seed(0)
     u = torch.rand(b, 2, dtype=F64, generator=gen)
     z_via = torch.stack([0.05 + 0.4 * u[:, 0], 0.55 + 0.4 * u[:, 1]], -1)
@@ -153,7 +154,7 @@ def test_batched_branches_equal_separate_calls(vmp):
     cond = vmp.condition(z_via, y_via)
     assert cond.batch_shape == (b,)
     assert cond.inside.tolist() == [i % 2 == 0 for i in range(b)]
-    for i in range(0, b, 5):
+    for i in [*range(0, 40, 5), b - 2, b - 1]:
         single = vmp.condition(z_via[i], y_via[i])
         assert bool(single.inside) == bool(cond.inside[i])
         # the same math in float64, different solvers
@@ -221,7 +222,7 @@ def test_gradcheck_conditioned_mean_wrt_vias(vmp, d2):
 # -- hard but valid via points (issue section 3) --------------------------------------------------------
 @pytest.mark.parametrize("dtype", [torch.float32, F64])
 @pytest.mark.parametrize("d2", [0.5, 40.0], ids=["inside", "outside"])
-@pytest.mark.parametrize("batch", [(), (100,)])
+@pytest.mark.parametrize("batch", [(), (5,), (hvmp.promp.DENSE_MAX_BATCH + 1,)])
 def test_vias_at_start_and_goal(vmp, dtype, d2, batch):
     z_via = torch.tensor([0.0, 1.0], dtype=F64).expand(*batch, 2)
     y_via = via_at(vmp, z_via, torch.full((*batch, 2), d2))
