@@ -322,9 +322,8 @@ def test_factored_prior_equals_dense_prior(promp):
 # -- batching -----------------------------------------------------------------------------------------
 def test_batched_conditioning_equals_separate_calls(promp):
     gen = torch.Generator().manual_seed(2)
-    b = BIG[
-        0
-    ]  # the batched call takes the batch-last path and the unrolled solver, the separate calls LAPACK
+    # the batched call takes the batch-last path and the unrolled solver, the separate calls LAPACK
+    b = BIG[0]
     z_via = separated_vias((b,), gen)
     y_via = offsets(promp, z_via, 2.0, gen)
     cov_via = 1e-4 * torch.eye(2, dtype=F64).expand(b, 2, 2, 2)
