@@ -21,6 +21,17 @@ UNROLL_MAX_N = 8
 LAPACK_MAX_BATCH = 64
 
 
+#: up to this many matrices, a CPU batch without autograd is factored by one LAPACK call where a whole solve is
+#: at stake (a Mahalanobis distance: 25 against 128 us for one 2 x 2 pair, 99 against 225 us for 256 pairs)
+LAPACK_SOLVE_MAX_BATCH = 1024
+
+
+def lapack_pays(x: torch.Tensor, n_matrices: int, *others: torch.Tensor) -> bool:
+    """Whether ``n_matrices`` small systems of ``x``'s device are cheaper through LAPACK (a CPU batch up to
+    :data:`LAPACK_SOLVE_MAX_BATCH` that needs no gradient: LAPACK's backward symmetrizes the gradient)."""
+    return x.device.type == "cpu" and n_matrices <= LAPACK_SOLVE_MAX_BATCH and not V.needs_grad(x, *others)
+
+
 def _small_cpu(x: torch.Tensor, batch_dims: int, *others: torch.Tensor) -> bool:
     """A small CPU batch that needs no gradient: LAPACK's backward would symmetrize the gradient with respect
     to ``s``, the unrolled code's reads its lower triangle, and a gradient must not depend on the batch size."""

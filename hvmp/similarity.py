@@ -61,6 +61,14 @@ def mahalanobis(
     else:
         if _validation.enabled():
             _linalg.jittered_cholesky(cov)  # raises when cov is not positive semi-definite
+        if _linalg.lapack_pays(cov, batch.numel(), y, mean):
+            chol, info = torch.linalg.cholesky_ex(cov)
+            if not info.any():  # else semi-definite: the unrolled factor's clamped pivots below
+                sol = torch.linalg.solve_triangular(
+                    chol.expand(*batch, d, d), diff.unsqueeze(-1).expand(*batch, d, 1), upper=False
+                )
+                d2 = sol.square().sum((-2, -1))
+                return d2 if squared else d2.clamp_min(0).sqrt()
         cov_bl = cov.expand(*batch, d, d).movedim((-2, -1), (0, 1))
         chol = _linalg.cholesky_bl(cov_bl)
         d2 = _linalg.squared_norm_after_solve_bl(chol, diff.expand(*batch, d).movedim(-1, 0))

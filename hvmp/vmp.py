@@ -413,11 +413,6 @@ def _merge_knots(knot_z, knot_y, z_via, y_via):
     all_y = torch.cat([ex(knot_y, 2), ex(y_via, 2)], dim=-2)
     all_z, order = torch.sort(all_z, dim=-1, stable=True)
     all_y = torch.gather(all_y, -2, order.unsqueeze(-1).expand(*order.shape, d))
-    m = all_z.shape[-1]
-    # the last index of each knot's group: where the next phase differs, then a reversed running minimum
-    index = torch.arange(m, device=all_z.device).expand_as(all_z)
-    ends = torch.cat(
-        [all_z[..., 1:] != all_z[..., :-1], torch.ones_like(all_z[..., :1], dtype=torch.bool)], -1
-    )
-    last = torch.where(ends, index, m).flip(-1).cummin(-1).values.flip(-1)
+    # the last index of each knot's group of equal phases: in the sorted phases, the last one not above it
+    last = torch.searchsorted(all_z, all_z, right=True) - 1
     return all_z, torch.gather(all_y, -2, last.unsqueeze(-1).expand(*last.shape, d))
