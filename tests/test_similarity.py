@@ -134,3 +134,25 @@ def test_mahalanobis_gradient_in_the_covariance_does_not_depend_on_the_batch_siz
         mahalanobis(y, torch.zeros_like(y), cov).sum().backward()
         grads.append(cov.grad[0])
     torch.testing.assert_close(grads[0], grads[1], rtol=0, atol=1e-14)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_mahalanobis_of_a_small_batch_by_lapack_equals_the_unrolled_factorization(dtype, monkeypatch):
+    """Small CPU batches without autograd take one LAPACK factor and a triangular solve; the same numbers as
+    the unrolled batch-last factorization every other batch takes, and semi-definite covariances (which
+    LAPACK refuses) fall back to its clamped pivots."""
+    from hvmp import _linalg
+
+    gen = torch.Generator().manual_seed(1)
+    a = torch.randn(40, 3, 2, generator=gen, dtype=dtype)
+    semi = a @ a.transpose(-1, -2)  # rank two of three
+    full = semi + 0.3 * torch.eye(3, dtype=dtype)
+    y = torch.randn(40, 3, generator=gen, dtype=dtype)
+    for cov in (full, semi):
+        lapack = mahalanobis(y, torch.zeros(3, dtype=dtype), cov, squared=True)
+        monkeypatch.setattr(_linalg, "LAPACK_SOLVE_MAX_BATCH", 0)
+        unrolled = mahalanobis(y, torch.zeros(3, dtype=dtype), cov, squared=True)
+        monkeypatch.setattr(_linalg, "LAPACK_SOLVE_MAX_BATCH", 1024)
+        assert bool(torch.isfinite(lapack).all())
+        tol = 1e-4 if dtype == torch.float32 else 1e-10
+        torch.testing.assert_close(lapack, unrolled, rtol=tol, atol=tol)
