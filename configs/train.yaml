@@ -51,6 +51,10 @@ loss:
   # 1 thread: 1.10x / 1.03x faster step at 256 x 256 / 128 x 128 on the quiet 2-core machine, 1.26x with the
   # other core busy; neutral with K runs in one process). Set false where vmap wins (measure on your device).
   deactivate_vmap: true
+  # All critics in one batched forward that reads their stacked parameters (trainers/factory.py: _FusedCritics;
+  # same values and gradients): no vmap and no parameter swaps, 1.1x faster steps at 256 x 256 on one CPU
+  # thread (docs/training.md). With it on, deactivate_vmap no longer matters for the critics.
+  fused_critics: true
 
 collector:
   total_frames: 5_000                 # budget in env (macro) steps; the thesis trains 500_000 (Table A.1)

@@ -376,6 +376,47 @@ def test_the_semi_mdp_discount_and_layer_norm_critics_are_wired_as_configured():
         torch.testing.assert_close(values, batch["next", "reward"] + gamma * not_done, atol=1e-6, rtol=0)
 
 
+@pytest.mark.parametrize("layer_norm", [False, True], ids=["table_a1", "layer_norm"])
+def test_fused_critics_give_sacloss_the_same_losses_and_gradients(layer_norm):
+    """loss.fused_critics evaluates all Q networks in one batched forward from SACLoss's stacked parameters;
+    losses and every parameter's gradient must be those of SACLoss's own loop over the critics."""
+    from trainers.factory import make_env, make_loss, make_sac_agent
+
+    grads, values = {}, {}
+    for fused in (False, True):
+        cfg = compose_tiny(
+            **{"loss.fused_critics": str(fused).lower(), "network.critic_layer_norm": str(layer_norm).lower()}
+        )
+        env = make_env(cfg, num_envs=16, seed=0)
+        torch.manual_seed(0)
+        actor, critic = make_sac_agent(cfg, env, torch.device("cpu"))
+        loss, _ = make_loss(cfg, actor, critic)
+        assert (type(loss._vmap_qnetworkN0).__name__ == "_FusedCritics") == fused
+        torch.manual_seed(1)
+        batch = env.rollout(4, break_when_any_done=False).reshape(-1).exclude("loc", "scale")
+        torch.manual_seed(2)  # the same actions drawn inside the loss
+        out = loss(batch)
+        (out["loss_actor"] + out["loss_qvalue"] + out["loss_alpha"]).backward()
+        values[fused] = torch.stack(
+            [out[key].detach() for key in ("loss_actor", "loss_qvalue", "loss_alpha")]
+        )
+        grads[fused] = {name: p.grad.clone() for name, p in loss.named_parameters() if p.grad is not None}
+    torch.testing.assert_close(values[True], values[False], rtol=1e-5, atol=1e-6)
+    assert grads[True].keys() == grads[False].keys() and any("qvalue" in name for name in grads[True])
+    for name, grad in grads[True].items():
+        torch.testing.assert_close(grad, grads[False][name], rtol=1e-4, atol=1e-6, msg=name)
+
+
+def test_fused_critics_refuse_a_critic_layer_they_cannot_read():
+    from torchrl.modules import ValueOperator
+
+    from trainers.factory import _FusedCritics
+
+    odd = ValueOperator(torch.nn.Sequential(torch.nn.Linear(3, 4), torch.nn.BatchNorm1d(4)), in_keys=["x"])
+    with pytest.raises(TypeError, match=r"cannot fuse critic layer 1: BatchNorm1d"):
+        _FusedCritics(odd)
+
+
 def test_a_compiled_gradient_step_compiles_once_and_takes_the_eager_step(monkeypatch):
     """compile.enabled=true must run compiled: with SACLoss's pseudo-vmap (loss.deactivate_vmap) dynamo
     recompiled on every call and silently fell back to eager. Dynamo's eager backend keeps this test fast; the

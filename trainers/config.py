@@ -188,8 +188,9 @@ def validate_config(cfg: DictConfig) -> None:
     if "discount" in cfg.loss:
         _check_choice(cfg, "loss.discount", ("step", "time"))
     _check_int(cfg, "loss.num_qvalue_nets", 1)
-    if not isinstance(OmegaConf.select(cfg, "loss.deactivate_vmap", default=False), bool):
-        _fail("loss.deactivate_vmap", cfg.loss.deactivate_vmap, "true or false")
+    for key in ("loss.deactivate_vmap", "loss.fused_critics"):
+        if not isinstance(OmegaConf.select(cfg, key, default=False), bool):
+            _fail(key, OmegaConf.select(cfg, key), "true or false")
 
     _check_int(cfg, "collector.total_frames", 1)
     _check_int(cfg, "collector.frames_per_batch", 1)

@@ -13,8 +13,9 @@ from collections.abc import Callable
 from pathlib import Path
 
 import torch
+import torch.nn.functional as F
 from omegaconf import DictConfig, OmegaConf
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import InteractionType, NormalParamExtractor, TensorDictModule
 from torch import nn
 from torchrl.collectors import Collector
@@ -30,6 +31,7 @@ __all__ = [
     "LOSS_KEYS",
     "batch_split",
     "compile_enabled",
+    "fuse_critics",
     "logger_state",
     "make_actor",
     "make_collector",
@@ -154,7 +156,65 @@ def make_loss(
     if OmegaConf.select(cfg, "loss.discount", default="step") == "time":
         # the semi-MDP discount gamma^dt: TorchRL's TD(0) raises gamma to the power of this key per transition
         loss.value_estimator.set_keys(steps_to_next_obs=("next", "dt"))
+    if OmegaConf.select(cfg, "loss.fused_critics", default=False):
+        fuse_critics(loss)
     return loss, SoftUpdate(loss, tau=cfg.loss.tau)
+
+
+class _FusedCritics:
+    """All of SACLoss's Q networks in one batched forward: ``(td [*B], params [Q, ...]) -> td [Q, *B]``.
+
+    SACLoss evaluates its ``Q`` critics through ``_vmap_qnetworkN0``: under ``torch.vmap``, or (with
+    ``deactivate_vmap``) in a loop that swaps each critic's parameters into the module. For the MLP critics
+    built here both cost more than the arithmetic (benchmarks/profile_update.py): swapping parameters is
+    hundreds of small tensor operations per call, three calls per gradient step. The critics' layers read
+    straight from the stacked parameters instead, each Linear one ``baddbmm`` over the ``Q`` axis. The
+    arithmetic is the module's own; SACLoss, its parameters, targets and keys stay as they are.
+    """
+
+    def __init__(self, critic: ValueOperator):
+        self.in_keys, self.out_key = list(critic.in_keys), critic.out_keys[0]
+        self.layers: list[tuple[str, tuple[str, ...], object]] = []
+        for index, layer in enumerate(critic.module):
+            path = ("module", str(index))
+            if isinstance(layer, nn.Linear) and layer.bias is not None:
+                self.layers.append(("linear", path, None))
+            elif isinstance(layer, nn.LayerNorm) and layer.elementwise_affine and layer.bias is not None:
+                self.layers.append(("norm", path, layer))
+            elif next(layer.parameters(), None) is None and next(layer.buffers(), None) is None:
+                self.layers.append(("elementwise", path, layer))  # activations: any shape, no state
+            else:
+                raise TypeError(f"cannot fuse critic layer {index}: {layer!r}")
+
+    def __call__(self, td: TensorDictBase, params: TensorDictBase) -> TensorDictBase:
+        x = torch.cat([td.get(key) for key in self.in_keys], -1)  # [*B, in]
+        batch = x.shape[:-1]
+        h = x.reshape(1, -1, x.shape[-1])  # [1, N, in]: the first layer broadcasts the inputs over Q
+        for kind, path, layer in self.layers:
+            if kind == "linear":
+                weight, bias = (
+                    params.get((*path, "weight")),
+                    params.get((*path, "bias")),
+                )  # [Q, out, in], [Q, out]
+                h = torch.baddbmm(bias.unsqueeze(-2), h.expand(weight.shape[0], *h.shape[-2:]), weight.mT)
+            elif kind == "norm":
+                scale, shift = params.get((*path, "weight")), params.get((*path, "bias"))
+                h = torch.addcmul(
+                    shift.unsqueeze(-2),
+                    F.layer_norm(h, layer.normalized_shape, eps=layer.eps),
+                    scale.unsqueeze(-2),
+                )
+            else:
+                h = layer(h)
+        out = h.reshape(h.shape[0], *batch, h.shape[-1])  # [Q, *B, 1]
+        return TensorDict({self.out_key: out}, batch_size=out.shape[:-1], device=out.device)
+
+
+def fuse_critics(loss: SACLoss) -> None:
+    """Make ``loss`` evaluate its critics with :class:`_FusedCritics` (``loss.fused_critics``): same values
+    and gradients, 1.1x faster gradient steps at Table A.1's 256 x 256 on one CPU thread (docs/training.md).
+    ``TypeError`` for a critic with layers it cannot read from stacked parameters (leave the option off)."""
+    loss._vmap_qnetworkN0 = _FusedCritics(loss.qvalue_network)
 
 
 def _deactivate_vmap(cfg: DictConfig) -> bool:
