@@ -53,6 +53,7 @@ def cell_overrides(k: int, args) -> list[str]:
         "checkpoint.replay_buffer=false",
         f"logger.interval={args.frames}",
         f"checkpoint.interval={args.frames}",
+        *args.override,
     ]
 
 
@@ -174,6 +175,7 @@ def main() -> None:
         "--frames", type=int, default=2000, help="env steps per run in (b), a multiple of 16; 0 skips"
     )
     parser.add_argument("--parallel", type=int, default=2, help="separate processes at a time in (b)")
+    parser.add_argument("--override", nargs="*", default=[], help="hydra overrides for every run")
     parser.add_argument("--compile", action="store_true", help="(c): torch.compile's gain and its break-even")
     parser.add_argument(
         "--compile-preset",

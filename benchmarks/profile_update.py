@@ -133,27 +133,34 @@ def main() -> None:
     env = factory.make_env(cfg, num_envs=8, seed=0)
     data = env.rollout(cfg.optim.batch_size // 8 + 1, break_when_any_done=False).reshape(-1)
     batch = data[: cfg.optim.batch_size].exclude("loc", "scale")
-    torch.manual_seed(0)
-    actor, critic = factory.make_sac_agent(cfg, env, torch.device("cpu"))
-    loss, target_updater = factory.make_loss(cfg, actor, critic)
-    optimizer = factory.make_optimizer(cfg, loss)
-    target_entropy = float(loss.target_entropy)
-    torch.manual_seed(0)
-    actor_b, critic_b = factory.make_sac_agent(cfg, env, torch.device("cpu"))
-    cfg_b = cfg.copy()
-    cfg_b.loss.deactivate_vmap = not cfg.loss.deactivate_vmap
-    loss_b, target_b = factory.make_loss(cfg_b, actor_b, critic_b)
-    configured = f"loss.deactivate_vmap={str(cfg.loss.deactivate_vmap).lower()}"
-    other = f"loss.deactivate_vmap={str(cfg_b.loss.deactivate_vmap).lower()}"
-    variants = {
-        f"TorchRL SACLoss (trainers.factory, {configured})": torchrl_phases(
-            cfg, loss, optimizer, target_updater
-        ),
-        f"TorchRL SACLoss, {other}": torchrl_phases(
-            cfg_b, loss_b, factory.make_optimizer(cfg_b, loss_b), target_b
-        ),
-        "plain torch, same networks": PlainSAC(cfg, actor, critic, target_entropy).step,
+    # the configured step first (the profile below is of it), then SACLoss's own two ways with the critics
+    critic_modes = {
+        "fused": {"fused_critics": True},
+        "loop": {"fused_critics": False, "deactivate_vmap": True},
+        "vmap": {"fused_critics": False, "deactivate_vmap": False},
     }
+    configured_mode = (
+        "fused" if cfg.loss.get("fused_critics", False) else ("loop" if cfg.loss.deactivate_vmap else "vmap")
+    )
+    labels = {
+        "fused": "critics fused (loss.fused_critics=true)",
+        "loop": "critics in SACLoss's loop (fused_critics=false, deactivate_vmap=true)",
+        "vmap": "critics under SACLoss's torch.vmap (fused_critics=false, deactivate_vmap=false)",
+    }
+    variants = {}
+    first_actor = first_critic = target_entropy = None
+    for mode in sorted(critic_modes, key=lambda m: m != configured_mode):
+        cfg_m = cfg.copy()
+        for key, value in critic_modes[mode].items():
+            cfg_m.loss[key] = value
+        torch.manual_seed(0)
+        actor, critic = factory.make_sac_agent(cfg_m, env, torch.device("cpu"))
+        loss, target_updater = factory.make_loss(cfg_m, actor, critic)
+        if first_actor is None:
+            first_actor, first_critic, target_entropy = actor, critic, float(loss.target_entropy)
+        name = f"TorchRL SACLoss, {labels[mode]}" + (" (trainers.factory)" if mode == configured_mode else "")
+        variants[name] = torchrl_phases(cfg_m, loss, factory.make_optimizer(cfg_m, loss), target_updater)
+    variants["plain torch, same networks"] = PlainSAC(cfg, first_actor, first_critic, target_entropy).step
     blocks = {name: [] for name in variants}
     phases = {name: [] for name in variants}
     for step in variants.values():  # warm-up
