@@ -712,9 +712,14 @@ class ProMP:
         if isinstance(gain, FastGain):
             mean_w, chol = gain.solve(y_via, cov_via)
         else:
-            residual = (y_via - self._decode(gain.phi, wide.mean_w)).reshape(*y_via.shape[:-2], n_via * d, 1)
+            offset = y_via - self._decode(
+                gain.phi, wide.mean_w
+            )  # [*B', V, D]: y_via may broadcast over z_via
+            residual = offset.reshape(*offset.shape[:-2], n_via * d, 1)
             s = regularized(gain.s, cov_via, n_via, d)
-            if gain._ut is not None and wide._small_cpu_batch(z_via):
+            # LAPACK's backward would symmetrize the gradient in S (from cov_via, or a chained downdate), the
+            # unrolled factor's reads its lower triangle: with a gradient, the unrolled one at every batch size
+            if gain._ut is not None and _linalg.lapack_pays(s, s.shape[:-2].numel()):
                 chol, info = torch.linalg.cholesky_ex(s)  # LAPACK, one call for the batch
                 if info.any():  # the clamped pivots of the unrolled factor: finite where LAPACK gives up
                     chol = _linalg.cholesky(s)

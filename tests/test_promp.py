@@ -361,6 +361,30 @@ def test_the_dense_small_batch_path_equals_the_batch_last_path(request, kind, mo
         torch.testing.assert_close(dense, batch_last, atol=2e-5, rtol=0)
 
 
+@pytest.mark.parametrize("batch", [5, BIG[0]], ids=["dense", "batch_last"])
+def test_via_positions_broadcast_over_a_batch_of_via_phases(promp, batch):
+    gen = torch.Generator().manual_seed(6)
+    z_via = separated_vias((batch,), gen)
+    y_via = offsets(promp, z_via[:1], 1.0, gen)  # [1, 2, 2]: the same positions for every trajectory
+    broadcast = promp.condition(z_via, y_via)
+    expanded = promp.condition(z_via, y_via.expand(batch, 2, 2))
+    assert broadcast.batch_shape == (batch,)
+    torch.testing.assert_close(broadcast.mean(Z), expanded.mean(Z), atol=1e-12, rtol=0)
+
+
+def test_cov_via_gradient_does_not_depend_on_the_batch_size(promp):
+    """A gradient in cov_via goes through the unrolled factorization at every batch size: LAPACK's backward,
+    which the dense small-batch path uses without autograd, would symmetrize it."""
+    grads = []
+    for batch in (5, BIG[0]):
+        z_via = torch.tensor([0.3, 0.7], dtype=F64).expand(batch, 2)
+        cov_via = (0.01 * torch.eye(2, dtype=F64)).expand(batch, 2, 2, 2).clone().requires_grad_()
+        promp.condition(z_via, promp.mean(z_via) + 0.3, cov_via).mean(Z).sum().backward()
+        grads.append(cov_via.grad[0])
+    assert float(grads[0][..., 0, 1].abs().max()) == 0.0  # the lower triangle's gradient, as unrolled
+    torch.testing.assert_close(grads[0], grads[1], atol=1e-12, rtol=0)
+
+
 def test_leading_batch_dims(promp):
     gen = torch.Generator().manual_seed(4)
     z_via = separated_vias((3, 4), gen)
@@ -485,8 +509,7 @@ def test_float32_hits_via_points_close_in_phase(request, kind, gap):
     and 0.3 apart in space: float32 primitives hit both as float64 does, in one call and chained. The solve
     runs in hvmp.promp.SOLVE_DTYPE; solving in float32 missed the second point by 0.14 at gap 1e-3 (float64
     misses by 2e-6: the relative jitter against an eigenvalue ~ gap^2)."""
-    demos = request.getfixturevalue("demos")
-    model = {"promp": ProMP, "vmp": VMP, "prodmp": ProDMP}[kind].from_demos(demos).to(dtype=torch.float32)
+    model = request.getfixturevalue(kind).to(dtype=torch.float32)
     z = torch.tensor([0.99, 0.99 + gap], dtype=torch.float32).expand(16, 2)
     y = model.mean(z) + torch.tensor([[0.0, 0.0], [0.3, -0.2]])
     at_once = model.condition(z, y)
