@@ -43,9 +43,9 @@ __all__ = ["ProMP"]
 #: the dtype every conditioning is solved in; float32 primitives keep float32 means, covariances and samples
 SOLVE_DTYPE = torch.float64
 #: CPU batches up to this many trajectories condition densely, without autograd (:meth:`ProMP._small_cpu_batch`;
-#: measured at LASA Angle, K = 20, two via points: 0.33 against 0.57 ms at B = 64, 0.63 against 0.94 ms at 256,
-#: 1.97 against 1.75 ms at 1024)
-DENSE_MAX_BATCH = 512
+#: ``condition(...).mean_w`` at LASA Angle, K = 20, two via points, 1 thread, dense against batch-last: 0.45 against
+#: 0.55 ms at B = 64, 0.75 against 0.89 ms at 256, 1.18 against 1.13 ms at 512, 2.12 against 1.88 ms at 1024)
+DENSE_MAX_BATCH = 256
 
 
 def _solve_dtype(dtype: torch.dtype, device: torch.device) -> torch.dtype:

@@ -138,21 +138,27 @@ def test_mahalanobis_gradient_in_the_covariance_does_not_depend_on_the_batch_siz
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 def test_mahalanobis_of_a_small_batch_by_lapack_equals_the_unrolled_factorization(dtype, monkeypatch):
-    """Small CPU batches without autograd take one LAPACK factor and a triangular solve; the same numbers as
-    the unrolled batch-last factorization every other batch takes, and semi-definite covariances (which
-    LAPACK refuses) fall back to its clamped pivots."""
+    """Small CPU batches without autograd take one LAPACK factor and a triangular solve, the same numbers as
+    the unrolled batch-last factorization every other batch takes; a batch with a semi-definite covariance
+    (which LAPACK refuses) falls back, whole, to the unrolled factor's clamped pivots."""
     from hvmp import _linalg
 
+    unrolled_calls = []
+    real = _linalg.cholesky_bl
+    monkeypatch.setattr(_linalg, "cholesky_bl", lambda s: unrolled_calls.append(1) or real(s))
     gen = torch.Generator().manual_seed(1)
-    a = torch.randn(40, 3, 2, generator=gen, dtype=dtype)
-    semi = a @ a.transpose(-1, -2)  # rank two of three
-    full = semi + 0.3 * torch.eye(3, dtype=dtype)
-    y = torch.randn(40, 3, generator=gen, dtype=dtype)
-    for cov in (full, semi):
-        lapack = mahalanobis(y, torch.zeros(3, dtype=dtype), cov, squared=True)
+    a = torch.randn(40, 3, 3, generator=gen, dtype=dtype)
+    full = a @ a.transpose(-1, -2) + 0.3 * torch.eye(3, dtype=dtype)
+    mixed = full.clone()
+    mixed[7] = torch.ones(3, 3, dtype=dtype)  # rank one: LAPACK reports it
+    y, zero = torch.randn(40, 3, generator=gen, dtype=dtype), torch.zeros(3, dtype=dtype)
+    tol = 1e-4 if dtype == torch.float32 else 1e-10
+    for cov, lapack_taken in ((full, True), (mixed, False)):
+        unrolled_calls.clear()
+        small = mahalanobis(y, zero, cov, squared=True)
+        assert (not unrolled_calls) == lapack_taken
         monkeypatch.setattr(_linalg, "LAPACK_SOLVE_MAX_BATCH", 0)
-        unrolled = mahalanobis(y, torch.zeros(3, dtype=dtype), cov, squared=True)
+        unrolled = mahalanobis(y, zero, cov, squared=True)
         monkeypatch.setattr(_linalg, "LAPACK_SOLVE_MAX_BATCH", 1024)
-        assert bool(torch.isfinite(lapack).all())
-        tol = 1e-4 if dtype == torch.float32 else 1e-10
-        torch.testing.assert_close(lapack, unrolled, rtol=tol, atol=tol)
+        assert bool(torch.isfinite(small).all())
+        torch.testing.assert_close(small, unrolled, rtol=tol, atol=tol)

@@ -391,6 +391,7 @@ def test_fused_critics_give_sacloss_the_same_losses_and_gradients(layer_norm):
         torch.manual_seed(0)
         actor, critic = make_sac_agent(cfg, env, torch.device("cpu"))
         loss, _ = make_loss(cfg, actor, critic)
+        loss.set_vmap_randomness("different")  # SACLoss rebuilds its critic function: fused ones stay fused
         assert (type(loss._vmap_qnetworkN0).__name__ == "_FusedCritics") == fused
         torch.manual_seed(1)
         batch = env.rollout(4, break_when_any_done=False).reshape(-1).exclude("loc", "scale")
@@ -409,18 +410,28 @@ def test_fused_critics_give_sacloss_the_same_losses_and_gradients(layer_norm):
 
 def test_fused_critics_refuse_a_critic_layer_they_cannot_read():
     from torchrl.modules import ValueOperator
+    from torchrl.objectives import SACLoss
 
-    from trainers.factory import _FusedCritics
+    from trainers.factory import _FusedCritics, fuse_critics, make_env, make_sac_agent
 
-    odd = ValueOperator(torch.nn.Sequential(torch.nn.Linear(3, 4), torch.nn.BatchNorm1d(4)), in_keys=["x"])
-    with pytest.raises(TypeError, match=r"cannot fuse critic layer 1: BatchNorm1d"):
-        _FusedCritics(odd)
+    for odd, name in ((torch.nn.BatchNorm1d(4), "BatchNorm1d"), (torch.nn.Softmax(dim=0), "Softmax")):
+        critic = ValueOperator(torch.nn.Sequential(torch.nn.Linear(3, 4), odd), in_keys=["x"])
+        with pytest.raises(
+            TypeError, match=rf"cannot fuse critic layer 1: {name}.*loss\.fused_critics=false"
+        ):
+            _FusedCritics(critic)
+    cfg = compose_tiny()
+    actor, critic = make_sac_agent(cfg, make_env(cfg, num_envs=2, seed=0), torch.device("cpu"))
+    with pytest.raises(TypeError, match="the SACLoss that trainers.factory.make_loss builds"):
+        fuse_critics(SACLoss(actor, critic))
 
 
-def test_a_compiled_gradient_step_compiles_once_and_takes_the_eager_step(monkeypatch):
+@pytest.mark.parametrize("fused", ["false", "true"], ids=["sacloss_critics", "fused_critics"])
+def test_a_compiled_gradient_step_compiles_once_and_takes_the_eager_step(monkeypatch, fused):
     """compile.enabled=true must run compiled: with SACLoss's pseudo-vmap (loss.deactivate_vmap) dynamo
-    recompiled on every call and silently fell back to eager. Dynamo's eager backend keeps this test fast; the
-    guards and recompilations it checks are the same under inductor."""
+    recompiled on every call and silently fell back to eager; with the fused critics (the default) it must
+    compile once too. Dynamo's eager backend keeps this test fast; the guards and recompilations it checks are
+    the same under inductor."""
     import functools
 
     from trainers.factory import make_env, make_loss, make_optimizer, make_sac_agent, make_update
@@ -430,7 +441,9 @@ def test_a_compiled_gradient_step_compiles_once_and_takes_the_eager_step(monkeyp
     torch._dynamo.reset()
     results = {}
     for enabled in ("false", "true"):
-        cfg = compose_tiny(**{"compile.enabled": enabled, "network.hidden_sizes": "[8,8]"})
+        cfg = compose_tiny(
+            **{"compile.enabled": enabled, "network.hidden_sizes": "[8,8]", "loss.fused_critics": fused}
+        )
         env = make_env(cfg, num_envs=16, seed=0)
         torch.manual_seed(0)
         actor, critic = make_sac_agent(cfg, env, torch.device("cpu"))
@@ -443,7 +456,7 @@ def test_a_compiled_gradient_step_compiles_once_and_takes_the_eager_step(monkeyp
         with torch._dynamo.config.patch(recompile_limit=6, fail_on_recompile_limit_hit=True):
             results[enabled] = torch.stack([update(batch) for _ in range(8)])
     torch._dynamo.reset()
-    # the same eight steps: same losses, up to float rounding (vmap against the critics' loop)
+    # the same eight steps: same losses, up to float rounding (compiled vmap or fused against eager)
     torch.testing.assert_close(results["true"], results["false"], rtol=1e-4, atol=1e-5)
 
 

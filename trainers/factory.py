@@ -48,13 +48,32 @@ __all__ = [
 
 #: ``network.activation`` -> module class; extend with :func:`register_activation`
 ACTIVATIONS: dict[str, type[nn.Module]] = {"relu": nn.ReLU, "tanh": nn.Tanh, "elu": nn.ELU}
+#: parameter-free layers that act on each number alone, which ``loss.fused_critics`` may apply to all critics at
+#: once; :func:`register_activation` adds to it
+ELEMENTWISE: set[type[nn.Module]] = {
+    nn.ReLU,
+    nn.Tanh,
+    nn.ELU,
+    nn.GELU,
+    nn.SiLU,
+    nn.LeakyReLU,
+    nn.Sigmoid,
+    nn.Softplus,
+    nn.Mish,
+    nn.Identity,
+}
 
 
-def register_activation(name: str, module_class: type[nn.Module]) -> None:
-    """Make ``network.activation=<name>`` build ``module_class()`` between hidden layers (validation included)."""
+def register_activation(name: str, module_class: type[nn.Module], *, elementwise: bool = False) -> None:
+    """Make ``network.activation=<name>`` build ``module_class()`` between hidden layers (validation included).
+
+    ``elementwise=True`` says the module acts on each number alone, as ReLU does, so that ``loss.fused_critics``
+    may apply it to all critics at once; the fused critics refuse other activations (set the option false)."""
     if not (isinstance(module_class, type) and issubclass(module_class, nn.Module)):
         raise TypeError(f"module_class must be a torch.nn.Module subclass, got {module_class!r}")
     ACTIVATIONS[name] = module_class
+    if elementwise:
+        ELEMENTWISE.add(module_class)
 
 
 #: what one gradient step reports, in this order
@@ -141,7 +160,7 @@ def make_loss(
     owns ``num_qvalue_nets`` independent copies of ``critic``'s parameters plus their delayed targets.
     """
     target_entropy = cfg.loss.target_entropy
-    loss = SACLoss(
+    loss = _SACLoss(
         actor_network=actor,
         qvalue_network=critic,
         num_qvalue_nets=cfg.loss.num_qvalue_nets,
@@ -181,10 +200,17 @@ class _FusedCritics:
                 self.layers.append(("linear", path, None))
             elif isinstance(layer, nn.LayerNorm) and layer.elementwise_affine and layer.bias is not None:
                 self.layers.append(("norm", path, layer))
-            elif next(layer.parameters(), None) is None and next(layer.buffers(), None) is None:
-                self.layers.append(("elementwise", path, layer))  # activations: any shape, no state
+            elif isinstance(layer, tuple(ELEMENTWISE)):
+                self.layers.append(("elementwise", path, layer))  # the same on [Q, N, F] as on [N, F]
             else:
-                raise TypeError(f"cannot fuse critic layer {index}: {layer!r}")
+                raise TypeError(
+                    f"cannot fuse critic layer {index}: {layer!r} (fused: Linear, LayerNorm and the "
+                    f"elementwise activations of trainers.factory.ELEMENTWISE); set loss.fused_critics=false"
+                )
+        if not isinstance(getattr(critic.module, "out_features", 1), int):
+            raise TypeError(
+                "cannot fuse a critic whose MLP reshapes its output; set loss.fused_critics=false"
+            )
 
     def __call__(self, td: TensorDictBase, params: TensorDictBase) -> TensorDictBase:
         x = torch.cat([td.get(key) for key in self.in_keys], -1)  # [*B, in]
@@ -210,11 +236,28 @@ class _FusedCritics:
         return TensorDict({self.out_key: out}, batch_size=out.shape[:-1], device=out.device)
 
 
+class _SACLoss(SACLoss):
+    """TorchRL's SACLoss whose critics, once :func:`fuse_critics` fused them, stay fused: SACLoss rebuilds its
+    critic function whenever its vmap settings change (``set_vmap_randomness`` calls ``_make_vmap``)."""
+
+    def _make_vmap(self):
+        super()._make_vmap()
+        if self.__dict__.get("_fuse_critics", False):
+            self._vmap_qnetworkN0 = _FusedCritics(self.qvalue_network)
+
+
 def fuse_critics(loss: SACLoss) -> None:
-    """Make ``loss`` evaluate its critics with :class:`_FusedCritics` (``loss.fused_critics``): same values
-    and gradients, 1.1x faster gradient steps at Table A.1's 256 x 256 on one CPU thread (docs/training.md).
-    ``TypeError`` for a critic with layers it cannot read from stacked parameters (leave the option off)."""
-    loss._vmap_qnetworkN0 = _FusedCritics(loss.qvalue_network)
+    """Make ``loss`` (from :func:`make_loss`) evaluate its critics with :class:`_FusedCritics`
+    (``loss.fused_critics``): same values and gradients, a 1.1x faster gradient step at Table A.1's 256 x 256
+    on one CPU thread (benchmarks/README.md, profile_update.py). ``TypeError`` for a critic with layers it
+    cannot read from stacked parameters, or for a loss not built by :func:`make_loss`."""
+    if not isinstance(loss, _SACLoss):
+        raise TypeError(
+            f"fuse_critics needs the SACLoss that trainers.factory.make_loss builds, got {type(loss)}"
+        )
+    _FusedCritics(loss.qvalue_network)  # refuse an unknown critic before changing anything
+    loss.__dict__["_fuse_critics"] = True
+    loss._make_vmap()
 
 
 def _deactivate_vmap(cfg: DictConfig) -> bool:
