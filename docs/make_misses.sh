@@ -101,3 +101,14 @@ cp -r "$OUT"/angle_entropy/promp-*-seed* "$OUT/angle_e8_40k/"
 "$PY" -m trainers.train "resume=$OUT/angle_e8_40k" hydra/launcher=batched collector.total_frames=40000 \
   >"$OUT/angle_e8_40k.log" 2>&1 && "$PY" -m trainers.evaluate "sweep=$OUT/angle_e8_40k" &
 wait
+
+# session 8 on Sine ProMP-exp: the cloning term kept online (planner_data.bc_weight needs one process per run,
+# so three processes side by side)
+for seed in 0 1 2; do
+  "$PY" -m trainers.train experiment=table4_4_sine mp=promp phase=exp "seed=$seed" preset=quality \
+    loss.target_entropy=-8 planner_data.scenes=1000 planner_data.ratio=0.5 planner_data.bc_weight=1 \
+    collector.total_frames=15008 checkpoint.interval=5000 eval.interval=5000 logger.interval=1000 \
+    logger.progress_bar=false "hydra.run.dir=$OUT/bc_online/promp-exp-seed$seed" >"$OUT/bc_online_$seed.log" 2>&1 &
+done
+wait
+"$PY" -m trainers.evaluate "sweep=$OUT/bc_online"
