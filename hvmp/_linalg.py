@@ -22,7 +22,8 @@ LAPACK_MAX_BATCH = 64
 
 
 #: up to this many matrices, a CPU batch without autograd is factored by one LAPACK call where a whole solve is
-#: at stake (a Mahalanobis distance: 25 against 128 us for one 2 x 2 pair, 99 against 225 us for 256 pairs)
+#: at stake (a Mahalanobis distance of two 2 x 2 points: LAPACK's factor and solve 25 us against 128 us for the
+#: unrolled call, 99 against 225 us for 256 pairs; 1 thread)
 LAPACK_SOLVE_MAX_BATCH = 1024
 
 

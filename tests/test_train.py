@@ -422,7 +422,7 @@ def test_fused_critics_refuse_a_critic_layer_they_cannot_read():
             _FusedCritics(critic)
     cfg = compose_tiny()
     actor, critic = make_sac_agent(cfg, make_env(cfg, num_envs=2, seed=0), torch.device("cpu"))
-    with pytest.raises(TypeError, match="the SACLoss that trainers.factory.make_loss builds"):
+    with pytest.raises(TypeError, match=r"the SACLoss that trainers\.factory\.make_loss builds"):
         fuse_critics(SACLoss(actor, critic))
 
 
