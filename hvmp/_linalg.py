@@ -27,18 +27,19 @@ LAPACK_MAX_BATCH = 64
 LAPACK_SOLVE_MAX_BATCH = 1024
 
 
-def lapack_pays(x: torch.Tensor, n_matrices: int, *others: torch.Tensor) -> bool:
-    """Whether ``n_matrices`` small systems of ``x``'s device are cheaper through LAPACK (a CPU batch up to
-    :data:`LAPACK_SOLVE_MAX_BATCH` that needs no gradient: LAPACK's backward symmetrizes the gradient)."""
-    return x.device.type == "cpu" and n_matrices <= LAPACK_SOLVE_MAX_BATCH and not V.needs_grad(x, *others)
+def lapack_pays(
+    x: torch.Tensor, n_matrices: int, *others: torch.Tensor, limit: int = LAPACK_SOLVE_MAX_BATCH
+) -> bool:
+    """Whether ``n_matrices`` small systems of ``x``'s device go to LAPACK: a CPU batch of at most ``limit``
+    that needs no gradient (LAPACK's backward would symmetrize the gradient with respect to the matrix, the
+    unrolled code's reads its lower triangle, and a gradient must not depend on the batch size)."""
+    return x.device.type == "cpu" and n_matrices <= limit and not V.needs_grad(x, *others)
 
 
 def _small_cpu(x: torch.Tensor, batch_dims: int, *others: torch.Tensor) -> bool:
-    """A small CPU batch that needs no gradient: LAPACK's backward would symmetrize the gradient with respect
-    to ``s``, the unrolled code's reads its lower triangle, and a gradient must not depend on the batch size."""
-    if V.needs_grad(x, *others):
-        return False
-    return x.device.type == "cpu" and x.shape[x.dim() - batch_dims :].numel() <= LAPACK_MAX_BATCH
+    """:func:`lapack_pays` for a factorization alone, whose unrolled code is faster from
+    :data:`LAPACK_MAX_BATCH` matrices on."""
+    return lapack_pays(x, x.shape[x.dim() - batch_dims :].numel(), *others, limit=LAPACK_MAX_BATCH)
 
 
 def cholesky_bl(s: torch.Tensor) -> torch.Tensor:

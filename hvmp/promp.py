@@ -712,9 +712,8 @@ class ProMP:
         if isinstance(gain, FastGain):
             mean_w, chol = gain.solve(y_via, cov_via)
         else:
-            offset = y_via - self._decode(
-                gain.phi, wide.mean_w
-            )  # [*B', V, D]: y_via may broadcast over z_via
+            # [*B', V, D]: y_via may broadcast over z_via's batch
+            offset = y_via - self._decode(gain.phi, wide.mean_w)
             residual = offset.reshape(*offset.shape[:-2], n_via * d, 1)
             s = regularized(gain.s, cov_via, n_via, d)
             # LAPACK's backward would symmetrize the gradient in S (from cov_via, or a chained downdate), the
