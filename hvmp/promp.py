@@ -671,10 +671,10 @@ class ProMP:
         and LAPACK factors each ``S``: a quarter of the operations of the batch-last low-rank path
         (:class:`~hvmp._conditioning.FastGain`), which pays off only from about a thousand trajectories, and
         keeps the gradients of the unrolled factorization (independent of the batch size) where they matter."""
-        if z_via.device.type != "cpu" or z_via.shape[:-1].numel() > DENSE_MAX_BATCH:
-            return False
         factor = None if self._prior_factor is None else self._prior_factor[0]
-        return not needs_grad(z_via, self.mean_w, self.prior_cov_w, factor)
+        return _linalg.lapack_pays(
+            z_via, z_via.shape[:-1].numel(), self.mean_w, self.prior_cov_w, factor, limit=DENSE_MAX_BATCH
+        )
 
     def _sigma_by_basis(self) -> torch.Tensor:
         """The shared prior covariance rearranged to [K, D * DK] so that ``phi @ it`` is ``H Sigma_w``."""
