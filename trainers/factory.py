@@ -218,10 +218,8 @@ class _FusedCritics:
         h = x.reshape(1, -1, x.shape[-1])  # [1, N, in]: the first layer broadcasts the inputs over Q
         for kind, path, layer in self.layers:
             if kind == "linear":
-                weight, bias = (
-                    params.get((*path, "weight")),
-                    params.get((*path, "bias")),
-                )  # [Q, out, in], [Q, out]
+                # [Q, out, in], [Q, out]
+                weight, bias = params.get((*path, "weight")), params.get((*path, "bias"))
                 h = torch.baddbmm(bias.unsqueeze(-2), h.expand(weight.shape[0], *h.shape[-2:]), weight.mT)
             elif kind == "norm":
                 scale, shift = params.get((*path, "weight")), params.get((*path, "bias"))
@@ -242,8 +240,9 @@ class _SACLoss(SACLoss):
 
     def _make_vmap(self):
         super()._make_vmap()
-        if self.__dict__.get("_fuse_critics", False):
-            self._vmap_qnetworkN0 = _FusedCritics(self.qvalue_network)
+        fused = self.__dict__.get("_fused_critics")  # holds no parameters: it reads those it is given
+        if fused is not None:
+            self._vmap_qnetworkN0 = fused
 
 
 def fuse_critics(loss: SACLoss) -> None:
@@ -255,8 +254,7 @@ def fuse_critics(loss: SACLoss) -> None:
         raise TypeError(
             f"fuse_critics needs the SACLoss that trainers.factory.make_loss builds, got {type(loss)}"
         )
-    _FusedCritics(loss.qvalue_network)  # refuse an unknown critic before changing anything
-    loss.__dict__["_fuse_critics"] = True
+    loss.__dict__["_fused_critics"] = _FusedCritics(loss.qvalue_network)  # refuses an unknown critic first
     loss._make_vmap()
 
 
