@@ -26,6 +26,7 @@ import time
 
 import torch
 from hydra import compose, initialize_config_dir
+from omegaconf import OmegaConf
 from torch import nn
 
 from trainers import factory
@@ -135,15 +136,17 @@ def main() -> None:
     batch = data[: cfg.optim.batch_size].exclude("loc", "scale")
     # the configured step first (the profile below is of it), then SACLoss's own two ways with the critics
     critic_modes = {
-        "fused": {"fused_critics": True},
-        "loop": {"fused_critics": False, "deactivate_vmap": True},
-        "vmap": {"fused_critics": False, "deactivate_vmap": False},
+        "fused": {"loss.fused_critics": True},
+        "fused-bf16": {"loss.fused_critics": True, "network.matmul_dtype": "bfloat16"},
+        "loop": {"loss.fused_critics": False, "loss.deactivate_vmap": True},
+        "vmap": {"loss.fused_critics": False, "loss.deactivate_vmap": False},
     }
     configured_mode = (
         "fused" if cfg.loss.get("fused_critics", False) else ("loop" if cfg.loss.deactivate_vmap else "vmap")
     )
     labels = {
         "fused": "critics fused (loss.fused_critics=true)",
+        "fused-bf16": "critics fused, products in bfloat16 (network.matmul_dtype=bfloat16)",
         "loop": "critics in SACLoss's loop (fused_critics=false, deactivate_vmap=true)",
         "vmap": "critics under SACLoss's torch.vmap (fused_critics=false, deactivate_vmap=false)",
     }
@@ -152,7 +155,7 @@ def main() -> None:
     for mode in sorted(critic_modes, key=lambda m: m != configured_mode):
         cfg_m = cfg.copy()
         for key, value in critic_modes[mode].items():
-            cfg_m.loss[key] = value
+            OmegaConf.update(cfg_m, key, value, force_add=True)
         torch.manual_seed(0)
         actor, critic = factory.make_sac_agent(cfg_m, env, torch.device("cpu"))
         loss, target_updater = factory.make_loss(cfg_m, actor, critic)

@@ -30,6 +30,10 @@ network:
   activation: relu          # relu | tanh | elu
   critic_layer_norm: false  # LayerNorm after every hidden layer of the Q networks (RLPD); equal widths only
   scale_lb: 1.0e-4          # lower bound of the policy's std before tanh, keeps log-probabilities finite
+  # The dtype of the networks' matrix products on replay batches (torch.autocast; parameters, Adam and the loss
+  # arithmetic stay float32): float32 | bfloat16. bfloat16 pays on CPUs with native bfloat16
+  # (AVX512-BF16 or AMX) and on GPUs; elsewhere it is emulated and slower. See docs/training.md.
+  matmul_dtype: float32
 
 optim:
   lr: 3.0e-4       # Adam, for actor, critics and entropy coefficient (Table A.1)

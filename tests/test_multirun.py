@@ -20,12 +20,17 @@ def _zero_noise(shape, dtype, device):
     return torch.zeros(shape, dtype=dtype, device=device)
 
 
-def test_stacked_step_equals_each_runs_own_step(monkeypatch):
+@pytest.mark.parametrize(("matmul_dtype", "tol"), [("float32", 1e-5), ("bfloat16", 1e-2)])
+def test_stacked_step_equals_each_runs_own_step(monkeypatch, matmul_dtype, tol):
     """With the policy's sampling noise fixed (zero), K stacked steps give every run the parameters its own
-    single-run step gives (float32, atol 1e-5 after 3 steps), for runs of different cells and seeds."""
+    single-run step gives (float32: atol 1e-5 after 3 steps; bfloat16 products under the vmap: within 1e-2,
+    their rounding), for runs of different cells and seeds."""
     monkeypatch.setattr(torch.distributions.normal, "_standard_normal", _zero_noise)
     monkeypatch.setattr(trainers.multirun, "_standard_normal", _zero_noise)
-    cells = [compose_tiny(seed=0), compose_tiny(seed=1, mp="promp", phase="linear")]
+    # the tiny batches (16 rows) below AutocastMLP's float32 floor would not exercise the bfloat16 products
+    monkeypatch.setitem(factory.AutocastMLP.__init__.__kwdefaults__, "min_rows", 1)
+    dtype = {"network.matmul_dtype": matmul_dtype}
+    cells = [compose_tiny(seed=0, **dtype), compose_tiny(seed=1, mp="promp", phase="linear", **dtype)]
     losses, actors, singles, batches = [], [], [], []
     for k, cfg in enumerate(cells):
         env = factory.make_env(cfg, num_envs=4, seed=k)
@@ -49,17 +54,21 @@ def test_stacked_step_equals_each_runs_own_step(monkeypatch):
         stats = stacked.update(torch.stack(batches))
         for k, (_single, update) in enumerate(singles):
             expected = update(batches[k])
-            torch.testing.assert_close(stats[k], expected, atol=1e-5, rtol=1e-5)
+            torch.testing.assert_close(stats[k], expected, atol=tol, rtol=tol)
     for k, (single, _) in enumerate(singles):
         mine, theirs = losses[k].state_dict(), single.state_dict()
         assert mine.keys() == theirs.keys()
         for key in theirs:
-            torch.testing.assert_close(mine[key], theirs[key], atol=1e-5, rtol=1e-5, msg=key)
+            torch.testing.assert_close(mine[key], theirs[key], atol=tol, rtol=tol, msg=key)
         # the actor the run's collector acts with reads the stacked parameters, and saves them
         actor_state = actors[k].state_dict()
         assert actor_state.keys() == single.actor_network_params.flatten_keys().keys()
         for name, value in actor_state.items():
-            torch.testing.assert_close(value, single.actor_network_params.flatten_keys()[name])
+            torch.testing.assert_close(
+                value,
+                single.actor_network_params.flatten_keys()[name],
+                **({} if matmul_dtype == "float32" else {"atol": tol, "rtol": tol}),
+            )
 
 
 def test_runs_in_one_process_write_single_runs(tmp_path: Path):

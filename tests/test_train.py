@@ -408,6 +408,42 @@ def test_fused_critics_give_sacloss_the_same_losses_and_gradients(layer_norm):
         torch.testing.assert_close(grad, grads[False][name], rtol=1e-4, atol=1e-6, msg=name)
 
 
+@pytest.mark.parametrize("fused", [False, True], ids=["sacloss_critics", "fused_critics"])
+def test_bfloat16_products_keep_float32_parameters_and_the_float32_step_within_bfloat16_rounding(fused):
+    """network.matmul_dtype=bfloat16 runs the networks' products on replay batches in bfloat16 (autocast):
+    the parameters and their names stay those of float32 (checkpoints move between the two), the losses and
+    gradients stay within bfloat16's rounding (8 bits of mantissa) of the float32 step, and a collector's
+    forward of one observation is float32 exactly."""
+    from trainers.factory import AutocastMLP, make_env, make_loss, make_sac_agent
+
+    values, grads, params, actors = {}, {}, {}, {}
+    for dtype in ("float32", "bfloat16"):
+        cfg = compose_tiny(**{"loss.fused_critics": str(fused).lower(), "network.matmul_dtype": dtype})
+        env = make_env(cfg, num_envs=16, seed=0)
+        torch.manual_seed(0)
+        actor, critic = make_sac_agent(cfg, env, torch.device("cpu"))
+        assert isinstance(critic.module, AutocastMLP) == (dtype == "bfloat16")
+        loss, _ = make_loss(cfg, actor, critic)
+        params[dtype] = {name: p.dtype for name, p in loss.state_dict().items()}
+        torch.manual_seed(1)
+        batch = env.rollout(4, break_when_any_done=False).reshape(-1).exclude("loc", "scale")  # 64 rows
+        torch.manual_seed(2)
+        out = loss(batch)
+        (out["loss_actor"] + out["loss_qvalue"] + out["loss_alpha"]).backward()
+        values[dtype] = torch.stack([out[key].detach() for key in ("loss_actor", "loss_qvalue")])
+        grads[dtype] = torch.cat([p.grad.flatten() for p in loss.parameters() if p.grad is not None])
+        actors[dtype] = actor.module[0].module[0]  # the MLP: observation -> (loc, pre-softplus scale)
+    assert params["bfloat16"] == params["float32"] and set(params["float32"].values()) == {torch.float32}
+    assert not torch.equal(values["bfloat16"], values["float32"])  # the products did run in bfloat16
+    torch.testing.assert_close(values["bfloat16"], values["float32"], rtol=3e-2, atol=1e-3)
+    cosine = torch.nn.functional.cosine_similarity(grads["bfloat16"], grads["float32"], dim=0)
+    assert cosine > 0.999, cosine
+    one = torch.randn(1, actors["float32"].in_features)
+    assert torch.equal(actors["bfloat16"](one), actors["float32"](one))
+    many = torch.randn(64, one.shape[-1])
+    assert actors["bfloat16"](many).dtype == torch.float32
+
+
 def test_fused_critics_refuse_a_critic_layer_they_cannot_read():
     from torchrl.modules import ValueOperator
     from torchrl.objectives import SACLoss

@@ -157,7 +157,8 @@ def validate_config(cfg: DictConfig) -> None:
         isinstance(n, bool) or not isinstance(n, int) or n < 1 for n in cfg.network.hidden_sizes
     ):
         _fail("network.hidden_sizes", list(cfg.network.hidden_sizes), "a non-empty list of positive integers")
-    from trainers.factory import ACTIVATIONS  # the registry (register_activation), not a copy of its names
+    # the registries (register_activation), not copies of their names
+    from trainers.factory import ACTIVATIONS, MATMUL_DTYPES
 
     _check_choice(cfg, "network.activation", tuple(ACTIVATIONS))
     if (
@@ -169,6 +170,8 @@ def validate_config(cfg: DictConfig) -> None:
         )
     if not cfg.network.scale_lb > 0:
         _fail("network.scale_lb", cfg.network.scale_lb, "> 0")
+    if "matmul_dtype" in cfg.network:
+        _check_choice(cfg, "network.matmul_dtype", tuple(MATMUL_DTYPES))
 
     if not cfg.optim.lr > 0:
         _fail("optim.lr", cfg.optim.lr, "> 0")

@@ -94,12 +94,46 @@ def make_env(cfg: DictConfig, *, num_envs: int, seed: int) -> EnvBase:
     )
 
 
+#: ``network.matmul_dtype`` -> the dtype the networks' matrix products run in
+MATMUL_DTYPES: dict[str, torch.dtype] = {
+    "float32": torch.float32,
+    "bfloat16": torch.bfloat16,  # float16 is left out: its gradients would need loss scaling
+}
+
+
+class AutocastMLP(MLP):
+    """TorchRL's MLP whose matrix products run in ``matmul_dtype`` (``torch.autocast``) on batches of at least
+    ``min_rows`` rows; parameters, gradients' master copies and the output stay float32.
+
+    On CPUs with native bfloat16 (AVX512-BF16, AMX) a 256 x 256 product runs ~3.5x faster in bfloat16 than in
+    float32 (benchmarks/README.md), so the replay batches of a gradient step gain; a collector's forward of one
+    observation is too small to pay for the casts and stays float32 (``min_rows``). The loss arithmetic after the
+    networks (tanh-Gaussian log-probabilities, TD targets) is float32 in either case: the output is cast back.
+    Same parameter names as :class:`torchrl.modules.MLP`, so checkpoints move between the two.
+    """
+
+    def __init__(self, *args, matmul_dtype: torch.dtype, min_rows: int = 32, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.matmul_dtype, self.min_rows = matmul_dtype, min_rows
+
+    def forward(self, *inputs: torch.Tensor) -> torch.Tensor:
+        x = inputs[0]
+        if x.numel() < self.min_rows * x.shape[-1]:
+            return super().forward(*inputs)
+        with torch.autocast(x.device.type, dtype=self.matmul_dtype):
+            y = super().forward(*inputs)
+        return y.to(x.dtype)
+
+
 def _mlp(
     cfg: DictConfig, in_features: int, out_features: int, device: torch.device, *, critic: bool = False
 ) -> MLP:
     # LayerNorm in the critic keeps Q bounded under many gradient steps per transition (RLPD)
     layer_norm = critic and OmegaConf.select(cfg, "network.critic_layer_norm", default=False)
-    return MLP(
+    matmul_dtype = MATMUL_DTYPES[OmegaConf.select(cfg, "network.matmul_dtype", default="float32")]
+    extra = {} if matmul_dtype == torch.float32 else {"matmul_dtype": matmul_dtype}
+    return (AutocastMLP if extra else MLP)(
+        **extra,
         in_features=in_features,
         out_features=out_features,
         num_cells=list(cfg.network.hidden_sizes),
@@ -193,6 +227,9 @@ class _FusedCritics:
 
     def __init__(self, critic: ValueOperator):
         self.in_keys, self.out_key = list(critic.in_keys), critic.out_keys[0]
+        # an AutocastMLP critic's products in its dtype, as its own forward would run them
+        self.matmul_dtype = getattr(critic.module, "matmul_dtype", torch.float32)
+        self.min_rows = getattr(critic.module, "min_rows", 0)
         self.layers: list[tuple[str, tuple[str, ...], object]] = []
         for index, layer in enumerate(critic.module):
             path = ("module", str(index))
@@ -216,6 +253,13 @@ class _FusedCritics:
         x = torch.cat([td.get(key) for key in self.in_keys], -1)  # [*B, in]
         batch = x.shape[:-1]
         h = x.reshape(1, -1, x.shape[-1])  # [1, N, in]: the first layer broadcasts the inputs over Q
+        autocast = self.matmul_dtype != torch.float32 and h.shape[1] >= self.min_rows
+        with torch.autocast(x.device.type, dtype=self.matmul_dtype, enabled=autocast):
+            h = self._layers(h, params)
+        out = h.to(x.dtype).reshape(h.shape[0], *batch, h.shape[-1])  # [Q, *B, 1]
+        return TensorDict({self.out_key: out}, batch_size=out.shape[:-1], device=out.device)
+
+    def _layers(self, h: torch.Tensor, params: TensorDictBase) -> torch.Tensor:
         for kind, path, layer in self.layers:
             if kind == "linear":
                 # [Q, out, in], [Q, out]
@@ -230,8 +274,7 @@ class _FusedCritics:
                 )
             else:
                 h = layer(h)
-        out = h.reshape(h.shape[0], *batch, h.shape[-1])  # [Q, *B, 1]
-        return TensorDict({self.out_key: out}, batch_size=out.shape[:-1], device=out.device)
+        return h
 
 
 class _SACLoss(SACLoss):
