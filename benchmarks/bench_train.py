@@ -50,6 +50,7 @@ import envs
 from trainers.config import CONFIG_DIR, resolve_device, validate_config
 from trainers.episodes import run_episodes
 from trainers.factory import (
+    SAC_KEYS,
     make_collector,
     make_env,
     make_loss,
@@ -58,6 +59,7 @@ from trainers.factory import (
     make_sac_agent,
     make_update,
 )
+from trainers.train import distribution_checks
 
 TASK = {"dataset": "angle", "mp": "vmp", "phase": "relu"}
 EVAL_EPISODES = 100
@@ -164,15 +166,18 @@ def run_ours(args, eval_env, seed: int) -> Curve:
         curve, evaluator(eval_env, actor, args.eval_seed), args.eval_every, args.budgets, args.eval_steps
     )
     frames = updates = 0
-    for batch in collector:
-        frames += batch.numel()
-        buffer.extend(batch.reshape(-1))
-        due = math.floor(max(frames - cfg.collector.init_random_frames, 0) * cfg.optim.utd_ratio) - updates
-        for _ in range(due):
-            update(buffer.sample().to(device))
-        updates += due
-        if not schedule.tick(frames):
-            break
+    with distribution_checks(False):  # as trainers.train's loop runs
+        for batch in collector:
+            frames += batch.numel()
+            buffer.extend(batch.reshape(-1).select(*SAC_KEYS))
+            due = (
+                math.floor(max(frames - cfg.collector.init_random_frames, 0) * cfg.optim.utd_ratio) - updates
+            )
+            for _ in range(due):
+                update(buffer.sample().to(device))
+            updates += due
+            if not schedule.tick(frames):
+                break
     collector.shutdown()
     return curve
 

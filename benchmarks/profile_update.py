@@ -11,8 +11,9 @@ functional parameter swaps) adds on this machine.
     .venv/bin/python benchmarks/profile_update.py --preset quality  # 128 x 128, LayerNorm critics
     .venv/bin/python benchmarks/profile_update.py --quick
 
-Timing: median over ``--repeats`` blocks of ``--steps`` steps each, the two variants interleaved block by
-block, so that a shared machine's load falls on both alike.
+Timing: median over ``--repeats`` blocks of ``--steps`` steps each, the variants interleaved block by block,
+so that a shared machine's load falls on all alike. torch.distributions' argument checks are off, as in the
+training loop (``trainers.train.distribution_checks``).
 """
 
 from __future__ import annotations
@@ -30,6 +31,7 @@ from omegaconf import OmegaConf
 from torch import nn
 
 from trainers import factory
+from trainers.train import distribution_checks
 
 CONFIG_DIR = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "configs")
 
@@ -62,7 +64,8 @@ def torchrl_phases(cfg, loss, optimizer, target_updater):
 class PlainSAC:
     """SAC's update in plain torch on copies of the factory's networks (same shapes, same Adam settings)."""
 
-    def __init__(self, cfg, actor, critic, target_entropy: float):
+    def __init__(self, cfg, actor, critic, target_entropy: float, matmul_dtype: torch.dtype = torch.float32):
+        self.matmul_dtype = matmul_dtype
         self.policy = copy.deepcopy(actor.module[0].module)  # obs -> (loc, scale) backbone
         self.q = nn.ModuleList([copy.deepcopy(critic.module) for _ in range(cfg.loss.num_qvalue_nets)])
         self.q_target = copy.deepcopy(self.q).requires_grad_(False)
@@ -73,8 +76,16 @@ class PlainSAC:
         self.optimizers = [torch.optim.Adam(group, lr=cfg.optim.lr, fused=True) for group in groups]
         self.online, self.target = list(self.q.parameters()), list(self.q_target.parameters())
 
+    def _net(self, net, x):
+        """``net(x)`` with its products in ``matmul_dtype``, as trainers.factory.AutocastMLP runs them."""
+        if self.matmul_dtype == torch.float32:
+            return net(x)
+        with torch.autocast(x.device.type, dtype=self.matmul_dtype):
+            return net(x).float()
+
     def _act(self, obs):
-        loc, scale = self.policy(obs)
+        loc, scale = self._net(self.policy[0], obs).chunk(2, -1)
+        scale = self.policy[1].scale_mapping(scale).clamp_min(self.policy[1].scale_lb)
         u = loc + scale * torch.randn_like(loc)
         action = torch.tanh(u)
         log_prob = torch.distributions.Normal(loc, scale).log_prob(u) - torch.log1p(-action.square() + 1e-6)
@@ -82,7 +93,7 @@ class PlainSAC:
 
     def _qs(self, nets, obs, action):
         x = torch.cat([obs, action], -1)
-        return torch.stack([net(x) for net in nets])
+        return torch.stack([self._net(net, x) for net in nets])
 
     def step(self, batch, clock: dict[str, float]):
         t0 = time.perf_counter()
@@ -164,6 +175,9 @@ def main() -> None:
         name = f"TorchRL SACLoss, {labels[mode]}" + (" (trainers.factory)" if mode == configured_mode else "")
         variants[name] = torchrl_phases(cfg_m, loss, factory.make_optimizer(cfg_m, loss), target_updater)
     variants["plain torch, same networks"] = PlainSAC(cfg, first_actor, first_critic, target_entropy).step
+    variants["plain torch, products in bfloat16"] = PlainSAC(
+        cfg, first_actor, first_critic, target_entropy, torch.bfloat16
+    ).step
     blocks = {name: [] for name in variants}
     phases = {name: [] for name in variants}
     for step in variants.values():  # warm-up
@@ -209,4 +223,5 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    with distribution_checks(False):  # as trainers.train's loop runs, for every variant alike
+        main()

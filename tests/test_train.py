@@ -234,6 +234,40 @@ def test_same_seed_gives_the_same_first_losses_and_another_seed_does_not(tmp_pat
     assert first_losses(tmp_path / "a")[-1] == 0.0  # no planner data, no behaviour cloning
 
 
+def test_a_run_whose_losses_go_nan_stops_naming_them_and_its_last_checkpoint(tmp_path, monkeypatch):
+    """The loop turns torch.distributions' per-call argument checks off (they cost ~10 % of a step); a NaN
+    they would have caught must still stop the run, at the next logged row, with an error that names the
+    loss and the checkpoint to continue from; the checks are back on after training."""
+    import trainers.train as train_module
+
+    made = train_module.make_update
+    checks_during_training = []
+
+    def nan_after_40_frames(cfg, loss, *args, **kwargs):
+        update = made(cfg, loss, *args, **kwargs)
+        calls = []
+
+        def poisoned(batch):
+            checks_during_training.append(torch.distributions.Distribution._validate_args)
+            calls.append(1)
+            out = update(batch)
+            return out.index_fill(0, torch.tensor([1]), float("nan")) if len(calls) > 20 else out
+
+        return poisoned
+
+    monkeypatch.setattr(train_module, "make_update", nan_after_40_frames)
+    before = torch.distributions.Distribution._validate_args
+    quick = {"collector.total_frames": 80, "eval.interval": 0, "eval.test_at_end": "false"}
+    with pytest.raises(
+        FloatingPointError,
+        match=r"loss_qvalue not finite .* up to env step 60; the last checkpoint is at step 40",
+    ):
+        train(compose_tiny(**quick), tmp_path / "run")
+    assert checks_during_training and not any(checks_during_training)
+    assert torch.distributions.Distribution._validate_args == before
+    assert ckpt.load_checkpoint(tmp_path / "run" / ckpt.CHECKPOINT)["frames"] == 40  # no NaN state saved
+
+
 def test_memmap_replay_buffer_is_checkpointed_and_resumed(tmp_path):
     memmap = {"replay_buffer.storage": "memmap", "eval.interval": 0, "eval.test_at_end": "false"}
     run = tmp_path / "run"

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import os
 import random
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -108,10 +109,13 @@ def state_of_buffer(buffer: TensorDictReplayBuffer) -> dict:
     return {"size": size, "data": data, "writer": buffer.writer.state_dict()}
 
 
-def load_buffer(buffer: TensorDictReplayBuffer, state: dict) -> None:
-    """Refill an empty ``buffer`` with what :func:`state_of_buffer` saved; the same slots, the same cursor."""
+def load_buffer(buffer: TensorDictReplayBuffer, state: dict, keys: Sequence | None = None) -> None:
+    """Refill an empty ``buffer`` with what :func:`state_of_buffer` saved; the same slots, the same cursor.
+
+    ``keys`` keeps only those entries (a checkpoint written when the buffer stored more of each transition)."""
     if state["size"]:
-        buffer.extend(TensorDict(state["data"], batch_size=[state["size"]]))
+        data = TensorDict(state["data"], batch_size=[state["size"]])
+        buffer.extend(data if keys is None else data.select(*keys))
     buffer.writer.load_state_dict(state["writer"])
 
 

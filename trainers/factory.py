@@ -29,6 +29,7 @@ import envs
 
 __all__ = [
     "LOSS_KEYS",
+    "SAC_KEYS",
     "batch_split",
     "compile_enabled",
     "fuse_critics",
@@ -76,6 +77,19 @@ def register_activation(name: str, module_class: type[nn.Module], *, elementwise
         ELEMENTWISE.add(module_class)
 
 
+#: what SACLoss (and the optional semi-MDP discount) reads of a transition: all the replay buffers store. The
+#: environment's step carries ~30 entries (reward terms, path statistics, flags) that the episode accounting
+#: reads before storage; storing only these makes each transition ~2x smaller and its write and read cheaper
+SAC_KEYS = (
+    "observation",
+    "action",
+    ("next", "observation"),
+    ("next", "reward"),
+    ("next", "done"),
+    ("next", "terminated"),
+    ("next", "dt"),
+)
+
 #: what one gradient step reports, in this order
 LOSS_KEYS = ("loss_actor", "loss_qvalue", "loss_alpha", "alpha", "entropy", "loss_bc")
 
@@ -103,16 +117,18 @@ MATMUL_DTYPES: dict[str, torch.dtype] = {
 
 class AutocastMLP(MLP):
     """TorchRL's MLP whose matrix products run in ``matmul_dtype`` (``torch.autocast``) on batches of at least
-    ``min_rows`` rows; parameters, gradients' master copies and the output stay float32.
+    ``min_rows`` rows; parameters, their gradients and the output stay float32.
 
     On CPUs with native bfloat16 (AVX512-BF16, AMX) a 256 x 256 product runs ~3.5x faster in bfloat16 than in
-    float32 (benchmarks/README.md), so the replay batches of a gradient step gain; a collector's forward of one
-    observation is too small to pay for the casts and stays float32 (``min_rows``). The loss arithmetic after the
-    networks (tanh-Gaussian log-probabilities, TD targets) is float32 in either case: the output is cast back.
-    Same parameter names as :class:`torchrl.modules.MLP`, so checkpoints move between the two.
+    float32 (benchmarks/README.md), so the replay batches of a gradient step gain. Below ``min_rows`` rows (a
+    collector's forward of a few observations) casting the weights costs more than the products save: measured
+    on the 2-core CI machine for a 256 x 256 MLP, forward and backward break even near 64 rows, the forward
+    alone near 100; those stay float32. The loss arithmetic after the networks (tanh-Gaussian log-probabilities,
+    TD targets) is float32 in either case: the output is cast back. Same parameter names as
+    :class:`torchrl.modules.MLP`, so checkpoints move between the two.
     """
 
-    def __init__(self, *args, matmul_dtype: torch.dtype, min_rows: int = 32, **kwargs):
+    def __init__(self, *args, matmul_dtype: torch.dtype, min_rows: int = 64, **kwargs):
         super().__init__(*args, **kwargs)
         self.matmul_dtype, self.min_rows = matmul_dtype, min_rows
 
@@ -427,6 +443,9 @@ def make_collector(
         storing_device=device,
         # the policy reads the observation only; nothing to append to the env
         auto_register_policy_transforms=False,
+        # trajectory ids cost a copy and an update of the carrier per step, and nothing here reads them (the
+        # episode accounting uses the done flags)
+        track_traj_ids=False,
     )
 
 

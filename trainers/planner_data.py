@@ -21,21 +21,10 @@ from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
-from trainers.factory import batch_split, make_env, make_update
+from trainers.factory import SAC_KEYS, batch_split, make_env, make_update
 from trainers.plan import PlannerConfig, PlannerPolicy, cache_path, save_atomically
 
 __all__ = ["SAC_KEYS", "make_batch_sampler", "planner_transitions", "pretrain", "run_transitions"]
-
-#: what SACLoss (and the optional semi-MDP discount) reads of a transition; both buffers are sampled as these
-SAC_KEYS = (
-    "observation",
-    "action",
-    ("next", "observation"),
-    ("next", "reward"),
-    ("next", "done"),
-    ("next", "terminated"),
-    ("next", "dt"),
-)
 
 
 @torch.no_grad()

@@ -17,6 +17,7 @@ The loop is TorchRL's SAC reference loop: collect a batch, add it to the replay 
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import math
 import random
@@ -47,6 +48,7 @@ from trainers.episodes import EpisodeTracker, episode_metrics, run_episodes
 from trainers.evaluate import TEST_MD, run_test_protocol
 from trainers.factory import (
     LOSS_KEYS,
+    SAC_KEYS,
     batch_split,
     logger_state,
     make_collector,
@@ -61,7 +63,7 @@ from trainers.factory import (
 from trainers.multirun import StackedSAC, check_batchable
 from trainers.planner_data import make_batch_sampler, pretrain, run_transitions
 
-__all__ = ["cli", "main", "quote_paths", "train", "train_many"]
+__all__ = ["cli", "distribution_checks", "main", "quote_paths", "train", "train_many"]
 
 #: Table A.1's number of training steps
 THESIS_STEPS = 500_000
@@ -139,7 +141,7 @@ class _Run:
                     f"{self.checkpoint_path}: does not match this run's config ({err})"
                 ) from err
             if "replay_buffer" in state:
-                ckpt.load_buffer(self.replay_buffer, state["replay_buffer"])
+                ckpt.load_buffer(self.replay_buffer, state["replay_buffer"], keys=SAC_KEYS)
             self.frames, self.updates = state["frames"], state["updates"]
             self.wall_clock_before = state.get("wall_clock_s", 0.0)
             # a run continued to a larger budget is tested again at its new end: test.csv must describe
@@ -226,8 +228,7 @@ class _Run:
         before, self.frames = self.frames, self.frames + batch.numel()
         for t in range(batch.shape[-1]):
             self.tracker.accumulate(batch[..., t])
-        # the policy's loc/scale are recomputed by the loss; storing them would only cost memory
-        self.replay_buffer.extend(batch.reshape(-1).exclude("loc", "scale"))
+        self.replay_buffer.extend(batch.reshape(-1).select(*SAC_KEYS))
         return before, self.frames
 
     def updates_due(self) -> int:
@@ -248,6 +249,7 @@ class _Run:
             row = self.window.row(self.tracker)
             row["train/wall_clock_s"] = self.wall_clock()
             self.log(row)
+            self.refuse_non_finite(row, frames)
             self.last_success = row.get("train/success_rate", self.last_success)
         if self.eval_env is not None and (_crossed(before, frames, cfg.eval.interval) or frames == total):
             self.log(_evaluate(cfg, self.eval_env, self.actor))
@@ -261,6 +263,22 @@ class _Run:
             self.save()
         if row_due:  # the next row's rates start after this row's evaluation and checkpoint
             self.window = _Window()
+
+    def refuse_non_finite(self, row: dict[str, float], frames: int) -> None:
+        """Stop a run whose losses went NaN or infinite: every later step would only spread it.
+
+        The check reads the row's window means, which are on the host anyway, so it costs no sync; it replaces
+        torch.distributions' argument checks, which the loop turns off (see :func:`train_many`)."""
+        bad = [key for key in LOSS_KEYS if not math.isfinite(row.get(f"train/{key}", 0.0))]
+        if bad:
+            last = (
+                ckpt.load_checkpoint(self.checkpoint_path)["frames"] if self.checkpoint_path.exists() else 0
+            )
+            raise FloatingPointError(
+                f"{self.run_dir}: {', '.join(bad)} not finite in the gradient steps up to env step {frames}; "
+                f"the last checkpoint is at step {last}: continue from it with resume={self.run_dir} and a "
+                f"change that steadies the step (e.g. a lower optim.lr), or start anew"
+            )
 
     def close(self) -> None:
         self.collector.shutdown()
@@ -304,6 +322,28 @@ def train_many(jobs: list[tuple[DictConfig, Path]]) -> list[dict[str, torch.Tens
     cfgs = [cfg for cfg, _ in jobs]
     for cfg in cfgs:  # the Python API checks what the command line checks, before anything is built
         validate_config(cfg)
+    with distribution_checks(False):
+        return _train_many(jobs, cfgs)
+
+
+@contextlib.contextmanager
+def distribution_checks(enabled: bool):
+    """torch.distributions' argument validation on or off inside the block (a process-wide default).
+
+    The loop builds three tanh-Gaussians per step (one per collected step, two per gradient step) and each
+    checks its location and scale on the host: at Table A.1's settings that is ~1.2 ms of a ~10 ms bfloat16
+    gradient step and ~0.5 ms of the collector's step (benchmarks/README.md). A NaN those checks would have
+    caught surfaces in the logged losses instead, which :meth:`_Run.refuse_non_finite` turns into an error.
+    """
+    previous = torch.distributions.Distribution._validate_args
+    torch.distributions.Distribution.set_default_validate_args(enabled)
+    try:
+        yield
+    finally:
+        torch.distributions.Distribution.set_default_validate_args(previous)
+
+
+def _train_many(jobs: list[tuple[DictConfig, Path]], cfgs: list[DictConfig]) -> list:
     if len(jobs) > 1:
         check_batchable(cfgs)
         # compile.enabled=auto is off with several runs (the stacked step is not compiled): saying so in each
