@@ -167,11 +167,15 @@ def _assert_trained_on_cuda(run_dir):
     assert all(torch.isfinite(value).all() for value in state["actor"].values())
 
 
-def test_training_a_run_on_cuda(tmp_path):
-    """A few hundred steps with environment, replay buffer and update on the GPU, then the test protocol."""
+@pytest.mark.parametrize("matmul_dtype", ["float32", "bfloat16"])
+def test_training_a_run_on_cuda(tmp_path, matmul_dtype):
+    """A few hundred steps with environment, replay buffer and update on the GPU, then the test protocol; with
+    the networks' products in float32 and under bfloat16 autocast (network.matmul_dtype)."""
     from trainers.train import train
 
     (cfg,) = _tiny_gpu_cells(("vmp", "relu"))
+    cfg.network.matmul_dtype = matmul_dtype
+    cfg.optim.batch_size = 64  # at AutocastMLP's bfloat16 floor (min_rows), so the products do run in it
     assert train(cfg, tmp_path / "run") is not None
     _assert_trained_on_cuda(tmp_path / "run")
 

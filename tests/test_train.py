@@ -235,7 +235,7 @@ def test_same_seed_gives_the_same_first_losses_and_another_seed_does_not(tmp_pat
 
 
 def test_a_run_whose_losses_go_nan_stops_naming_them_and_its_last_checkpoint(tmp_path, monkeypatch):
-    """The loop turns torch.distributions' per-call argument checks off (they cost ~10 % of a step); a NaN
+    """The loop turns torch.distributions' per-call argument checks off (host work, a sync on GPUs); a NaN
     they would have caught must still stop the run, at the next logged row, with an error that names the
     loss and the checkpoint to continue from; the checks are back on after training."""
     import trainers.train as train_module

@@ -331,9 +331,10 @@ def distribution_checks(enabled: bool):
     """torch.distributions' argument validation on or off inside the block (a process-wide default).
 
     The loop builds three tanh-Gaussians per step (one per collected step, two per gradient step) and each
-    checks its location and scale on the host: at Table A.1's settings that is ~1.2 ms of a ~10 ms bfloat16
-    gradient step and ~0.5 ms of the collector's step (benchmarks/README.md). A NaN those checks would have
-    caught surfaces in the logged losses instead, which :meth:`_Run.refuse_non_finite` turns into an error.
+    checks its location and scale: ~35 us each on the CPU (a 256 x 4 TanhNormal with its sample and
+    log-probability, 253-263 against 219-222 us), and on a GPU each check reads its result back to the host,
+    a sync that stalls the stream. A NaN those checks would have caught surfaces in the logged losses instead,
+    which :meth:`_Run.refuse_non_finite` turns into an error.
     """
     previous = torch.distributions.Distribution._validate_args
     torch.distributions.Distribution.set_default_validate_args(enabled)
