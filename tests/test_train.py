@@ -478,6 +478,24 @@ def test_bfloat16_products_keep_float32_parameters_and_the_float32_step_within_b
     assert actors["bfloat16"](many).dtype == torch.float32
 
 
+@pytest.mark.parametrize("native", [False, True])
+def test_auto_matmul_dtype_is_bfloat16_only_where_the_device_multiplies_it_natively(monkeypatch, native):
+    from torchrl.modules import MLP
+
+    from trainers import factory
+
+    probe = factory.native_bfloat16
+    assert isinstance(probe("cpu"), bool) and probe("meta") is False  # answers here, and no for the unknown
+    monkeypatch.setattr(factory, "native_bfloat16", lambda device: native)
+    cfg = compose_tiny(**{"network.matmul_dtype": "auto"})
+    assert factory.matmul_dtype(cfg, torch.device("cpu")) == (torch.bfloat16 if native else torch.float32)
+    actor, critic = factory.make_sac_agent(
+        cfg, factory.make_env(cfg, num_envs=2, seed=0), torch.device("cpu")
+    )
+    assert type(critic.module) is (factory.AutocastMLP if native else MLP)
+    assert type(actor.module[0].module[0]) is type(critic.module)
+
+
 def test_fused_critics_refuse_a_critic_layer_they_cannot_read():
     from torchrl.modules import ValueOperator
     from torchrl.objectives import SACLoss

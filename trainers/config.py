@@ -171,7 +171,7 @@ def validate_config(cfg: DictConfig) -> None:
     if not cfg.network.scale_lb > 0:
         _fail("network.scale_lb", cfg.network.scale_lb, "> 0")
     if "matmul_dtype" in cfg.network:
-        _check_choice(cfg, "network.matmul_dtype", tuple(MATMUL_DTYPES))
+        _check_choice(cfg, "network.matmul_dtype", (*MATMUL_DTYPES, "auto"))
 
     if not cfg.optim.lr > 0:
         _fail("optim.lr", cfg.optim.lr, "> 0")

@@ -44,6 +44,8 @@ __all__ = [
     "make_replay_buffer",
     "make_sac_agent",
     "make_update",
+    "matmul_dtype",
+    "native_bfloat16",
     "register_activation",
 ]
 
@@ -108,11 +110,34 @@ def make_env(cfg: DictConfig, *, num_envs: int, seed: int) -> EnvBase:
     )
 
 
-#: ``network.matmul_dtype`` -> the dtype the networks' matrix products run in
+#: ``network.matmul_dtype`` -> the dtype the networks' matrix products run in (and ``auto``: see
+#: :func:`matmul_dtype`)
 MATMUL_DTYPES: dict[str, torch.dtype] = {
     "float32": torch.float32,
     "bfloat16": torch.bfloat16,  # float16 is left out: its gradients would need loss scaling
 }
+
+
+def native_bfloat16(device: torch.device) -> bool:
+    """Whether ``device`` multiplies bfloat16 in hardware: CUDA GPUs of compute capability 8.0 and newer (and
+    ROCm), CPUs with AVX512-BF16 or AMX. Elsewhere torch emulates it, slower than float32."""
+    device = torch.device(device)
+    if device.type == "cuda":
+        return torch.cuda.is_bf16_supported(including_emulation=False)
+    if device.type == "cpu":
+        # torch.cpu's feature probes are private; a torch without them counts as no native bfloat16
+        probes = ("_is_avx512_bf16_supported", "_is_amx_tile_supported")
+        return any(getattr(torch.cpu, probe, lambda: False)() for probe in probes)
+    return False
+
+
+def matmul_dtype(cfg: DictConfig, device: torch.device) -> torch.dtype:
+    """``network.matmul_dtype`` for networks on ``device``; ``auto`` is bfloat16 where the device multiplies
+    it natively (:func:`native_bfloat16`), else float32."""
+    name = OmegaConf.select(cfg, "network.matmul_dtype", default="float32")
+    if name == "auto":
+        return torch.bfloat16 if native_bfloat16(device) else torch.float32
+    return MATMUL_DTYPES[name]
 
 
 class AutocastMLP(MLP):
@@ -146,8 +171,8 @@ def _mlp(
 ) -> MLP:
     # LayerNorm in the critic keeps Q bounded under many gradient steps per transition (RLPD)
     layer_norm = critic and OmegaConf.select(cfg, "network.critic_layer_norm", default=False)
-    matmul_dtype = MATMUL_DTYPES[OmegaConf.select(cfg, "network.matmul_dtype", default="float32")]
-    extra = {} if matmul_dtype == torch.float32 else {"matmul_dtype": matmul_dtype}
+    dtype = matmul_dtype(cfg, device)
+    extra = {} if dtype == torch.float32 else {"matmul_dtype": dtype}
     return (AutocastMLP if extra else MLP)(
         **extra,
         in_features=in_features,

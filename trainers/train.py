@@ -59,6 +59,7 @@ from trainers.factory import (
     make_replay_buffer,
     make_sac_agent,
     make_update,
+    matmul_dtype,
 )
 from trainers.multirun import StackedSAC, check_batchable
 from trainers.planner_data import make_batch_sampler, pretrain, run_transitions
@@ -170,6 +171,11 @@ class _Run:
             f"hvmp-train: {cfg.dataset.name} / {cfg.mp.name} / {cfg.phase.name} phase, seed {cfg.seed}: "
             f"{'resuming at' if state else 'starting'} step {self.frames} of {cfg.collector.total_frames} "
             f"-> {run_dir}"
+            + (
+                ""
+                if (dtype := matmul_dtype(cfg, device)) == torch.float32
+                else f" (network products in {dtype})"
+            )
         )
         # the planner's transitions, planned (or read from the cache) once for the batches and the pretraining
         pretrain_steps = OmegaConf.select(cfg, "planner_data.pretrain_steps", default=0)
