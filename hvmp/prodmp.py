@@ -227,6 +227,8 @@ class ProDMPBasis:
         """
         k, flat = self.n_forcing, z.reshape(-1)
         cells = self._cell_table(z)
+        if flat.numel() <= self._SMALL:
+            return self._call_small(flat, cells, initial).reshape(*z.shape, k + 1 + 2 * initial)
         out = torch.empty(flat.numel(), k + 1 + 2 * initial, dtype=z.dtype, device=z.device)
         buffer = torch.empty(min(self._CHUNK, flat.numel()), 3 * k, dtype=z.dtype, device=z.device)
         eps = torch.finfo(z.dtype).eps
@@ -250,6 +252,27 @@ class ProDMPBasis:
         if initial:
             out[:, k + 1 :] = self.initial(flat)
         return out.reshape(*z.shape, out.shape[-1])
+
+    #: at most this many phases go through :meth:`_call_small` (via points, one trajectory's grid)
+    _SMALL = 1024
+
+    def _call_small(self, flat: torch.Tensor, cells: torch.Tensor, initial: bool) -> torch.Tensor:
+        """:meth:`_call_no_grad` for a few phases ``flat [n]``: the same numbers in about half the operations
+        (no output buffer to fill column by column; the goal and initial-state columns share one exponential
+        and one subnormal flush), which is what conditioning on a few via points costs."""
+        k = self.n_forcing
+        u = flat.clamp(0.0, 1.0).mul_(self.n_grid - 1)
+        cell = u.floor().clamp_max_(self.n_grid - 2)
+        u = u.sub_(cell)
+        if flat.dtype == torch.float32:  # as in _call_no_grad: no subnormal products with the table
+            u.masked_fill_(u < torch.finfo(flat.dtype).eps, 0.0)
+        c = cells.index_select(0, cell.long())  # [n, 3K]
+        u = u.unsqueeze_(-1)
+        forcing = torch.addcmul(c[:, :k], u, torch.addcmul(c[:, k : 2 * k], u, c[:, 2 * k :]))
+        decay = torch.exp(-self.k * flat)
+        ramp = (1.0 + self.k * flat) * decay  # y1 + k y2: the goal column is 1 - it
+        tail = torch.stack([1.0 - ramp, ramp, flat * decay], -1) if initial else (1.0 - ramp).unsqueeze(-1)
+        return torch.cat([forcing, _flush_subnormal(tail)], -1)
 
     def _goal(self, z: torch.Tensor) -> torch.Tensor:
         """The goal column ``G = 1 - (1 + k z) exp(-k z)`` [*S]."""

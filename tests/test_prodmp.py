@@ -354,3 +354,25 @@ def test_basis_and_mean_without_autograd_equal_the_autograd_path(dtype):
     if dtype == torch.float32:
         info = torch.finfo(dtype)
         assert not ((phi != 0) & (phi.abs() < info.tiny)).any(), "a subnormal reached the GEMM"
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, F64])
+@pytest.mark.parametrize("initial", [False, True], ids=["basis", "with_initial"])
+def test_few_phases_take_the_short_path_to_the_same_numbers(dtype, initial, monkeypatch):
+    """A few phases (via points, one grid) skip the chunked buffers: bit for bit the chunked path's numbers,
+    at the edges of the table and in the float32 subnormal range as well, and no subnormal reaches a GEMM."""
+    z = torch.cat(
+        [
+            torch.tensor([0.0, 1.0, 1e-30, 1e-12, 1e-7, 0.5, 1.0 - 1e-7]),
+            torch.rand(300, generator=torch.Generator().manual_seed(5)),
+        ]
+    ).to(dtype)
+    call = BASIS.with_initial if initial else BASIS
+    assert z.numel() <= ProDMPBasis._SMALL
+    short = call(z.reshape(-1, 1))  # a shape beyond one axis comes back in it
+    monkeypatch.setattr(ProDMPBasis, "_SMALL", -1)
+    chunked = call(z.reshape(-1, 1))
+    assert short.shape == (z.numel(), 1, BASIS.n_forcing + 1 + 2 * initial)
+    assert torch.equal(short, chunked)
+    if dtype == torch.float32:
+        assert not ((short != 0) & (short.abs() < torch.finfo(dtype).tiny)).any()
