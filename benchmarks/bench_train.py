@@ -59,7 +59,6 @@ from trainers.factory import (
     make_sac_agent,
     make_update,
 )
-from trainers.train import distribution_checks
 
 TASK = {"dataset": "angle", "mp": "vmp", "phase": "relu"}
 EVAL_EPISODES = 100
@@ -166,18 +165,15 @@ def run_ours(args, eval_env, seed: int) -> Curve:
         curve, evaluator(eval_env, actor, args.eval_seed), args.eval_every, args.budgets, args.eval_steps
     )
     frames = updates = 0
-    with distribution_checks(False):  # as trainers.train's loop runs
-        for batch in collector:
-            frames += batch.numel()
-            buffer.extend(batch.reshape(-1).select(*SAC_KEYS))
-            due = (
-                math.floor(max(frames - cfg.collector.init_random_frames, 0) * cfg.optim.utd_ratio) - updates
-            )
-            for _ in range(due):
-                update(buffer.sample().to(device))
-            updates += due
-            if not schedule.tick(frames):
-                break
+    for batch in collector:
+        frames += batch.numel()
+        buffer.extend(batch.reshape(-1).select(*SAC_KEYS))  # what trainers.train stores
+        due = math.floor(max(frames - cfg.collector.init_random_frames, 0) * cfg.optim.utd_ratio) - updates
+        for _ in range(due):
+            update(buffer.sample().to(device))
+        updates += due
+        if not schedule.tick(frames):
+            break
     collector.shutdown()
     return curve
 

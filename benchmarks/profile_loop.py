@@ -2,8 +2,8 @@
 batch sample, gradient step.
 
 The loop is ``trainers.train``'s own (its ``_Run`` holds the collector, buffer, sampler and update the trainer
-builds from the config), timed with a host clock around each part, under the trainer's distribution settings
-(``trainers.train.distribution_checks``). Table A.1's settings on LASA Angle, VMP, ReLU phase unless overridden:
+builds from the config), timed with a host clock around each part (after a device sync on CUDA). Table A.1's
+settings on LASA Angle, VMP, ReLU phase unless overridden:
 
     .venv/bin/python benchmarks/profile_loop.py
     .venv/bin/python benchmarks/profile_loop.py network.matmul_dtype=bfloat16
@@ -27,8 +27,8 @@ from pathlib import Path
 import torch
 from hydra import compose, initialize_config_dir
 
-from trainers.config import CONFIG_DIR, validate_config
-from trainers.train import _Run, distribution_checks
+from trainers.config import CONFIG_DIR, resolve_device, validate_config
+from trainers.train import _Run
 
 TASK = ["dataset=angle", "mp=vmp", "phase=relu"]
 PARTS = ("collector step (policy + env)", "episode accounting + replay write", "sample", "gradient step")
@@ -48,34 +48,39 @@ def main() -> None:
             "train", overrides=[*TASK, *fixed, "logger=none", "logger.progress_bar=false", *args.overrides]
         )
     validate_config(cfg)
-    run = _Run(cfg, Path(tempfile.mkdtemp(prefix="profile_loop_")), torch.device(cfg.device))
+    device = resolve_device(cfg.device)
+    run = _Run(cfg, Path(tempfile.mkdtemp(prefix="profile_loop_")), device)
     batches = iter(run.collector)
 
+    def clock() -> float:
+        if device.type == "cuda":
+            torch.cuda.synchronize(device)
+        return time.perf_counter()
+
     def iteration(update: bool = True) -> tuple[float, ...]:
-        t0 = time.perf_counter()
+        t0 = clock()
         batch = next(batches)
-        t1 = time.perf_counter()
+        t1 = clock()
         run.collect(batch)
         if not update:
             return ()
-        t2 = time.perf_counter()
+        t2 = clock()
         sample = run.sample()
-        t3 = time.perf_counter()
+        t3 = clock()
         run.update(sample)
-        return t1 - t0, t2 - t1, t3 - t2, time.perf_counter() - t3
+        return t1 - t0, t2 - t1, t3 - t2, clock() - t3
 
-    with distribution_checks(False):
-        while run.frames < cfg.collector.init_random_frames:
-            iteration(update=False)
-        for _ in range(100):
-            iteration()
-        blocks = []
-        for _ in range(args.blocks):
-            sums = [0.0] * len(PARTS)
-            for _ in range(args.iterations):
-                for index, seconds in enumerate(iteration()):
-                    sums[index] += seconds
-            blocks.append([1e3 * total / args.iterations for total in sums])
+    while run.frames < cfg.collector.init_random_frames:
+        iteration(update=False)
+    for _ in range(100):
+        iteration()
+    blocks = []
+    for _ in range(args.blocks):
+        sums = [0.0] * len(PARTS)
+        for _ in range(args.iterations):
+            for index, seconds in enumerate(iteration()):
+                sums[index] += seconds
+        blocks.append([1e3 * total / args.iterations for total in sums])
     run.collector.shutdown()
     medians = [statistics.median(block[index] for block in blocks) for index in range(len(PARTS))]
     print(f"# one training iteration, overrides {' '.join(args.overrides) or '(none: Table A.1)'}")

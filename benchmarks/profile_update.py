@@ -12,8 +12,7 @@ functional parameter swaps) adds on this machine.
     .venv/bin/python benchmarks/profile_update.py --quick
 
 Timing: median over ``--repeats`` blocks of ``--steps`` steps each, the variants interleaved block by block,
-so that a shared machine's load falls on all alike. torch.distributions' argument checks are off, as in the
-training loop (``trainers.train.distribution_checks``).
+so that a shared machine's load falls on all alike.
 """
 
 from __future__ import annotations
@@ -31,7 +30,6 @@ from omegaconf import OmegaConf
 from torch import nn
 
 from trainers import factory
-from trainers.train import distribution_checks
 
 CONFIG_DIR = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "configs")
 
@@ -47,7 +45,8 @@ def torchrl_phases(cfg, loss, optimizer, target_updater):
 
     def step(batch, clock: dict[str, float]):
         t0 = time.perf_counter()
-        losses = loss(batch)
+        with factory.gradient_step():  # as make_update's step runs (network.matmul_dtype applies inside)
+            losses = loss(batch)
         total = losses["loss_actor"] + losses["loss_qvalue"] + losses["loss_alpha"]
         t1 = time.perf_counter()
         total.backward()
@@ -223,5 +222,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    with distribution_checks(False):  # as trainers.train's loop runs, for every variant alike
-        main()
+    main()

@@ -4,17 +4,21 @@
 # network.matmul_dtype=bfloat16, 3 seeds each, two runs side by side on a 2-core CPU (~15 minutes).
 #
 #   bash docs/make_matmul_dtype.sh runs/matmul_dtype
+#   EXPERIMENT=table4_4_sine MP=promp PHASE=linear bash docs/make_matmul_dtype.sh runs/matmul_dtype_sine
 #
 # Each variant's sweep summary (test r, success, ... as mean +/- std over the seeds) lands in
 # <out>/<dtype>/summary.md; the evaluation curves in <out>/<dtype>/seed<S>/logs/scalars/eval/.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 OUT=${1:-runs/matmul_dtype}
+EXPERIMENT=${EXPERIMENT:-table4_3_angle}
+MP=${MP:-vmp}
+PHASE=${PHASE:-relu}
 PY=${PYTHON:-.venv/bin/python}
 export OMP_WAIT_POLICY=PASSIVE
 
 run() { # seed, dtype
-  "$PY" -m trainers.train experiment=table4_3_angle mp=vmp phase=relu "seed=$1" "network.matmul_dtype=$2" \
+  "$PY" -m trainers.train "experiment=$EXPERIMENT" "mp=$MP" "phase=$PHASE" "seed=$1" "network.matmul_dtype=$2" \
     collector.total_frames=10000 eval.interval=1000 logger.interval=500 checkpoint.interval=5000 \
     logger.progress_bar=false "hydra.run.dir=$OUT/$2/seed$1" >"$OUT/$2/seed$1.log" 2>&1
 }

@@ -49,9 +49,19 @@ def test_stacked_step_equals_each_runs_own_step(monkeypatch, matmul_dtype, tol):
             )
         )
         batches.append(env.rollout(4, break_when_any_done=False).reshape(-1).exclude("loc", "scale"))
+    # the dtypes the actor's products run in under the stacked step's vmap (the critics', fused, are baddbmm)
+    seen, linear = set(), torch.nn.functional.linear
+
+    def recording_linear(x, weight, bias=None):
+        seen.add(weight.dtype)
+        return linear(x, weight, bias)
+
+    monkeypatch.setattr(torch.nn.functional, "linear", recording_linear)
     stacked = StackedSAC(losses, actors, lr=cells[0].optim.lr, tau=cells[0].loss.tau)
     for _ in range(3):
+        seen.clear()
         stats = stacked.update(torch.stack(batches))
+        assert seen == {torch.bfloat16 if matmul_dtype == "bfloat16" else torch.float32}
         for k, (_single, update) in enumerate(singles):
             expected = update(batches[k])
             torch.testing.assert_close(stats[k], expected, atol=tol, rtol=tol)

@@ -234,38 +234,76 @@ def test_same_seed_gives_the_same_first_losses_and_another_seed_does_not(tmp_pat
     assert first_losses(tmp_path / "a")[-1] == 0.0  # no planner data, no behaviour cloning
 
 
-def test_a_run_whose_losses_go_nan_stops_naming_them_and_its_last_checkpoint(tmp_path, monkeypatch):
-    """The loop turns torch.distributions' per-call argument checks off (host work, a sync on GPUs); a NaN
-    they would have caught must still stop the run, at the next logged row, with an error that names the
-    loss and the checkpoint to continue from; the checks are back on after training."""
+def _poison_after(monkeypatch, calls_before_nan: int, *, parameters: bool = False) -> None:
+    """Make every run's gradient step report a NaN critic loss (or, with ``parameters``, write a NaN into
+    its first parameter) from its ``calls_before_nan + 1``-th call on."""
     import trainers.train as train_module
 
     made = train_module.make_update
-    checks_during_training = []
 
-    def nan_after_40_frames(cfg, loss, *args, **kwargs):
-        update = made(cfg, loss, *args, **kwargs)
-        calls = []
+    def poisoned_update(cfg, loss, *args, **kwargs):
+        update, calls = made(cfg, loss, *args, **kwargs), []
 
-        def poisoned(batch):
-            checks_during_training.append(torch.distributions.Distribution._validate_args)
+        def step(batch):
             calls.append(1)
             out = update(batch)
-            return out.index_fill(0, torch.tensor([1]), float("nan")) if len(calls) > 20 else out
+            if len(calls) <= calls_before_nan:
+                return out
+            if parameters:  # a critic's: a NaN actor would stop the environment (it refuses NaN actions)
+                critic = next(p for name, p in loss.named_parameters() if "qvalue" in name)
+                with torch.no_grad():
+                    critic.view(-1)[0] = float("nan")
+                return out
+            return out.index_fill(0, torch.tensor([1]), float("nan"))
 
-        return poisoned
+        return step
 
-    monkeypatch.setattr(train_module, "make_update", nan_after_40_frames)
-    before = torch.distributions.Distribution._validate_args
+    monkeypatch.setattr(train_module, "make_update", poisoned_update)
+
+
+@pytest.mark.parametrize("parameters", [False, True], ids=["nan_loss", "nan_parameter"])
+def test_a_run_that_goes_nan_stops_before_it_logs_or_saves_naming_what_and_where(
+    tmp_path, monkeypatch, parameters
+):
+    """Nothing checks a gradient step's numbers as it runs, so a NaN loss (or a NaN parameter from a finite
+    loss) must stop the run at the next logged row (or checkpoint), before that row or checkpoint is
+    written, with an error naming the run, the loss and the checkpoint to continue from."""
+    # updates start after 20 frames, 2 per batch of 2 frames: 40 of them by step 60, 20 by step 40; a NaN
+    # parameter written by the 40th leaves every loss logged at step 60 finite
+    _poison_after(monkeypatch, 39 if parameters else 20, parameters=parameters)
+    run = tmp_path / "run"
     quick = {"collector.total_frames": 80, "eval.interval": 0, "eval.test_at_end": "false"}
-    with pytest.raises(
-        FloatingPointError,
-        match=r"loss_qvalue not finite .* up to env step 60; the last checkpoint is at step 40",
-    ):
-        train(compose_tiny(**quick), tmp_path / "run")
-    assert checks_during_training and not any(checks_during_training)
-    assert torch.distributions.Distribution._validate_args == before
-    assert ckpt.load_checkpoint(tmp_path / "run" / ckpt.CHECKPOINT)["frames"] == 40  # no NaN state saved
+    what = "parameters not finite at env step 60" if parameters else "loss_qvalue not finite .* env step 60"
+    with pytest.raises(FloatingPointError, match=rf"{what}.*\nnothing was saved .* checkpoint is at step 40"):
+        train(compose_tiny(**quick), run)
+    assert ckpt.load_checkpoint(run / ckpt.CHECKPOINT)["frames"] == 40
+    steps = [step for step, _ in read_csv(run / "logs" / "scalars" / "train" / "env_steps_per_s.csv")]
+    assert steps == [20, 40]  # the row of step 60 was not logged
+
+
+def test_runs_in_one_process_stop_together_at_one_checkpointed_step(tmp_path, monkeypatch):
+    """A NaN in one of several runs trained together stops them all before any logs or saves that step, so
+    their checkpoints stay at one step and the batch can be resumed together."""
+    import trainers.multirun
+    from trainers.train import train_many
+
+    stacked_update, calls = trainers.multirun.StackedSAC.update, []
+
+    def second_run_goes_nan(self, batch):
+        calls.append(1)
+        stats = stacked_update(self, batch).clone()  # [K, len(LOSS_KEYS)]
+        if len(calls) > 20:
+            stats[1, 1] = float("nan")  # the second run's critic loss
+        return stats
+
+    monkeypatch.setattr(trainers.multirun.StackedSAC, "update", second_run_goes_nan)
+    quick = {"collector.total_frames": 80, "eval.interval": 0, "eval.test_at_end": "false"}
+    cells = [compose_tiny(seed=0, **quick), compose_tiny(seed=1, phase="linear", **quick)]
+    dirs = [tmp_path / "a", tmp_path / "b"]
+    with pytest.raises(FloatingPointError, match=r"b: loss_qvalue not finite") as stopped:
+        train_many(list(zip(cells, dirs)))
+    assert str(dirs[0]) not in str(stopped.value)  # the healthy run is not blamed
+    assert [ckpt.load_checkpoint(d / ckpt.CHECKPOINT)["frames"] for d in dirs] == [40, 40]
 
 
 def test_memmap_replay_buffer_is_checkpointed_and_resumed(tmp_path):
@@ -444,11 +482,11 @@ def test_fused_critics_give_sacloss_the_same_losses_and_gradients(layer_norm):
 
 @pytest.mark.parametrize("fused", [False, True], ids=["sacloss_critics", "fused_critics"])
 def test_bfloat16_products_keep_float32_parameters_and_the_float32_step_within_bfloat16_rounding(fused):
-    """network.matmul_dtype=bfloat16 runs the networks' products on replay batches in bfloat16 (autocast):
+    """network.matmul_dtype=bfloat16 runs the networks' products in a gradient step in bfloat16 (autocast):
     the parameters and their names stay those of float32 (checkpoints move between the two), the losses and
-    gradients stay within bfloat16's rounding (8 bits of mantissa) of the float32 step, and a collector's
-    forward of one observation is float32 exactly."""
-    from trainers.factory import AutocastMLP, make_env, make_loss, make_sac_agent
+    gradients stay within bfloat16's rounding (8 bits of mantissa) of the float32 step, and acting (any batch
+    outside a gradient step, and a gradient step's batches below 64 rows) is float32 exactly."""
+    from trainers.factory import AutocastMLP, gradient_step, make_env, make_loss, make_sac_agent
 
     values, grads, params, actors = {}, {}, {}, {}
     for dtype in ("float32", "bfloat16"):
@@ -462,7 +500,8 @@ def test_bfloat16_products_keep_float32_parameters_and_the_float32_step_within_b
         torch.manual_seed(1)
         batch = env.rollout(4, break_when_any_done=False).reshape(-1).exclude("loc", "scale")  # 64 rows
         torch.manual_seed(2)
-        out = loss(batch)
+        with gradient_step():
+            out = loss(batch)
         (out["loss_actor"] + out["loss_qvalue"] + out["loss_alpha"]).backward()
         values[dtype] = torch.stack([out[key].detach() for key in ("loss_actor", "loss_qvalue")])
         grads[dtype] = torch.cat([p.grad.flatten() for p in loss.parameters() if p.grad is not None])
@@ -472,10 +511,12 @@ def test_bfloat16_products_keep_float32_parameters_and_the_float32_step_within_b
     torch.testing.assert_close(values["bfloat16"], values["float32"], rtol=3e-2, atol=1e-3)
     cosine = torch.nn.functional.cosine_similarity(grads["bfloat16"], grads["float32"], dim=0)
     assert cosine > 0.999, cosine
-    one = torch.randn(1, actors["float32"].in_features)
-    assert torch.equal(actors["bfloat16"](one), actors["float32"](one))
-    many = torch.randn(64, one.shape[-1])
-    assert actors["bfloat16"](many).dtype == torch.float32
+    one, many = torch.randn(1, actors["float32"].in_features), torch.randn(64, actors["float32"].in_features)
+    assert torch.equal(actors["bfloat16"](many), actors["float32"](many))  # acting: float32
+    with gradient_step():
+        assert torch.equal(actors["bfloat16"](one), actors["float32"](one))  # below the 64-row floor
+        inside = actors["bfloat16"](many)
+    assert inside.dtype == torch.float32 and not torch.equal(inside, actors["float32"](many))
 
 
 @pytest.mark.parametrize("native", [False, True])

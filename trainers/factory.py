@@ -8,6 +8,7 @@ coefficient), ``SoftUpdate`` targets, a ``TensorDictReplayBuffer`` and a ``Colle
 
 from __future__ import annotations
 
+import contextlib
 import shutil
 from collections.abc import Callable
 from pathlib import Path
@@ -33,6 +34,7 @@ __all__ = [
     "batch_split",
     "compile_enabled",
     "fuse_critics",
+    "gradient_step",
     "logger_state",
     "make_actor",
     "make_collector",
@@ -122,8 +124,10 @@ def native_bfloat16(device: torch.device) -> bool:
     """Whether ``device`` multiplies bfloat16 in hardware: CUDA GPUs of compute capability 8.0 and newer (and
     ROCm), CPUs with AVX512-BF16 or AMX. Elsewhere torch emulates it, slower than float32."""
     device = torch.device(device)
-    if device.type == "cuda":
-        return torch.cuda.is_bf16_supported(including_emulation=False)
+    if device.type == "cuda":  # the device asked about, not the current one
+        if torch.version.hip:
+            return True
+        return torch.cuda.is_available() and torch.cuda.get_device_capability(device) >= (8, 0)
     if device.type == "cpu":
         # torch.cpu's feature probes are private; a torch without them counts as no native bfloat16
         probes = ("_is_avx512_bf16_supported", "_is_amx_tile_supported")
@@ -140,17 +144,42 @@ def matmul_dtype(cfg: DictConfig, device: torch.device) -> torch.dtype:
     return MATMUL_DTYPES[name]
 
 
+#: how many :func:`gradient_step` blocks are open (a plain global: torch.compile guards on it like on any other)
+_GRADIENT_STEPS_OPEN = 0
+
+
+@contextlib.contextmanager
+def gradient_step():
+    """Inside: :class:`AutocastMLP` and the fused critics run their products in their ``matmul_dtype``.
+
+    :func:`make_update`'s step and :class:`trainers.multirun.StackedSAC`'s run inside it; acting (collection,
+    evaluation, the test protocol) runs outside, in float32, so the policy a run is evaluated and tested with
+    is the float32 one whatever the training's products were.
+    """
+    global _GRADIENT_STEPS_OPEN
+    _GRADIENT_STEPS_OPEN += 1
+    try:
+        yield
+    finally:
+        _GRADIENT_STEPS_OPEN -= 1
+
+
 class AutocastMLP(MLP):
-    """TorchRL's MLP whose matrix products run in ``matmul_dtype`` (``torch.autocast``) on batches of at least
-    ``min_rows`` rows; parameters, their gradients and the output stay float32.
+    """TorchRL's MLP whose matrix products run in ``matmul_dtype`` inside a :func:`gradient_step`, on batches of
+    at least ``min_rows`` rows; parameters, their gradients and the output stay float32, and so does every
+    forward outside a gradient step (acting, evaluating, testing).
 
     On CPUs with native bfloat16 (AVX512-BF16, AMX) a 256 x 256 product runs ~3.5x faster in bfloat16 than in
-    float32 (benchmarks/README.md), so the replay batches of a gradient step gain. Below ``min_rows`` rows (a
-    collector's forward of a few observations) casting the weights costs more than the products save: measured
-    on the 2-core CI machine for a 256 x 256 MLP, forward and backward break even near 64 rows, the forward
-    alone near 100; those stay float32. The loss arithmetic after the networks (tanh-Gaussian log-probabilities,
-    TD targets) is float32 in either case: the output is cast back. Same parameter names as
-    :class:`torchrl.modules.MLP`, so checkpoints move between the two.
+    float32 (benchmarks/README.md), so the replay batches of a gradient step gain. Below ``min_rows`` rows
+    casting the weights costs more than the products save: measured on the 2-core CI machine for a 256 x 256
+    MLP, forward and backward break even near 64 rows, the forward alone near 100. The loss arithmetic after
+    the networks (tanh-Gaussian log-probabilities, TD targets) is float32 in either case: the output is cast
+    back. Same parameter names as :class:`torchrl.modules.MLP`, so checkpoints move between the two.
+
+    Each Linear casts its input and parameters itself (what ``torch.autocast`` does for a linear layer) rather
+    than running under ``torch.autocast``: autocast does not reach into ``torch.vmap``, and the K stacked runs
+    of :class:`trainers.multirun.StackedSAC` are one vmapped step. LayerNorm normalizes in float32, as
+    autocast would.
     """
 
     def __init__(self, *args, matmul_dtype: torch.dtype, min_rows: int = 64, **kwargs):
@@ -158,12 +187,20 @@ class AutocastMLP(MLP):
         self.matmul_dtype, self.min_rows = matmul_dtype, min_rows
 
     def forward(self, *inputs: torch.Tensor) -> torch.Tensor:
-        x = inputs[0]
-        if x.numel() < self.min_rows * x.shape[-1]:
-            return super().forward(*inputs)
-        with torch.autocast(x.device.type, dtype=self.matmul_dtype):
-            y = super().forward(*inputs)
-        return y.to(x.dtype)
+        x = torch.cat(inputs, -1) if len(inputs) > 1 else inputs[0]
+        if not _GRADIENT_STEPS_OPEN or x.numel() < self.min_rows * x.shape[-1]:
+            return super().forward(x)
+        dtype, h = self.matmul_dtype, x
+        for layer in self:
+            if isinstance(layer, nn.Linear):
+                bias = None if layer.bias is None else layer.bias.to(dtype)
+                h = F.linear(h.to(dtype), layer.weight.to(dtype), bias)
+            elif isinstance(layer, nn.LayerNorm):
+                h = layer(h.to(x.dtype))
+            else:
+                h = layer(h)
+        out = h.to(x.dtype)
+        return out.view(*out.shape[:-1], *self.out_features) if self._reshape_out else out
 
 
 def _mlp(
@@ -294,23 +331,27 @@ class _FusedCritics:
         x = torch.cat([td.get(key) for key in self.in_keys], -1)  # [*B, in]
         batch = x.shape[:-1]
         h = x.reshape(1, -1, x.shape[-1])  # [1, N, in]: the first layer broadcasts the inputs over Q
-        autocast = self.matmul_dtype != torch.float32 and h.shape[1] >= self.min_rows
-        with torch.autocast(x.device.type, dtype=self.matmul_dtype, enabled=autocast):
-            h = self._layers(h, params)
+        cast = self.matmul_dtype != torch.float32 and _GRADIENT_STEPS_OPEN and h.shape[1] >= self.min_rows
+        h = self._layers(h, params, self.matmul_dtype if cast else None)
         out = h.to(x.dtype).reshape(h.shape[0], *batch, h.shape[-1])  # [Q, *B, 1]
         return TensorDict({self.out_key: out}, batch_size=out.shape[:-1], device=out.device)
 
-    def _layers(self, h: torch.Tensor, params: TensorDictBase) -> torch.Tensor:
+    def _layers(self, h: torch.Tensor, params: TensorDictBase, dtype: torch.dtype | None) -> torch.Tensor:
+        """The critics' layers on ``h [1 or Q, N, F]``; with ``dtype``, each Linear's product in it (see
+        :class:`AutocastMLP`; LayerNorm then normalizes in float32)."""
+        float_dtype = h.dtype
         for kind, path, layer in self.layers:
             if kind == "linear":
                 # [Q, out, in], [Q, out]
                 weight, bias = params.get((*path, "weight")), params.get((*path, "bias"))
+                if dtype is not None:
+                    h, weight, bias = h.to(dtype), weight.to(dtype), bias.to(dtype)
                 h = torch.baddbmm(bias.unsqueeze(-2), h.expand(weight.shape[0], *h.shape[-2:]), weight.mT)
             elif kind == "norm":
                 scale, shift = params.get((*path, "weight")), params.get((*path, "bias"))
                 h = torch.addcmul(
                     shift.unsqueeze(-2),
-                    F.layer_norm(h, layer.normalized_shape, eps=layer.eps),
+                    F.layer_norm(h.to(float_dtype), layer.normalized_shape, eps=layer.eps),
                     scale.unsqueeze(-2),
                 )
             else:
@@ -404,6 +445,10 @@ def make_update(
         return (torch.tanh(loc) - rows["action"]).square().sum(-1).mean()
 
     def update(batch: TensorDictBase) -> torch.Tensor:
+        with gradient_step():
+            return _update(batch)
+
+    def _update(batch: TensorDictBase) -> torch.Tensor:
         losses = loss(batch)
         total = losses["loss_actor"] + losses["loss_qvalue"] + losses["loss_alpha"]
         bc = behaviour_cloning(batch) if bc_weight > 0 else torch.zeros((), device=total.device)
@@ -418,7 +463,13 @@ def make_update(
     # SACLoss computes its target entropy on first use and stores it: done inside the compiled step, that write
     # makes dynamo trace the loss a second time
     _ = loss.target_entropy
-    return torch.compile(update, mode=cfg.compile.mode)
+    compiled = torch.compile(_update, mode=cfg.compile.mode)
+
+    def compiled_update(batch: TensorDictBase) -> torch.Tensor:
+        with gradient_step():  # entered outside the compiled code: dynamo then only reads the flag
+            return compiled(batch)
+
+    return compiled_update
 
 
 def make_replay_buffer(cfg: DictConfig, device: torch.device, run_dir: Path | None) -> TensorDictReplayBuffer:

@@ -26,7 +26,7 @@ from torchrl.modules import ProbabilisticActor
 from torchrl.objectives import SACLoss, group_optimizers
 
 from trainers.config import flat_items
-from trainers.factory import batch_split
+from trainers.factory import batch_split, gradient_step
 
 __all__ = ["SHARED_KEYS_FREE", "StackedSAC", "check_batchable"]
 
@@ -154,7 +154,7 @@ class StackedSAC:
     def update(self, batch: TensorDictBase) -> torch.Tensor:
         """One gradient step of every run on its own batch ``[K, batch_size]``; returns the
         :data:`trainers.factory.LOSS_KEYS` values per run, ``[K, 6]`` (detached)."""
-        with _batched_gaussian_noise():
+        with _batched_gaussian_noise(), gradient_step():
             total, stats = self._vmapped(self.params, batch)
         total.sum().backward()
         self.optimizer.step()

@@ -17,7 +17,6 @@ The loop is TorchRL's SAC reference loop: collect a batch, add it to the replay 
 
 from __future__ import annotations
 
-import contextlib
 import functools
 import math
 import random
@@ -64,7 +63,7 @@ from trainers.factory import (
 from trainers.multirun import StackedSAC, check_batchable
 from trainers.planner_data import make_batch_sampler, pretrain, run_transitions
 
-__all__ = ["cli", "distribution_checks", "main", "quote_paths", "train", "train_many"]
+__all__ = ["cli", "main", "quote_paths", "train", "train_many"]
 
 #: Table A.1's number of training steps
 THESIS_STEPS = 500_000
@@ -129,6 +128,7 @@ class _Run:
         self.replay_buffer = make_replay_buffer(cfg, device, run_dir)
         self.collector = make_collector(cfg, self.train_env, self.actor, device)
         self.frames = self.updates = 0
+        self.saved_frames = 0  # the step of the checkpoint on disk (0: none yet)
         self.wall_clock_before = 0.0  # seconds of training before this process, summed over earlier resumes
         self.tested = False
         self.test_episodes = None
@@ -144,6 +144,7 @@ class _Run:
             if "replay_buffer" in state:
                 ckpt.load_buffer(self.replay_buffer, state["replay_buffer"], keys=SAC_KEYS)
             self.frames, self.updates = state["frames"], state["updates"]
+            self.saved_frames = self.frames
             self.wall_clock_before = state.get("wall_clock_s", 0.0)
             # a run continued to a larger budget is tested again at its new end: test.csv must describe
             # the policy the run ends with
@@ -228,6 +229,7 @@ class _Run:
         if logger_state(self.logger) is not None:
             payload["logger"] = logger_state(self.logger)
         ckpt.save_checkpoint(payload, self.checkpoint_path)
+        self.saved_frames = self.frames
 
     def collect(self, batch) -> tuple[int, int]:
         """Account for a collected batch and store it; returns the step counts before and after it."""
@@ -255,7 +257,6 @@ class _Run:
             row = self.window.row(self.tracker)
             row["train/wall_clock_s"] = self.wall_clock()
             self.log(row)
-            self.refuse_non_finite(row, frames)
             self.last_success = row.get("train/success_rate", self.last_success)
         if self.eval_env is not None and (_crossed(before, frames, cfg.eval.interval) or frames == total):
             self.log(_evaluate(cfg, self.eval_env, self.actor))
@@ -270,21 +271,26 @@ class _Run:
         if row_due:  # the next row's rates start after this row's evaluation and checkpoint
             self.window = _Window()
 
-    def refuse_non_finite(self, row: dict[str, float], frames: int) -> None:
-        """Stop a run whose losses went NaN or infinite: every later step would only spread it.
+    def non_finite(self, before: int) -> str | None:
+        """What went NaN or infinite by this step, where this step logs or saves, else None.
 
-        The check reads the row's window means, which are on the host anyway, so it costs no sync; it replaces
-        torch.distributions' argument checks, which the loop turns off (see :func:`train_many`)."""
-        bad = [key for key in LOSS_KEYS if not math.isfinite(row.get(f"train/{key}", 0.0))]
-        if bad:
-            last = (
-                ckpt.load_checkpoint(self.checkpoint_path)["frames"] if self.checkpoint_path.exists() else 0
-            )
-            raise FloatingPointError(
-                f"{self.run_dir}: {', '.join(bad)} not finite in the gradient steps up to env step {frames}; "
-                f"the last checkpoint is at step {last}: continue from it with resume={self.run_dir} and a "
-                f"change that steadies the step (e.g. a lower optim.lr), or start anew"
-            )
+        Nothing checks the numbers of a gradient step as it runs (TorchRL switches torch.distributions'
+        argument checks off process-wide), so a diverged run would otherwise train on, log NaN rows and save
+        NaN weights over its last good checkpoint. The window's losses are read when a row is due and the
+        parameters when a checkpoint is: one host read each, only at those steps."""
+        cfg, frames, total = self.cfg, self.frames, self.cfg.collector.total_frames
+        if (_crossed(before, frames, cfg.logger.interval) or frames == total) and self.window.losses:
+            finite = torch.stack(self.window.losses).isfinite().all(0).tolist()
+            bad = [key for key, ok in zip(LOSS_KEYS, finite) if not ok]
+            if bad:
+                return f"{self.run_dir}: {', '.join(bad)} not finite in the gradient steps up to env step {frames}"
+        if _crossed(before, frames, cfg.checkpoint.interval) or frames == total:
+            bad = [name for name, p in self.loss.named_parameters() if not bool(p.isfinite().all())]
+            if bad:
+                return (
+                    f"{self.run_dir}: parameters not finite at env step {frames} ({', '.join(bad[:3])}, ...)"
+                )
+        return None
 
     def close(self) -> None:
         self.collector.shutdown()
@@ -328,26 +334,7 @@ def train_many(jobs: list[tuple[DictConfig, Path]]) -> list[dict[str, torch.Tens
     cfgs = [cfg for cfg, _ in jobs]
     for cfg in cfgs:  # the Python API checks what the command line checks, before anything is built
         validate_config(cfg)
-    with distribution_checks(False):
-        return _train_many(jobs, cfgs)
-
-
-@contextlib.contextmanager
-def distribution_checks(enabled: bool):
-    """torch.distributions' argument validation on or off inside the block (a process-wide default).
-
-    The loop builds three tanh-Gaussians per step (one per collected step, two per gradient step) and each
-    checks its location and scale: ~35 us each on the CPU (a 256 x 4 TanhNormal with its sample and
-    log-probability, 253-263 against 219-222 us), and on a GPU each check reads its result back to the host,
-    a sync that stalls the stream. A NaN those checks would have caught surfaces in the logged losses instead,
-    which :meth:`_Run.refuse_non_finite` turns into an error.
-    """
-    previous = torch.distributions.Distribution._validate_args
-    torch.distributions.Distribution.set_default_validate_args(enabled)
-    try:
-        yield
-    finally:
-        torch.distributions.Distribution.set_default_validate_args(previous)
+    return _train_many(jobs, cfgs)
 
 
 def _train_many(jobs: list[tuple[DictConfig, Path]], cfgs: list[DictConfig]) -> list:
@@ -414,6 +401,14 @@ def _train_many(jobs: list[tuple[DictConfig, Path]], cfgs: list[DictConfig]) -> 
                 per_run = stacked.update(torch.stack([run.sample() for run in runs]))
                 for run, losses in zip(runs, per_run.unbind(0)):
                     run.window.losses.append(losses)
+        # every run checked before any logs or saves: runs of one process stay at one checkpointed step
+        problems = [problem for run, (before, _) in zip(runs, spans) if (problem := run.non_finite(before))]
+        if problems:
+            raise FloatingPointError(
+                "\n".join(problems) + "\nnothing was saved at this step; the last checkpoint is at step "
+                f"{runs[0].saved_frames}: continue from it (resume=<run dir>) with a change that steadies the "
+                "step (e.g. a lower optim.lr), or start anew"
+            )
         for run, (before, _) in zip(runs, spans):
             run.after_updates(before, due)
         successes = [run.last_success for run in runs if run.last_success is not None]
