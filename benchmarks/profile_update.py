@@ -76,7 +76,7 @@ class PlainSAC:
         self.online, self.target = list(self.q.parameters()), list(self.q_target.parameters())
 
     def _net(self, net, x):
-        """``net(x)`` with its products in ``matmul_dtype``, as trainers.factory.AutocastMLP runs them."""
+        """``net(x)`` with its products in ``matmul_dtype``, as trainers.factory.MatmulDtypeMLP runs them."""
         if self.matmul_dtype == torch.float32:
             return net(x)
         with torch.autocast(x.device.type, dtype=self.matmul_dtype):

@@ -176,7 +176,9 @@ def test_training_a_run_on_cuda(tmp_path, matmul_dtype):
     (cfg,) = _tiny_gpu_cells(("vmp", "relu"))
     cfg.network.matmul_dtype = matmul_dtype
     if matmul_dtype == "bfloat16":
-        cfg.optim.batch_size = 64  # at AutocastMLP's bfloat16 floor (min_rows), so the products do run in it
+        cfg.optim.batch_size = (
+            64  # at MatmulDtypeMLP's bfloat16 floor (min_rows), so the products do run in it
+        )
     assert train(cfg, tmp_path / "run") is not None
     _assert_trained_on_cuda(tmp_path / "run")
 

@@ -27,8 +27,8 @@ def test_stacked_step_equals_each_runs_own_step(monkeypatch, matmul_dtype, tol):
     their rounding), for runs of different cells and seeds."""
     monkeypatch.setattr(torch.distributions.normal, "_standard_normal", _zero_noise)
     monkeypatch.setattr(trainers.multirun, "_standard_normal", _zero_noise)
-    # the tiny batches (16 rows) below AutocastMLP's float32 floor would not exercise the bfloat16 products
-    monkeypatch.setitem(factory.AutocastMLP.__init__.__kwdefaults__, "min_rows", 1)
+    # the tiny batches (16 rows) below MatmulDtypeMLP's float32 floor would not exercise the bfloat16 products
+    monkeypatch.setitem(factory.MatmulDtypeMLP.__init__.__kwdefaults__, "min_rows", 1)
     dtype = {"network.matmul_dtype": matmul_dtype}
     cells = [compose_tiny(seed=0, **dtype), compose_tiny(seed=1, mp="promp", phase="linear", **dtype)]
     losses, actors, singles, batches = [], [], [], []

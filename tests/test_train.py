@@ -486,7 +486,7 @@ def test_bfloat16_products_keep_float32_parameters_and_the_float32_step_within_b
     the parameters and their names stay those of float32 (checkpoints move between the two), the losses and
     gradients stay within bfloat16's rounding (8 bits of mantissa) of the float32 step, and acting (any batch
     outside a gradient step, and a gradient step's batches below 64 rows) is float32 exactly."""
-    from trainers.factory import AutocastMLP, gradient_step, make_env, make_loss, make_sac_agent
+    from trainers.factory import MatmulDtypeMLP, gradient_step, make_env, make_loss, make_sac_agent
 
     values, grads, params, actors = {}, {}, {}, {}
     for dtype in ("float32", "bfloat16"):
@@ -494,7 +494,7 @@ def test_bfloat16_products_keep_float32_parameters_and_the_float32_step_within_b
         env = make_env(cfg, num_envs=16, seed=0)
         torch.manual_seed(0)
         actor, critic = make_sac_agent(cfg, env, torch.device("cpu"))
-        assert isinstance(critic.module, AutocastMLP) == (dtype == "bfloat16")
+        assert isinstance(critic.module, MatmulDtypeMLP) == (dtype == "bfloat16")
         loss, _ = make_loss(cfg, actor, critic)
         params[dtype] = {name: p.dtype for name, p in loss.state_dict().items()}
         torch.manual_seed(1)
@@ -533,7 +533,7 @@ def test_auto_matmul_dtype_is_bfloat16_only_where_the_device_multiplies_it_nativ
     actor, critic = factory.make_sac_agent(
         cfg, factory.make_env(cfg, num_envs=2, seed=0), torch.device("cpu")
     )
-    assert type(critic.module) is (factory.AutocastMLP if native else MLP)
+    assert type(critic.module) is (factory.MatmulDtypeMLP if native else MLP)
     assert type(actor.module[0].module[0]) is type(critic.module)
 
 

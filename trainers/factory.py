@@ -150,7 +150,7 @@ _GRADIENT_STEPS_OPEN = 0
 
 @contextlib.contextmanager
 def gradient_step():
-    """Inside: :class:`AutocastMLP` and the fused critics run their products in their ``matmul_dtype``.
+    """Inside: :class:`MatmulDtypeMLP` and the fused critics run their products in their ``matmul_dtype``.
 
     :func:`make_update`'s step and :class:`trainers.multirun.StackedSAC`'s run inside it; acting (collection,
     evaluation, the test protocol) runs outside, in float32, so the policy a run is evaluated and tested with
@@ -164,7 +164,7 @@ def gradient_step():
         _GRADIENT_STEPS_OPEN -= 1
 
 
-class AutocastMLP(MLP):
+class MatmulDtypeMLP(MLP):
     """TorchRL's MLP whose matrix products run in ``matmul_dtype`` inside a :func:`gradient_step`, on batches of
     at least ``min_rows`` rows; parameters, their gradients and the output stay float32, and so does every
     forward outside a gradient step (acting, evaluating, testing).
@@ -210,7 +210,7 @@ def _mlp(
     layer_norm = critic and OmegaConf.select(cfg, "network.critic_layer_norm", default=False)
     dtype = matmul_dtype(cfg, device)
     extra = {} if dtype == torch.float32 else {"matmul_dtype": dtype}
-    return (AutocastMLP if extra else MLP)(
+    return (MatmulDtypeMLP if extra else MLP)(
         **extra,
         in_features=in_features,
         out_features=out_features,
@@ -305,7 +305,7 @@ class _FusedCritics:
 
     def __init__(self, critic: ValueOperator):
         self.in_keys, self.out_key = list(critic.in_keys), critic.out_keys[0]
-        # an AutocastMLP critic's products in its dtype, as its own forward would run them
+        # an MatmulDtypeMLP critic's products in its dtype, as its own forward would run them
         self.matmul_dtype = getattr(critic.module, "matmul_dtype", torch.float32)
         self.min_rows = getattr(critic.module, "min_rows", 0)
         self.layers: list[tuple[str, tuple[str, ...], object]] = []
@@ -338,7 +338,7 @@ class _FusedCritics:
 
     def _layers(self, h: torch.Tensor, params: TensorDictBase, dtype: torch.dtype | None) -> torch.Tensor:
         """The critics' layers on ``h [1 or Q, N, F]``; with ``dtype``, each Linear's product in it (see
-        :class:`AutocastMLP`; LayerNorm then normalizes in float32)."""
+        :class:`MatmulDtypeMLP`; LayerNorm then normalizes in float32)."""
         float_dtype = h.dtype
         for kind, path, layer in self.layers:
             if kind == "linear":
