@@ -83,7 +83,7 @@ def register_activation(name: str, module_class: type[nn.Module], *, elementwise
 
 #: what SACLoss (and the optional semi-MDP discount) reads of a transition: all the replay buffers store. The
 #: environment's step carries ~30 entries (reward terms, path statistics, flags) that the episode accounting
-#: reads before storage; storing only these makes each transition ~2x smaller and its write and read cheaper
+#: reads before storage; storing only these makes each transition 1.7x smaller (106 against 182 bytes on LASA)
 SAC_KEYS = (
     "observation",
     "action",
