@@ -324,6 +324,10 @@ def main() -> None:
             runs["sb3"].append(run_sb3(args, eval_env, seed))
     if len(runs) == 2:
         report(runs, args)
+    else:  # one agent: its rate alone, to set beside another run's
+        (curves,) = runs.values()
+        rates = [_rate(curve) for curve in curves]
+        print(f"\n{curves[0].name}: env steps/s {_pm(rates, '.1f')} ({', '.join(f'{r:.1f}' for r in rates)})")
 
 
 if __name__ == "__main__":
