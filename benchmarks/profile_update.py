@@ -76,7 +76,8 @@ class PlainSAC:
         self.online, self.target = list(self.q.parameters()), list(self.q_target.parameters())
 
     def _net(self, net, x):
-        """``net(x)`` with its products in ``matmul_dtype``, as trainers.factory.MatmulDtypeMLP runs them."""
+        """``net(x)`` with its products in ``matmul_dtype`` under ``torch.autocast`` (the casts that
+        trainers.factory.MatmulDtypeMLP makes by hand for its Linears)."""
         if self.matmul_dtype == torch.float32:
             return net(x)
         with torch.autocast(x.device.type, dtype=self.matmul_dtype):

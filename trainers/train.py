@@ -252,7 +252,7 @@ class _Run:
         self.updates += due
         self.window.frames += frames - before
         self.window.updates += due
-        row_due = _crossed(before, frames, cfg.logger.interval) or frames == total
+        row_due = self.row_due(before)
         if row_due:
             row = self.window.row(self.tracker)
             row["train/wall_clock_s"] = self.wall_clock()
@@ -266,10 +266,25 @@ class _Run:
             self.test_episodes = run_test_protocol(cfg, self.actor, self.run_dir)
             self.log(episode_metrics("test", self.test_episodes))
             self.tested = True
-        if _crossed(before, frames, cfg.checkpoint.interval) or frames == total:
+        if self.save_due(before):
             self.save()
         if row_due:  # the next row's rates start after this row's evaluation and checkpoint
             self.window = _Window()
+
+    def row_due(self, before: int) -> bool:
+        """Whether the step from ``before`` to now logs a train/* row."""
+        return (
+            _crossed(before, self.frames, self.cfg.logger.interval)
+            or self.frames == self.cfg.collector.total_frames
+        )
+
+    def save_due(self, before: int) -> bool:
+        """Whether the step from ``before`` to now writes a checkpoint."""
+        cfg = self.cfg
+        return (
+            _crossed(before, self.frames, cfg.checkpoint.interval)
+            or self.frames == cfg.collector.total_frames
+        )
 
     def non_finite(self, before: int) -> str | None:
         """What went NaN or infinite by this step, where this step logs or saves, else None.
@@ -278,14 +293,16 @@ class _Run:
         argument checks off process-wide), so a diverged run would otherwise train on, log NaN rows and save
         NaN weights over its last good checkpoint. The window's losses are read when a row is due and the
         parameters when a checkpoint is: one host read each, only at those steps."""
-        cfg, frames, total = self.cfg, self.frames, self.cfg.collector.total_frames
-        if (_crossed(before, frames, cfg.logger.interval) or frames == total) and self.window.losses:
+        frames = self.frames
+        if self.row_due(before) and self.window.losses:
             finite = torch.stack(self.window.losses).isfinite().all(0).tolist()
             bad = [key for key, ok in zip(LOSS_KEYS, finite) if not ok]
             if bad:
                 return f"{self.run_dir}: {', '.join(bad)} not finite in the gradient steps up to env step {frames}"
-        if _crossed(before, frames, cfg.checkpoint.interval) or frames == total:
-            bad = [name for name, p in self.loss.named_parameters() if not bool(p.isfinite().all())]
+        if self.save_due(before):
+            names, params = zip(*self.loss.named_parameters())
+            finite = torch.stack([p.isfinite().all() for p in params]).tolist()  # one host read
+            bad = [name for name, ok in zip(names, finite) if not ok]
             if bad:
                 return (
                     f"{self.run_dir}: parameters not finite at env step {frames} ({', '.join(bad[:3])}, ...)"
@@ -334,10 +351,6 @@ def train_many(jobs: list[tuple[DictConfig, Path]]) -> list[dict[str, torch.Tens
     cfgs = [cfg for cfg, _ in jobs]
     for cfg in cfgs:  # the Python API checks what the command line checks, before anything is built
         validate_config(cfg)
-    return _train_many(jobs, cfgs)
-
-
-def _train_many(jobs: list[tuple[DictConfig, Path]], cfgs: list[DictConfig]) -> list:
     if len(jobs) > 1:
         check_batchable(cfgs)
         # compile.enabled=auto is off with several runs (the stacked step is not compiled): saying so in each
