@@ -65,6 +65,11 @@ collector:
   total_frames: 5_000                 # budget in env (macro) steps; the thesis trains 500_000 (Table A.1)
   frames_per_batch: ${env.num_envs}   # env steps per collector iteration, a multiple of env.num_envs
   init_random_frames: 100             # learning starts: uniform random actions, no updates (Table A.1)
+  # Runs trained in one process (hydra/launcher=batched) that share a cell (dataset, MP, phase, env; seeds may
+  # differ) step one batched environment with one stacked policy call, instead of one environment step and
+  # one policy call per run; each run still stores, logs and checkpoints its own rows. Their scenes then come
+  # from one generator per cell, seeded by the cell's first run (docs/training.md).
+  batch_runs: true
 
 replay_buffer:
   size: 1_000_000   # transitions kept (Table A.1)

@@ -1,18 +1,23 @@
 """Several runs in one process (trainers.multirun, trainers.train.train_many): the stacked, vmapped gradient
-step equals each run's own step, and every run's directory is a plain single run's (resumable alone)."""
+step equals each run's own step, the stacked policy each run's own actor, and every run's directory is a plain
+single run's (resumable alone), also when runs of one cell collect through one environment."""
 
 import copy
+import shutil
 from pathlib import Path
 
 import pytest
 import torch
 from conftest import TINY_PLANNER
+from tensordict import TensorDict
 from test_train import cli, compose_tiny, tiny_preset  # noqa: F401  (tiny_preset: a fixture)
+from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 import trainers.multirun
 from trainers import checkpoint as ckpt
 from trainers import factory
-from trainers.multirun import StackedSAC, check_batchable
+from trainers.episodes import run_episodes
+from trainers.multirun import StackedPolicy, StackedSAC, check_batchable, collection_groups
 from trainers.train import train, train_many
 
 
@@ -198,3 +203,86 @@ def test_a_sweep_is_continued_in_one_process(tmp_path: Path, tiny_preset):  # no
     runs = sorted(path.parent for path in sweep.rglob(ckpt.CHECKPOINT))
     assert len(runs) == 2
     assert all(ckpt.load_checkpoint(run / ckpt.CHECKPOINT)["frames"] == 80 for run in runs)
+
+
+def test_stacked_policy_acts_as_each_runs_own_actor():
+    """Rows [i n, (i + 1) n) of the stacked policy are run i's actor: the same location and scale, and in
+    deterministic mode the same action (float32, 1e-6)."""
+    cfg, n = compose_tiny(), 5
+    env = factory.make_env(cfg, num_envs=n, seed=0)
+    actors = []
+    for seed in range(3):
+        torch.manual_seed(seed)
+        actors.append(factory.make_sac_agent(cfg, env, torch.device("cpu"))[0])
+    params = TensorDict.from_modules(*actors)  # [3, ...]
+    policy = StackedPolicy(actors[0], params)
+    observation = torch.randn(3 * n, env.observation_spec["observation"].shape[-1])
+    for mode in (ExplorationType.DETERMINISTIC, ExplorationType.RANDOM):
+        with set_exploration_type(mode), torch.no_grad():
+            stacked = policy(TensorDict({"observation": observation}, batch_size=[3 * n]))
+            for i, actor in enumerate(actors):
+                own = actor(TensorDict({"observation": observation[i * n : (i + 1) * n]}, batch_size=[n]))
+                keys = (
+                    ("loc", "scale", "action") if mode == ExplorationType.DETERMINISTIC else ("loc", "scale")
+                )
+                for key in keys:
+                    torch.testing.assert_close(
+                        stacked[key][i * n : (i + 1) * n], own[key], rtol=1e-6, atol=1e-6
+                    )
+        assert stacked["action"].abs().max() <= 1.0
+
+
+def test_collection_groups_are_the_cells():
+    cells = [compose_tiny(seed=0), compose_tiny(seed=1, phase="linear"), compose_tiny(seed=2)]
+    cells.append(compose_tiny(seed=3, **{"+env.overrides.k_col": 2.0}))
+    assert collection_groups(cells) == [[0, 2], [1], [3]]
+
+
+def test_runs_of_one_cell_collect_together_and_resume_alone_or_together(tmp_path: Path, monkeypatch):
+    """Runs [A, B, A] (A, B: cells): the two A runs step one shared environment, every run writes its own
+    single-run checkpoint (collector at its own step count), train_many returns each job's own test (in the
+    jobs' order, though the runs were regrouped), a grouped run continues alone and the group together."""
+    import trainers.train as train_module
+
+    shared = []
+    original = train_module._SharedCollector.__init__
+
+    def spy(self, runs, *args, **kwargs):
+        shared.append([run.run_dir.name for run in runs])
+        original(self, runs, *args, **kwargs)
+
+    monkeypatch.setattr(train_module._SharedCollector, "__init__", spy)
+    cells = [compose_tiny(seed=0), compose_tiny(seed=1, phase="linear"), compose_tiny(seed=2)]
+    dirs = [tmp_path / "a", tmp_path / "b", tmp_path / "c"]
+    results = train_many(list(zip(cells, dirs)))
+    assert shared == [["a", "c"]]
+    for cfg, run_dir, result in zip(cells, dirs, results):
+        state = ckpt.load_checkpoint(run_dir / ckpt.CHECKPOINT)
+        assert state["frames"] == state["collector"]["frames"] == cfg.collector.total_frames
+        assert state["tested"]
+        # the returned test is this run's: its checkpointed actor replays the same episodes
+        env = factory.make_env(cfg, num_envs=cfg.eval.test_episodes, seed=cfg.eval.test_seed)
+        actor, _ = factory.make_sac_agent(cfg, env, torch.device("cpu"))
+        actor.load_state_dict(state["actor"])
+        replay = run_episodes(env, actor, seed=cfg.eval.test_seed, max_steps=cfg.eval.max_episode_steps)
+        torch.testing.assert_close(replay["episode_return"], result["episode_return"])
+    longer = {"collector.total_frames": 80}
+    alone = compose_tiny(seed=2, **longer)
+    alone.resume = str(dirs[2])
+    train(alone, dirs[2])
+    assert ckpt.load_checkpoint(dirs[2] / ckpt.CHECKPOINT)["frames"] == 80
+    # the group continued together: a and a copy of it, both at step 60, to 80
+    shutil.copytree(dirs[0], tmp_path / "e")
+    group = [(compose_tiny(seed=0, **longer), run_dir) for run_dir in (dirs[0], tmp_path / "e")]
+    for cfg, run_dir in group:
+        cfg.resume = str(run_dir)
+    train_many(group)
+    assert shared[-1] == ["a", "e"]
+    for _, run_dir in group:
+        state = ckpt.load_checkpoint(run_dir / ckpt.CHECKPOINT)
+        assert state["frames"] == state["collector"]["frames"] == 80
+        steps = [
+            int(line.split(",")[0])
+            for line in (run_dir / "logs/scalars/train/env_steps_per_s.csv").read_text().split()
+        ]
+        assert steps == list(range(20, 81, 20))  # every row once, across the resume

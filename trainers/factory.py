@@ -292,25 +292,18 @@ def make_loss(
     return loss, SoftUpdate(loss, tau=cfg.loss.tau)
 
 
-class _FusedCritics:
-    """All of SACLoss's Q networks in one batched forward: ``(td [*B], params [Q, ...]) -> td [Q, *B]``.
+class FusedLayers:
+    """An MLP's layers evaluated on parameters stacked ``[Q, ...]``: ``(h [1 or Q, N, F], params) -> [Q, N, out]``.
 
-    SACLoss evaluates its ``Q`` critics through ``_vmap_qnetworkN0``: under ``torch.vmap``, or (with
-    ``deactivate_vmap``) in a loop that swaps each critic's parameters into the module. For the MLP critics
-    built here both cost more than the arithmetic (benchmarks/profile_update.py): swapping parameters is
-    hundreds of small tensor operations per call, three calls per gradient step. The critics' layers read
-    straight from the stacked parameters instead, each Linear one ``baddbmm`` over the ``Q`` axis. The
-    arithmetic is the module's own; SACLoss, its parameters, targets and keys stay as they are.
+    Each Linear is one ``baddbmm`` over the ``Q`` axis, read straight from the stacked parameters (no vmap, no
+    parameter swaps); LayerNorm and the elementwise activations act as the module's own. ``prefix`` is the
+    MLP's key path inside ``params``; ``hint`` ends the error for a layer it cannot read from stacked parameters.
     """
 
-    def __init__(self, critic: ValueOperator):
-        self.in_keys, self.out_key = list(critic.in_keys), critic.out_keys[0]
-        # an MatmulDtypeMLP critic's products in its dtype, as its own forward would run them
-        self.matmul_dtype = getattr(critic.module, "matmul_dtype", torch.float32)
-        self.min_rows = getattr(critic.module, "min_rows", 0)
+    def __init__(self, mlp: nn.Sequential, prefix: tuple[str, ...], *, what: str, hint: str):
         self.layers: list[tuple[str, tuple[str, ...], object]] = []
-        for index, layer in enumerate(critic.module):
-            path = ("module", str(index))
+        for index, layer in enumerate(mlp):
+            path = (*prefix, str(index))
             if isinstance(layer, nn.Linear) and layer.bias is not None:
                 self.layers.append(("linear", path, None))
             elif isinstance(layer, nn.LayerNorm) and layer.elementwise_affine and layer.bias is not None:
@@ -319,25 +312,14 @@ class _FusedCritics:
                 self.layers.append(("elementwise", path, layer))  # the same on [Q, N, F] as on [N, F]
             else:
                 raise TypeError(
-                    f"cannot fuse critic layer {index}: {layer!r} (fused: Linear, LayerNorm and the "
-                    f"elementwise activations of trainers.factory.ELEMENTWISE); set loss.fused_critics=false"
+                    f"cannot fuse {what} layer {index}: {layer!r} (fused: Linear, LayerNorm and the "
+                    f"elementwise activations of trainers.factory.ELEMENTWISE); {hint}"
                 )
-        if not isinstance(getattr(critic.module, "out_features", 1), int):
-            raise TypeError(
-                "cannot fuse a critic whose MLP reshapes its output; set loss.fused_critics=false"
-            )
 
-    def __call__(self, td: TensorDictBase, params: TensorDictBase) -> TensorDictBase:
-        x = torch.cat([td.get(key) for key in self.in_keys], -1)  # [*B, in]
-        batch = x.shape[:-1]
-        h = x.reshape(1, -1, x.shape[-1])  # [1, N, in]: the first layer broadcasts the inputs over Q
-        cast = self.matmul_dtype != torch.float32 and _GRADIENT_STEPS_OPEN and h.shape[1] >= self.min_rows
-        h = self._layers(h, params, self.matmul_dtype if cast else None)
-        out = h.to(x.dtype).reshape(h.shape[0], *batch, h.shape[-1])  # [Q, *B, 1]
-        return TensorDict({self.out_key: out}, batch_size=out.shape[:-1], device=out.device)
-
-    def _layers(self, h: torch.Tensor, params: TensorDictBase, dtype: torch.dtype | None) -> torch.Tensor:
-        """The critics' layers on ``h [1 or Q, N, F]``; with ``dtype``, each Linear's product in it (see
+    def __call__(
+        self, h: torch.Tensor, params: TensorDictBase, dtype: torch.dtype | None = None
+    ) -> torch.Tensor:
+        """The layers on ``h [1 or Q, N, F]``; with ``dtype``, each Linear's product in it (see
         :class:`MatmulDtypeMLP`; LayerNorm then normalizes in float32)."""
         float_dtype = h.dtype
         for kind, path, layer in self.layers:
@@ -357,6 +339,40 @@ class _FusedCritics:
             else:
                 h = layer(h)
         return h
+
+
+class _FusedCritics:
+    """All of SACLoss's Q networks in one batched forward: ``(td [*B], params [Q, ...]) -> td [Q, *B]``.
+
+    SACLoss evaluates its ``Q`` critics through ``_vmap_qnetworkN0``: under ``torch.vmap``, or (with
+    ``deactivate_vmap``) in a loop that swaps each critic's parameters into the module. For the MLP critics
+    built here both cost more than the arithmetic (benchmarks/profile_update.py): swapping parameters is
+    hundreds of small tensor operations per call, three calls per gradient step. The critics' layers read
+    straight from the stacked parameters instead (:class:`FusedLayers`). The arithmetic is the module's own;
+    SACLoss, its parameters, targets and keys stay as they are.
+    """
+
+    def __init__(self, critic: ValueOperator):
+        self.in_keys, self.out_key = list(critic.in_keys), critic.out_keys[0]
+        # an MatmulDtypeMLP critic's products in its dtype, as its own forward would run them
+        self.matmul_dtype = getattr(critic.module, "matmul_dtype", torch.float32)
+        self.min_rows = getattr(critic.module, "min_rows", 0)
+        self.layers = FusedLayers(
+            critic.module, ("module",), what="critic", hint="set loss.fused_critics=false"
+        )
+        if not isinstance(getattr(critic.module, "out_features", 1), int):
+            raise TypeError(
+                "cannot fuse a critic whose MLP reshapes its output; set loss.fused_critics=false"
+            )
+
+    def __call__(self, td: TensorDictBase, params: TensorDictBase) -> TensorDictBase:
+        x = torch.cat([td.get(key) for key in self.in_keys], -1)  # [*B, in]
+        batch = x.shape[:-1]
+        h = x.reshape(1, -1, x.shape[-1])  # [1, N, in]: the first layer broadcasts the inputs over Q
+        cast = self.matmul_dtype != torch.float32 and _GRADIENT_STEPS_OPEN and h.shape[1] >= self.min_rows
+        h = self.layers(h, params, self.matmul_dtype if cast else None)
+        out = h.to(x.dtype).reshape(h.shape[0], *batch, h.shape[-1])  # [Q, *B, 1]
+        return TensorDict({self.out_key: out}, batch_size=out.shape[:-1], device=out.device)
 
 
 class _SACLoss(SACLoss):

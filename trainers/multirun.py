@@ -22,13 +22,14 @@ import torch
 import torch.distributions.normal
 from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModuleBase
 from torchrl.modules import ProbabilisticActor
 from torchrl.objectives import SACLoss, group_optimizers
 
 from trainers.config import flat_items
-from trainers.factory import batch_split, gradient_step
+from trainers.factory import FusedLayers, batch_split, gradient_step
 
-__all__ = ["SHARED_KEYS_FREE", "StackedSAC", "check_batchable"]
+__all__ = ["SHARED_KEYS_FREE", "StackedPolicy", "StackedSAC", "check_batchable", "collection_groups"]
 
 #: config keys that may differ between runs trained in one process (the cell, its seed and its scenes); every
 #: other key shapes the networks, the update or the loop and must be equal
@@ -42,6 +43,11 @@ SHARED_KEYS_FREE = (
     "eval.seed",
     "eval.test_seed",
 )
+
+
+def _matches(key: str, patterns: Sequence[str]) -> bool:
+    """Whether ``key`` is one of ``patterns`` or lies under one that ends with a dot."""
+    return any(key == p or (p.endswith(".") and key.startswith(p)) for p in patterns)
 
 
 def check_batchable(cfgs: Sequence[DictConfig]) -> None:
@@ -58,8 +64,7 @@ def check_batchable(cfgs: Sequence[DictConfig]) -> None:
     differing = sorted(
         key
         for key in set().union(*flat)
-        if not any(key == free or (free.endswith(".") and key.startswith(free)) for free in SHARED_KEYS_FREE)
-        and len({repr(f.get(key)) for f in flat}) > 1
+        if not _matches(key, SHARED_KEYS_FREE) and len({repr(f.get(key)) for f in flat}) > 1
     )
     if differing:
         raise ValueError(
@@ -77,6 +82,22 @@ def check_batchable(cfgs: Sequence[DictConfig]) -> None:
         raise ValueError("compile.enabled: the stacked gradient step is not compiled; set it false or auto")
 
 
+#: the config keys that make a run's training environment (:func:`trainers.factory.make_env`); runs equal in
+#: all of them (they may differ in seed) can step as one batched environment
+ENV_KEYS = ("dataset.name", "mp.name", "mp.n_basis", "phase.name", "env.")
+
+
+def collection_groups(cfgs: Sequence[DictConfig]) -> list[list[int]]:
+    """The runs (indices into ``cfgs``) whose training environments are alike (:data:`ENV_KEYS`), in order of
+    first appearance; each group can collect through one batched environment and one stacked policy."""
+    groups: dict[str, list[int]] = {}
+    for index, cfg in enumerate(cfgs):
+        flat = flat_items(OmegaConf.to_container(cfg, resolve=True))
+        key = repr(sorted((k, repr(v)) for k, v in flat.items() if _matches(k, ENV_KEYS)))
+        groups.setdefault(key, []).append(index)
+    return list(groups.values())
+
+
 def _standard_normal(shape, dtype, device) -> torch.Tensor:
     return torch.randn(shape, dtype=dtype, device=device)
 
@@ -91,6 +112,40 @@ def _batched_gaussian_noise() -> Iterator[None]:
         yield
     finally:
         torch.distributions.normal._standard_normal = original
+
+
+class StackedPolicy(TensorDictModuleBase):
+    """The exploring actors of ``k`` runs as one policy for one batched environment of ``k * n`` rows.
+
+    Rows ``[i * n, (i + 1) * n)`` belong to run ``i``. The actors' MLPs run as one batched forward over
+    ``params`` (``[k, ...]`` views of :class:`StackedSAC`'s stacked actor parameters, so the policy acts with
+    the current weights; :class:`trainers.factory.FusedLayers`), then the actor's own location/scale map and
+    tanh-Gaussian sampling act on all rows at once. One call instead of ``k``: at Table A.1's sizes an actor
+    call is mostly per-call overhead (``torch.vmap`` over the actor costs more still: ~5 ms for 3 runs).
+    """
+
+    def __init__(self, actor: ProbabilisticActor, params: TensorDictBase):
+        super().__init__()
+        self.in_keys, self.out_keys = list(actor.in_keys), list(actor.out_keys)
+        network, self._sample = actor.module[0], actor.module[1]  # observation -> loc, scale; -> action
+        mlp, self._loc_scale = network.module[0], network.module[1]
+        prefix = ("module", "0", "module", "0")  # the MLP's parameters inside the actor's
+        self._layers = FusedLayers(mlp, prefix, what="actor", hint="set collector.batch_runs=false")
+        self._observation_key = network.in_keys[0]
+        self._loc_key, self._scale_key = network.out_keys
+        self.__dict__["_params"] = params  # not registered: each run's checkpoint holds its own weights
+
+    @property
+    def num_runs(self) -> int:
+        return self._params.batch_size[0]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        observation = tensordict.get(self._observation_key)  # [k * n, obs]
+        h = self._layers(observation.reshape(self.num_runs, -1, observation.shape[-1]), self._params)
+        loc, scale = self._loc_scale(h.reshape(observation.shape[0], -1))
+        tensordict.set(self._loc_key, loc)
+        tensordict.set(self._scale_key, scale)
+        return self._sample(tensordict)
 
 
 class StackedSAC:

@@ -17,6 +17,7 @@ The loop is TorchRL's SAC reference loop: collect a batch, add it to the replay 
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 import random
@@ -60,7 +61,7 @@ from trainers.factory import (
     make_update,
     matmul_dtype,
 )
-from trainers.multirun import StackedSAC, check_batchable
+from trainers.multirun import StackedPolicy, StackedSAC, check_batchable, collection_groups
 from trainers.planner_data import make_batch_sampler, pretrain, run_transitions
 
 __all__ = ["cli", "main", "quote_paths", "train", "train_many"]
@@ -103,6 +104,30 @@ def _crossed(before: int, after: int, interval: int) -> bool:
     return interval > 0 and after // interval > before // interval
 
 
+@dataclasses.dataclass(frozen=True)
+class _Schedule:
+    """The step counts the loop reads for every run at every step, read from the config once: an OmegaConf
+    attribute read costs tens of microseconds, several per run and step (12 runs: ~2 ms per iteration)."""
+
+    total_frames: int
+    init_random_frames: int
+    utd_ratio: float
+    row: int
+    save: int
+    eval: int
+
+    @classmethod
+    def of(cls, cfg: DictConfig) -> _Schedule:
+        return cls(
+            total_frames=cfg.collector.total_frames,
+            init_random_frames=cfg.collector.init_random_frames,
+            utd_ratio=cfg.optim.utd_ratio,
+            row=cfg.logger.interval,
+            save=cfg.checkpoint.interval,
+            eval=cfg.eval.interval,
+        )
+
+
 class _Run:
     """One run's parts and bookkeeping: env, agent, loss, buffer, collector, logger, counters, checkpoint.
 
@@ -112,6 +137,7 @@ class _Run:
 
     def __init__(self, cfg: DictConfig, run_dir: Path, device: torch.device):
         self.cfg, self.run_dir = cfg, run_dir
+        self.every = _Schedule.of(cfg)
         run_dir.mkdir(parents=True, exist_ok=True)
         self.checkpoint_path = run_dir / ckpt.CHECKPOINT
         state = ckpt.load_checkpoint(self.checkpoint_path) if self.checkpoint_path.exists() else None
@@ -193,7 +219,10 @@ class _Run:
             if pretrained is not None:
                 values = ", ".join(f"{key} {value:.3g}" for key, value in zip(LOSS_KEYS, pretrained.tolist()))
                 print(f"hvmp-train: {cfg.planner_data.pretrain_steps} steps on planner data: {values}")
-        self.optimizer_state = self.optimizer.state_dict  # replaced when the run's optimizer is shared
+        # replaced when the run's optimizer is shared, or when it collects through a shared collector
+        self.optimizer_state = self.optimizer.state_dict
+        self.collector_state = lambda: _cloned(self.collector.state_dict())
+        self.env_rng_state = self.train_env.rng_state
         # on the device: no per-step host sync; the terms are the environment's (registered ones included)
         self.tracker = EpisodeTracker(cfg.env.num_envs, device=device, terms=self.train_env.term_keys)
         self.window = _Window()
@@ -220,9 +249,9 @@ class _Run:
             "actor": _cloned(self.actor.state_dict()),
             "loss": _cloned(self.loss.state_dict()),
             "optimizer": self.optimizer_state(),
-            "collector": _cloned(self.collector.state_dict()),
+            "collector": self.collector_state(),
             "rng": ckpt.get_rng_state(),
-            "env_rng": self.train_env.rng_state(),
+            "env_rng": self.env_rng_state(),
         }
         if cfg.checkpoint.replay_buffer:
             payload["replay_buffer"] = ckpt.state_of_buffer(self.replay_buffer)
@@ -240,15 +269,12 @@ class _Run:
         return before, self.frames
 
     def updates_due(self) -> int:
-        cfg = self.cfg
-        return (
-            math.floor(max(self.frames - cfg.collector.init_random_frames, 0) * cfg.optim.utd_ratio)
-            - self.updates
-        )
+        every = self.every
+        return math.floor(max(self.frames - every.init_random_frames, 0) * every.utd_ratio) - self.updates
 
     def after_updates(self, before: int, due: int) -> None:
         """Count ``due`` gradient steps, then log, evaluate, test and save as the intervals ask."""
-        cfg, frames, total = self.cfg, self.frames, self.cfg.collector.total_frames
+        cfg, frames, total = self.cfg, self.frames, self.every.total_frames
         self.updates += due
         self.window.frames += frames - before
         self.window.updates += due
@@ -258,7 +284,7 @@ class _Run:
             row["train/wall_clock_s"] = self.wall_clock()
             self.log(row)
             self.last_success = row.get("train/success_rate", self.last_success)
-        if self.eval_env is not None and (_crossed(before, frames, cfg.eval.interval) or frames == total):
+        if self.eval_env is not None and (_crossed(before, frames, self.every.eval) or frames == total):
             self.log(_evaluate(cfg, self.eval_env, self.actor))
             if self.video_env is not None:
                 _log_video(cfg, self.logger, self.video_env, self.actor, step=frames)
@@ -273,18 +299,11 @@ class _Run:
 
     def row_due(self, before: int) -> bool:
         """Whether the step from ``before`` to now logs a train/* row."""
-        return (
-            _crossed(before, self.frames, self.cfg.logger.interval)
-            or self.frames == self.cfg.collector.total_frames
-        )
+        return _crossed(before, self.frames, self.every.row) or self.frames == self.every.total_frames
 
     def save_due(self, before: int) -> bool:
         """Whether the step from ``before`` to now writes a checkpoint."""
-        cfg = self.cfg
-        return (
-            _crossed(before, self.frames, cfg.checkpoint.interval)
-            or self.frames == cfg.collector.total_frames
-        )
+        return _crossed(before, self.frames, self.every.save) or self.frames == self.every.total_frames
 
     def non_finite(self, before: int) -> str | None:
         """What went NaN or infinite by this step, where this step logs or saves, else None.
@@ -318,6 +337,78 @@ class _Run:
         total = self.cfg.collector.total_frames
         if self.state is not None and self.state["frames"] == total:
             print(f"hvmp-train: {self.run_dir} had already finished at step {total}")
+
+
+class _SharedCollector:
+    """One collector for the runs of one cell trained in one process (``collector.batch_runs``).
+
+    The ``k`` runs (contiguous in :class:`trainers.multirun.StackedSAC`'s stack) step one environment of
+    ``k * env.num_envs`` rows, rows ``[i * n, (i + 1) * n)`` run ``i``'s, with one vmapped policy call
+    (:class:`trainers.multirun.StackedPolicy`): one environment step and one policy call per iteration instead
+    of ``k``. Each run still accounts for, stores and logs its own rows. Its checkpoint holds what a collector
+    of its own would (its frames, its actor's weights) and the shared environment's generator, so the run
+    resumes alone or in the group alike; a group resumes from its first run's collector and generator state.
+    The scenes differ from the runs' trained alone: one generator, seeded by the group's first seed, draws
+    them for all rows.
+    """
+
+    def __init__(self, runs: list[_Run], stacked: StackedSAC, start: int, device: torch.device):
+        first, k = runs[0], len(runs)
+        cfg, self.runs, self.rows = first.cfg, runs, first.cfg.env.num_envs
+        self.env = make_env(cfg, num_envs=k * self.rows, seed=cfg.seed)
+        scaled = OmegaConf.merge(
+            cfg,
+            {
+                "env": {"num_envs": k * self.rows},
+                "collector": {
+                    key: k * cfg.collector[key]
+                    for key in ("total_frames", "frames_per_batch", "init_random_frames")
+                },
+            },
+        )
+        # the group's actor parameters: views of the stack, so the policy acts with the latest weights
+        params = stacked.params["actor_network_params"].detach()[start : start + k]
+        policy = StackedPolicy(first.actor, params)
+        self.collector = make_collector(scaled, self.env, policy, device)
+        if first.state is not None:
+            self.collector.load_state_dict(self._scaled(first.state["collector"], k), strict=False)
+            if "env_rng" in first.state:
+                self.env.set_rng_state(first.state["env_rng"])
+            else:
+                self.env.set_seed(cfg.seed + first.frames)
+            self.collector.reset()
+        for index, run in enumerate(runs):
+            run.collector_state = functools.partial(self._run_state, index)
+            run.env_rng_state = self.env.rng_state
+
+    @staticmethod
+    def _scaled(state: dict, factor: float) -> dict:
+        """A collector state's step counters times ``factor`` (the rows of one run -> the group's, or back)."""
+
+        def scale(value):
+            return round(value * factor) if isinstance(value, int) else value
+
+        return {
+            "env_state_dict": state.get("env_state_dict", {}),
+            "frames": scale(state["frames"]),
+            "iter": state["iter"],
+            "collector_progress": {
+                key: scale(v) for key, v in (state.get("collector_progress") or {}).items()
+            },
+        }
+
+    def _run_state(self, index: int) -> dict:
+        # the run's own collector (never stepped) supplies the single-run format and the actor's weights
+        own = _cloned(self.runs[index].collector.state_dict())
+        return {**own, **self._scaled(_cloned(self.collector.state_dict()), 1 / len(self.runs))}
+
+    def __iter__(self):
+        n = self.rows
+        for batch in self.collector:
+            yield [batch[i * n : (i + 1) * n] for i in range(len(self.runs))]
+
+    def shutdown(self) -> None:
+        self.collector.shutdown()
 
 
 def train(cfg: DictConfig, run_dir: Path) -> dict[str, torch.Tensor] | None:
@@ -357,6 +448,13 @@ def train_many(jobs: list[tuple[DictConfig, Path]]) -> list[dict[str, torch.Tens
         # run's config keeps its loss on the configured critics' loop and its pretraining eager too
         cfgs = [OmegaConf.merge(run_cfg, {"compile": {"enabled": False}}) for run_cfg in cfgs]
         jobs = [(run_cfg, run_dir) for run_cfg, (_, run_dir) in zip(cfgs, jobs)]
+    # the runs of one cell next to each other: each group's stacked actor parameters are then one slice
+    if len(jobs) > 1 and OmegaConf.select(cfgs[0], "collector.batch_runs", default=False):
+        groups = collection_groups(cfgs)
+    else:
+        groups = [[index] for index in range(len(jobs))]
+    order = [index for group in groups for index in group]
+    jobs, cfgs = [jobs[index] for index in order], [cfgs[index] for index in order]
     cfg = cfgs[0]
     np.random.seed(cfg.seed)  # noqa: NPY002  (the legacy global RNG, for libraries that draw from it)
     random.seed(cfg.seed)
@@ -385,6 +483,15 @@ def train_many(jobs: list[tuple[DictConfig, Path]]) -> list[dict[str, torch.Tens
             stacked.load_optimizer_states([run.optimizer.state_dict() for run in runs])
         for k, run in enumerate(runs):
             run.optimizer_state = functools.partial(stacked.optimizer_state, k)
+    # what each iteration collects from: a shared collector per group of several runs, else the run's own
+    sources, start = [], 0
+    for group in groups:
+        members = runs[start : start + len(group)]
+        if len(members) > 1:
+            sources.append(_SharedCollector(members, stacked, start, device))
+        else:
+            sources.append([batch] for batch in members[0].collector)
+        start += len(group)
     if cfg.collector.total_frames < THESIS_STEPS:
         print(
             f"hvmp-train: a short budget, minutes on a laptop CPU (the progress bar shows the ETA); the thesis "
@@ -402,7 +509,8 @@ def train_many(jobs: list[tuple[DictConfig, Path]]) -> list[dict[str, torch.Tens
         disable=not cfg.logger.progress_bar,
         dynamic_ncols=True,
     )
-    for batches in zip(*(run.collector for run in runs)):
+    for parts in zip(*sources):
+        batches = [batch for part in parts for batch in part]
         spans = [run.collect(batch) for run, batch in zip(runs, batches)]
         due = runs[0].updates_due()
         if stacked is None:
@@ -429,9 +537,15 @@ def train_many(jobs: list[tuple[DictConfig, Path]]) -> list[dict[str, torch.Tens
             progress.set_postfix(success=f"{sum(successes) / len(successes):.2f}", refresh=False)
         progress.update(sum(after - before for before, after in spans))
     progress.close()
+    for source in sources:
+        if isinstance(source, _SharedCollector):
+            source.shutdown()
     for run in runs:
         run.close()
-    return [run.test_episodes for run in runs]
+    results: list[dict[str, torch.Tensor] | None] = [None] * len(runs)
+    for index, run in zip(order, runs):
+        results[index] = run.test_episodes
+    return results
 
 
 def _evaluate(cfg: DictConfig, eval_env, actor) -> dict[str, float]:
