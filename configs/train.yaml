@@ -128,6 +128,11 @@ compile:
                         # SACLoss's vmap whatever loss.deactivate_vmap says (trainers/factory.py says why)
   min_updates: 100_000  # auto: compile runs of at least this many gradient steps
   mode: null            # torch.compile mode: null (default) | reduce-overhead | max-autotune
+  # Recompute elementwise results (ReLU's masks) in the backward instead of saving them (AOTAutograd's
+  # aggressive_recomputation). By default AOTAutograd saves each ReLU's mask as booleans, and on the 2-core
+  # CI machine's CPU inductor writes booleans ~20x slower than eager torch: 4 of the compiled step's 5 ms of
+  # generated kernels (benchmarks/profile_compile.py)
+  recompute: true
 
 # A single run writes to runs/<dataset>/<mp>-<phase>/seed=<seed>/<time>/; each cell of a sweep (-m) to a
 # sub-directory named after its overrides, e.g. runs/sweeps/<time>/dataset=angle,mp=vmp,phase=relu,seed=1/.

@@ -589,6 +589,38 @@ def test_a_compiled_gradient_step_compiles_once_and_takes_the_eager_step(monkeyp
     torch.testing.assert_close(results["true"], results["false"], rtol=1e-4, atol=1e-5)
 
 
+def test_compile_recompute_saves_no_boolean_masks_for_the_backward(monkeypatch):
+    """compile.recompute: the compiled step's backward recomputes ReLU's masks instead of saving them as
+    booleans (inductor writes booleans slowly on some CPUs, benchmarks/profile_compile.py). The saved tensors
+    are seen through saved_tensors_hooks under AOTAutograd's min-cut partitioner (inductor's), with eager
+    kernels to stay fast. With compile.recompute=false this very step saves 4 boolean masks (checked when
+    the option was added; a compilation each way costs ~25 s, so only this side runs here)."""
+    import functools
+
+    from trainers.factory import make_env, make_loss, make_optimizer, make_sac_agent, make_update
+
+    monkeypatch.setattr(
+        torch, "compile", functools.partial(torch.compile, backend="aot_eager_decomp_partition")
+    )
+    torch._dynamo.reset()
+    cfg = compose_tiny(
+        **{"compile.enabled": "true", "network.hidden_sizes": "[8,8]", "compile.recompute": "true"}
+    )
+    env = make_env(cfg, num_envs=16, seed=0)
+    actor, critic = make_sac_agent(cfg, env, torch.device("cpu"))
+    loss, target = make_loss(cfg, actor, critic)
+    update = make_update(cfg, loss, make_optimizer(cfg, loss), target)
+    batch = env.rollout(4, break_when_any_done=False).reshape(-1).exclude("loc", "scale")
+    for _ in range(2):  # compiled, and recompiled once after the first step
+        update(batch)
+    saved = []
+    with torch.autograd.graph.saved_tensors_hooks(lambda t: saved.append(t.dtype) or t, lambda t: t):
+        update(batch)
+    torch._dynamo.reset()
+    assert saved, "nothing saved for the backward: the hooks saw no compiled step"
+    assert torch.bool not in saved, sorted(set(map(str, saved)))
+
+
 def test_resume_of_a_sweep_directory_continues_every_unfinished_run(tmp_path):
     sweep = tmp_path / "sweep"
     quick = {"collector.total_frames": 20, "eval.interval": 0, "eval.test_at_end": "false"}

@@ -14,6 +14,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 import torch
+import torch._functorch.config
 import torch.nn.functional as F
 from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDict, TensorDictBase
@@ -480,9 +481,12 @@ def make_update(
     # makes dynamo trace the loss a second time
     _ = loss.target_entropy
     compiled = torch.compile(_update, mode=cfg.compile.mode)
+    # read when AOTAutograd partitions forward and backward, at the first calls and any recompilation
+    recompute = bool(OmegaConf.select(cfg, "compile.recompute", default=False))
 
     def compiled_update(batch: TensorDictBase) -> torch.Tensor:
-        with gradient_step():  # entered outside the compiled code: dynamo then only reads the flag
+        # entered outside the compiled code: dynamo then only reads the flag
+        with gradient_step(), torch._functorch.config.patch(aggressive_recomputation=recompute):
             return compiled(batch)
 
     return compiled_update
