@@ -461,33 +461,43 @@ def make_update(
         loc = locate(rows.select("observation").clone())["loc"]
         return (torch.tanh(loc) - rows["action"]).square().sum(-1).mean()
 
-    def update(batch: TensorDictBase) -> torch.Tensor:
-        with gradient_step():
-            return _update(batch)
-
-    def _update(batch: TensorDictBase) -> torch.Tensor:
+    def objective(batch: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
+        """The loss to minimize, and the LOSS_KEYS values (detached)."""
         losses = loss(batch)
         total = losses["loss_actor"] + losses["loss_qvalue"] + losses["loss_alpha"]
         bc = behaviour_cloning(batch) if bc_weight > 0 else torch.zeros((), device=total.device)
-        (total + bc_weight * bc).backward()
+        stats = torch.stack([*(losses[key].detach() for key in LOSS_KEYS[:-1]), bc.detach()])
+        return total + bc_weight * bc, stats
+
+    def step(objective_fn, batch: TensorDictBase) -> torch.Tensor:
+        total, stats = objective_fn(batch)
+        total.backward()
         optimizer.step()
         optimizer.zero_grad(set_to_none=True)
         target_updater.step()
-        return torch.stack([*(losses[key].detach() for key in LOSS_KEYS[:-1]), bc.detach()])
+        return stats
 
     if not compile_enabled(cfg):
+
+        def update(batch: TensorDictBase) -> torch.Tensor:
+            with gradient_step():
+                return step(objective, batch)
+
         return update
     # SACLoss computes its target entropy on first use and stores it: done inside the compiled step, that write
     # makes dynamo trace the loss a second time
     _ = loss.target_entropy
-    compiled = torch.compile(_update, mode=cfg.compile.mode)
+    # Only the objective is compiled (AOTAutograd compiles its backward with it). backward() and the optimizer
+    # break dynamo's graph anyway (fused Adam is not traced), into a dozen small compiled regions whose guard
+    # checks cost ~0.1 ms each per step; eager, the fused Adam step is one kernel per group.
+    compiled = torch.compile(objective, mode=cfg.compile.mode)
     # read when AOTAutograd partitions forward and backward, at the first calls and any recompilation
     recompute = bool(OmegaConf.select(cfg, "compile.recompute", default=False))
 
     def compiled_update(batch: TensorDictBase) -> torch.Tensor:
         # entered outside the compiled code: dynamo then only reads the flag
         with gradient_step(), torch._functorch.config.patch(aggressive_recomputation=recompute):
-            return compiled(batch)
+            return step(compiled, batch)
 
     return compiled_update
 
