@@ -121,12 +121,15 @@ planner_data:
 plan_cache_dir: runs/plans  # planner results per cell, scene seed and planner settings (null: never cached)
 
 compile:
-  enabled: false        # torch.compile the gradient step: true | false | auto (runs of >= min_updates steps).
-                        # Off: measured on the 2-core CPU (benchmarks/bench_runs_per_process.py --compile, quiet,
-                        # 1 thread) it costs time, 0.72x on Table A.1's 256 x 256 after 45 s of compiling and
-                        # 1.01x on 128 x 128; measure on your device before turning it on. A compiled step uses
-                        # SACLoss's vmap whatever loss.deactivate_vmap says (trainers/factory.py says why)
-  min_updates: 100_000  # auto: compile runs of at least this many gradient steps
+  enabled: auto         # torch.compile the gradient step's objective: true | false | auto (runs of >= min_updates
+                        # gradient steps, on a device torch.compile can generate code for; a failed compilation
+                        # then runs eager with a warning). Measured on the 2-core CPU
+                        # (benchmarks/bench_runs_per_process.py --compile, quiet, 1 thread): Table A.1's 256 x 256
+                        # step 1.33x faster (1.37x with bfloat16 products), preset=quality's 128 x 128 2.08x,
+                        # after ~28 s of compiling. Several runs in one process are never compiled. A compiled
+                        # step uses SACLoss's vmap whatever loss.deactivate_vmap says (trainers/factory.py says why)
+  min_updates: 15_000   # auto: compile runs of at least this many gradient steps (compiling paid for itself after
+                        # 4.7k-11k steps in those measurements)
   mode: null            # torch.compile mode: null (default) | reduce-overhead | max-autotune
   # Recompute elementwise results (ReLU's masks) in the backward instead of saving them (AOTAutograd's
   # aggressive_recomputation). By default AOTAutograd saves each ReLU's mask as booleans, and on the 2-core

@@ -191,13 +191,28 @@ def test_quality_preset_changes_only_its_documented_levers():
 def test_compile_auto_compiles_long_budgets_only():
     from trainers.factory import compile_enabled
 
-    # off by default (it gains nothing on a CPU); auto compiles budgets of at least compile.min_updates steps
-    assert not compile_enabled(_compose("experiment=table4_3_angle"))
-    assert not compile_enabled(_compose("preset=quality", "compile.enabled=auto"))  # 20k steps
-    assert compile_enabled(_compose("experiment=table4_3_angle", "compile.enabled=auto"))  # 500k steps
+    # auto by default: budgets of at least compile.min_updates (15k) gradient steps, where a compiler exists
+    assert not compile_enabled(_compose())  # 5k steps
+    assert compile_enabled(_compose("experiment=table4_3_angle"))  # 500k steps
+    assert compile_enabled(_compose("preset=quality"))  # 20k steps
+    assert not compile_enabled(_compose("preset=fast"))  # 20k steps at half a gradient step each
+    assert not compile_enabled(_compose("experiment=table4_3_angle", "compile.enabled=false"))
     assert compile_enabled(_compose("compile.enabled=true"))
     with pytest.raises(ValueError, match=r"compile\.enabled"):
         validate_config(_compose("compile.enabled=sometimes"))
+
+
+def test_compile_auto_stays_eager_without_a_compiler(monkeypatch):
+    import torch._inductor.cpp_builder
+
+    from trainers.factory import compile_enabled
+
+    def no_compiler():
+        raise RuntimeError("no C++ compiler found")
+
+    monkeypatch.setattr(torch._inductor.cpp_builder, "get_cpp_compiler", no_compiler)
+    assert not compile_enabled(_compose("experiment=table4_3_angle"))  # auto, 500k steps
+    assert compile_enabled(_compose("experiment=table4_3_angle", "compile.enabled=true"))  # asked for: tried
 
 
 def test_logger_video_is_off_by_default_a_bool_and_needs_moviepy_for_wandb(monkeypatch):

@@ -28,6 +28,7 @@ from torchrl.objectives import SACLoss, SoftUpdate, group_optimizers
 from torchrl.record.loggers import CSVLogger, Logger, WandbLogger
 
 import envs
+from trainers.config import resolve_device
 
 __all__ = [
     "LOSS_KEYS",
@@ -422,13 +423,30 @@ def make_optimizer(cfg: DictConfig, loss: SACLoss) -> torch.optim.Optimizer:
     )
 
 
+def compiler_available(device: torch.device) -> bool:
+    """Whether ``torch.compile`` can generate code for ``device``: inductor needs a C++ compiler for the CPU
+    and Triton for CUDA."""
+    try:
+        if device.type == "cuda":
+            from torch.utils._triton import has_triton
+
+            return has_triton()
+        from torch._inductor.cpp_builder import get_cpp_compiler
+
+        get_cpp_compiler()  # raises when none of the compilers it searches for is installed
+    except Exception:  # any failure to find one means: do not compile
+        return False
+    return True
+
+
 def compile_enabled(cfg: DictConfig) -> bool:
     """Whether the gradient step is compiled: ``compile.enabled`` true/false, or ``auto``: when the run's
-    budget takes at least ``compile.min_updates`` gradient steps (compilation then pays for itself)."""
+    budget takes at least ``compile.min_updates`` gradient steps (compilation then pays for itself) and the
+    device has what ``torch.compile`` needs (:func:`compiler_available`)."""
     enabled = cfg.compile.enabled
     if enabled == "auto":
         updates = max(cfg.collector.total_frames - cfg.collector.init_random_frames, 0) * cfg.optim.utd_ratio
-        return updates >= cfg.compile.min_updates
+        return updates >= cfg.compile.min_updates and compiler_available(resolve_device(cfg.device))
     return bool(enabled)
 
 
@@ -493,10 +511,16 @@ def make_update(
     compiled = torch.compile(objective, mode=cfg.compile.mode)
     # read when AOTAutograd partitions forward and backward, at the first calls and any recompilation
     recompute = bool(OmegaConf.select(cfg, "compile.recompute", default=False))
+    # auto turned compilation on by itself: where it fails (a compiler's headers missing, say), train eager
+    fall_back = cfg.compile.enabled == "auto"
 
     def compiled_update(batch: TensorDictBase) -> torch.Tensor:
         # entered outside the compiled code: dynamo then only reads the flag
-        with gradient_step(), torch._functorch.config.patch(aggressive_recomputation=recompute):
+        with (
+            gradient_step(),
+            torch._functorch.config.patch(aggressive_recomputation=recompute),
+            torch._dynamo.config.patch(suppress_errors=fall_back),
+        ):
             return step(compiled, batch)
 
     return compiled_update

@@ -50,6 +50,7 @@ from trainers.factory import (
     LOSS_KEYS,
     SAC_KEYS,
     batch_split,
+    compile_enabled,
     logger_state,
     make_collector,
     make_env,
@@ -203,6 +204,7 @@ class _Run:
                 if (dtype := matmul_dtype(cfg, device)) == torch.float32
                 else f" (network products in {dtype})"
             )
+            + (" (gradient step compiled: compile.enabled)" if compile_enabled(cfg) else "")
         )
         # the planner's transitions, planned (or read from the cache) once for the batches and the pretraining
         pretrain_steps = OmegaConf.select(cfg, "planner_data.pretrain_steps", default=0)
