@@ -128,12 +128,17 @@ def bench_compile(args) -> tuple[float, float, float]:
     return rates[0], rates[1], first
 
 
+def bench_one_process(k_runs: int, args, root: Path, *extra: str) -> float:
+    """Run-env-steps per second of K runs in one process (``train_many``), start-up included."""
+    cfgs = compose_cells(k_runs, argparse.Namespace(**{**vars(args), "override": [*args.override, *extra]}))
+    start = time.perf_counter()
+    train_many([(cfg, root / f"together-{k_runs}{''.join(extra)}" / str(k)) for k, cfg in enumerate(cfgs)])
+    return k_runs * args.frames / (time.perf_counter() - start)
+
+
 def bench_end_to_end(k_runs: int, args, root: Path) -> tuple[float, float]:
     """Run-env-steps per second: (K separate processes, ``args.parallel`` at a time; K runs in one process)."""
-    cfgs = compose_cells(k_runs, args)
-    start = time.perf_counter()
-    train_many([(cfg, root / f"together-{k_runs}" / str(k)) for k, cfg in enumerate(cfgs)])
-    together = k_runs * args.frames / (time.perf_counter() - start)
+    together = bench_one_process(k_runs, args, root)
 
     env = {**os.environ, "OMP_WAIT_POLICY": "PASSIVE"}
     commands = [
@@ -178,6 +183,11 @@ def main() -> None:
     parser.add_argument("--override", nargs="*", default=[], help="hydra overrides for every run")
     parser.add_argument("--compile", action="store_true", help="(c): torch.compile's gain and its break-even")
     parser.add_argument(
+        "--batch-runs-ab",
+        action="store_true",
+        help="(b) as one process with collector.batch_runs false then true, back to back (no separate processes)",
+    )
+    parser.add_argument(
         "--compile-preset",
         default="",
         help="preset of (c) ('' : Table A.1's 256 x 256, what the 500k runs use)",
@@ -207,6 +217,21 @@ def main() -> None:
         if gain > 0:
             print(f"\ncompilation pays off after about {first / gain:,.0f} gradient steps", flush=True)
     if not args.frames:
+        return
+    if args.batch_runs_ab:
+        print(
+            "\n| K | (b) K runs in one process, run-env-steps/s: collector.batch_runs=false | true | ratio |"
+        )
+        print("|---|---|---|---|")
+        with tempfile.TemporaryDirectory() as tmp:
+            for k_runs in args.runs:
+                rates = [
+                    bench_one_process(k_runs, args, Path(tmp), f"collector.batch_runs={on}")
+                    for on in ("false", "true")
+                ]
+                print(
+                    f"| {k_runs} | {rates[0]:.0f} | {rates[1]:.0f} | {rates[1] / rates[0]:.2f} |", flush=True
+                )
         return
     print(
         f"\n| K | (b) run-env-steps/s, K processes {args.parallel} at a time | K runs in one process | ratio |"

@@ -1,8 +1,8 @@
-"""Why ``torch.compile`` makes the gradient step slower on this CPU: inductor's kernels that write boolean masks.
+"""Why a compiled gradient step was slower than an eager one on this CPU, and what ``compile.recompute`` changes.
 
-``compile.enabled`` is off by default because the compiled SAC step measured slower than the eager one on the
-2-core CI machine (benchmarks/README.md, ``bench_runs_per_process.py --compile``). This script shows where the
-time goes, in two parts:
+Until session 10 the compiled SAC step measured slower than the eager one on the 2-core CI machine
+(benchmarks/README.md, ``bench_runs_per_process.py --compile``): inductor's kernels that write boolean masks.
+This script shows it, in two parts:
 
 (a) one elementwise comparison, ``x <= 0`` over 131,072 float32 values, eager against compiled, writing a
     boolean result and (for contrast) a float32 one: on the CI machine's CPU inductor's vectorized boolean
@@ -76,6 +76,9 @@ def compiled_step_kernels(matmul_dtype: str, top: int) -> None:
     updates, step_ms = {}, {}
     for name, (enabled, recompute) in variants.items():
         cfg.compile.enabled, cfg.compile.recompute = enabled, recompute
+        # dynamo caches compiled code per function, and its guards do not look at the partitioner's
+        # settings: without a reset the second compiled variant would reuse the first one's graphs
+        torch._dynamo.reset()
         torch.manual_seed(0)
         actor, critic = factory.make_sac_agent(cfg, env, torch.device("cpu"))
         loss, target = factory.make_loss(cfg, actor, critic)

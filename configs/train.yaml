@@ -12,7 +12,8 @@ defaults:
   - preset: null      # preset=fast: the settings tuned for wall-clock speed (configs/preset/fast.yaml)
   - experiment: null  # experiment=table4_3_angle: a thesis table's cells as one sweep (configs/experiment/)
 
-seed: 0          # seeds torch, numpy, python and the training envs: same seed, same run
+seed: 0          # seeds torch, numpy, python and the training envs: same seed, same run (runs trained in one
+                 # process share torch's stream: exploration noise, replay sampling; each keeps its scenes)
 device: cpu      # networks and replay buffer: cpu | cuda | cuda:N | auto (cuda when available)
 threads: 1       # torch intra-op threads: these small MLPs gain nothing from more; null: torch's default
 resume: null     # a run directory: continue that run in place from its last checkpoint
@@ -132,9 +133,10 @@ compile:
                         # 4.7k-11k steps in those measurements)
   mode: null            # torch.compile mode: null (default) | reduce-overhead | max-autotune
   # Recompute elementwise results (ReLU's masks) in the backward instead of saving them (AOTAutograd's
-  # aggressive_recomputation). By default AOTAutograd saves each ReLU's mask as booleans, and on the 2-core
-  # CI machine's CPU inductor writes booleans ~20x slower than eager torch: 4 of the compiled step's 5 ms of
-  # generated kernels (benchmarks/profile_compile.py)
+  # aggressive_recomputation). AOTAutograd may save ReLU's masks as booleans, and on the 2-core CI machine's CPU
+  # inductor writes booleans ~17x slower than eager torch: when the whole update was compiled, those kernels
+  # were 4 of its 5 ms of generated code. The objective compiled alone (now) saved none at 256 x 256, and
+  # recomputing still made its step 1.09x faster there (benchmarks/profile_compile.py). Measured on a CPU only
   recompute: true
 
 # A single run writes to runs/<dataset>/<mp>-<phase>/seed=<seed>/<time>/; each cell of a sweep (-m) to a

@@ -242,8 +242,11 @@ class ViaPointEnv(EnvBase):
         Number of parallel episodes ``N``.
     device : torch.device or str, optional
         Where the dynamics run; default: the device of ``mp``.
-    seed : int, optional
-        Seed of the environment's generator (start, obstacle); None draws one. See also :meth:`set_seed`.
+    seed : int or sequence of int, optional
+        Seed of the environment's generator (start, obstacle); None draws one. See also :meth:`set_seed`. A
+        sequence of ``k`` seeds splits the ``N`` rows into ``k`` equal blocks, each with a generator of its own:
+        block ``i`` then draws the episodes an environment of ``N / k`` rows seeded ``seed[i]`` would, given the
+        same actions (several training runs stepped as one environment keep their own scenes).
 
     Notes
     -----
@@ -281,7 +284,7 @@ class ViaPointEnv(EnvBase):
         config: ViaPointConfig | None = None,
         batch_size: int | Sequence[int] = 1,
         device: torch.device | str | None = None,
-        seed: int | None = None,
+        seed: int | Sequence[int] | None = None,
     ):
         if not isinstance(mp, hvmp.LowerLayer):
             missing = [name for name in _LOWER_LAYER_MEMBERS if not hasattr(mp, name)]
@@ -307,6 +310,9 @@ class ViaPointEnv(EnvBase):
         batch_size = torch.Size(batch_size)
         if len(batch_size) != 1 or batch_size[0] < 1:
             raise ValueError(f"batch_size must be [N] with N >= 1, got {list(batch_size)}")
+        seeds = [seed] if seed is None or isinstance(seed, int) else [int(value) for value in seed]
+        if not seeds or batch_size[0] % len(seeds):
+            raise ValueError(f"seed: {len(seeds)} seeds cannot split {batch_size[0]} rows into equal blocks")
         device = mp.device if device is None else torch.device(device)
         super().__init__(device=device, batch_size=batch_size)
 
@@ -317,8 +323,9 @@ class ViaPointEnv(EnvBase):
         self._take_reward_terms()
         self._build_constants()
         self._build_specs()
-        self._rng = torch.Generator(device=self.device)
-        self._set_seed(seed)
+        self._rngs = [torch.Generator(device=self.device) for _ in seeds]
+        for block, block_seed in enumerate(seeds):
+            self._seed_block(block, block_seed)
         # zeros until the first reset(), which draws the first episodes: a seed fixes them wherever it is set
         self._allocate_state()
 
@@ -469,10 +476,23 @@ class ViaPointEnv(EnvBase):
     def _reset_state(self, mask: torch.Tensor | None) -> None:
         """Start new episodes where ``mask [N]`` is True (everywhere if None); other rows stay as they are."""
         s, cfg, n = self._s, self.config, self.batch_size[0]
-        dtype, dev, rng = self.mp.dtype, self.device, self._rng
+        dtype, dev, rngs = self.mp.dtype, self.device, self._rngs
+        rows = n // len(rngs)
+        # A block's generator advances only when one of its rows starts an episode, as the generator of an
+        # environment of its own would (one host read per reset, and only with several blocks).
+        drawing = (
+            [True] * len(rngs) if mask is None or len(rngs) == 1 else mask.reshape(-1, rows).any(-1).tolist()
+        )
 
         def uniform(*shape):
-            return torch.rand(n, *shape, dtype=dtype, device=dev, generator=rng)
+            return torch.cat(
+                [
+                    torch.rand(rows, *shape, dtype=dtype, device=dev, generator=rng)
+                    if draws
+                    else torch.zeros(rows, *shape, dtype=dtype, device=dev)  # masked out below
+                    for rng, draws in zip(rngs, drawing)
+                ]
+            )
 
         # Draw for every row, keep the masked ones: no host sync, and the stream does not depend on the mask.
         angle, radius = 2.0 * math.pi * uniform(), cfg.start_radius * uniform().sqrt()  # uniform in a disc
@@ -748,19 +768,25 @@ class ViaPointEnv(EnvBase):
             out.set(key, self._s[key].to(torch.float32)[:, None])
         return out
 
-    def _set_seed(self, seed: int | None) -> None:
+    def _seed_block(self, block: int, seed: int | None) -> None:
         if seed is None:
-            self._rng.seed()
+            self._rngs[block].seed()
         else:
-            self._rng.manual_seed(int(seed))
+            self._rngs[block].manual_seed(int(seed))
 
-    def rng_state(self) -> torch.Tensor:
-        """The state of the environment's generator (start positions, obstacles), for checkpoints."""
-        return self._rng.get_state()
+    def _set_seed(self, seed: int | None) -> None:
+        # with k blocks of rows (a sequence of seeds at construction), block i is seeded seed + i
+        for block in range(len(self._rngs)):
+            self._seed_block(block, None if seed is None else int(seed) + block)
 
-    def set_rng_state(self, state: torch.Tensor) -> None:
+    def rng_state(self, block: int = 0) -> torch.Tensor:
+        """The state of the environment's generator (start positions, obstacles), for checkpoints; with
+        several blocks of rows (see ``seed``), that of ``block``'s."""
+        return self._rngs[block].get_state()
+
+    def set_rng_state(self, state: torch.Tensor, block: int = 0) -> None:
         """Restore what :meth:`rng_state` returned: the next resets draw the same episodes again."""
-        self._rng.set_state(state)
+        self._rngs[block].set_state(state)
 
     # -- planning ------------------------------------------------------------------------------------
     def get_state(self) -> TensorDict:
@@ -863,7 +889,7 @@ class ViaPointEnv(EnvBase):
         device = torch.device(device)
         if device == self.device:
             return self
-        seed = int(torch.randint(2**62, (), generator=self._rng, device=self.device))
+        seeds = [int(torch.randint(2**62, (), generator=rng, device=self.device)) for rng in self._rngs]
         super().to(device)
         self.mp = self.mp.to(device=self.device)
         for name in ("arena_low", "arena_high", "obstacle_box_low", "obstacle_box_high", "obstacle_radii"):
@@ -873,8 +899,9 @@ class ViaPointEnv(EnvBase):
         self._nominal_table = self._nominal_table.to(self.device)
         self._nominal_packed = self._nominal_packed.to(self.device)
         self._s = {key: value.to(self.device) for key, value in self._s.items()}
-        self._rng = torch.Generator(device=self.device)
-        self._rng.manual_seed(seed)
+        self._rngs = [torch.Generator(device=self.device) for _ in seeds]
+        for block, seed in enumerate(seeds):
+            self._seed_block(block, seed)
         return self
 
     # -- scripted scenarios -------------------------------------------------------------------------------
@@ -998,7 +1025,7 @@ def make_env(
     phase: str | Phase = "relu",
     num_envs: int = 1,
     device: torch.device | str = "cpu",
-    seed: int | None = None,
+    seed: int | Sequence[int] | None = None,
     n_basis: int = 20,
     **overrides,
 ) -> ViaPointEnv:
@@ -1016,8 +1043,9 @@ def make_env(
     num_envs : int
         Parallel episodes (the batch size N).
     device : torch.device or str
-    seed : int, optional
-        Seeds the environment's generator: the same seed gives the same episodes.
+    seed : int or sequence of int, optional
+        Seeds the environment's generator: the same seed gives the same episodes. A sequence: one generator per
+        equal block of rows (see :class:`ViaPointEnv`).
     **overrides
         Fields of :class:`ViaPointConfig`; an unknown field raises ``ValueError``.
     """

@@ -188,8 +188,11 @@ def test_quality_preset_changes_only_its_documented_levers():
         assert OmegaConf.select(cfg, key) == OmegaConf.select(default, key), key
 
 
-def test_compile_auto_compiles_long_budgets_only():
+def test_compile_auto_compiles_long_budgets_only(monkeypatch):
+    import trainers.factory
     from trainers.factory import compile_enabled
+
+    monkeypatch.setattr(trainers.factory, "compiler_available", lambda device: True)  # any test machine
 
     # auto by default: budgets of at least compile.min_updates (15k) gradient steps, where a compiler exists
     assert not compile_enabled(_compose())  # 5k steps

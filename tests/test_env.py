@@ -359,6 +359,38 @@ def test_rng_state_round_trip_redraws_the_same_episodes(lshape, nominal):
     torch.testing.assert_close(env.reset()["observation"], first, atol=0, rtol=0)
 
 
+def test_seed_blocks_draw_what_environments_of_their_own_would(lshape, nominal):
+    """Seeds [3, 5, 8] on 6 rows: rows 2i, 2i + 1 meet exactly the episodes of a 2-row environment seeded
+    seeds[i] under the same actions, resets included (a block's generator advances only when one of its rows
+    starts an episode, not when another block's does). What several runs stepped as one environment rely on."""
+    seeds, steps = [3, 5, 8], 12
+    blocked = build(lshape, nominal, "vmp", "relu", n=6, seed=seeds)
+    actions = torch.rand(steps, 6, 4, generator=torch.Generator().manual_seed(0)) * 2 - 1
+
+    def run(env, actions):
+        td, seen, ended = env.reset(), [], torch.zeros(env.batch_size[0])
+        for action in actions:
+            td["action"] = action
+            td, td_next = env.step_and_maybe_reset(td)
+            seen += [td["next", "observation"], td_next["observation"]]  # after the step, after any reset
+            ended += td["next", "done"].squeeze(-1)
+            td = td_next
+        return torch.stack(seen), ended
+
+    got, ended = run(blocked, actions)
+    assert (ended >= 1).all() and len(set(ended.tolist())) > 1  # episodes ended, at different times
+    for i, seed in enumerate(seeds):
+        alone, _ = run(build(lshape, nominal, "vmp", "relu", n=2, seed=seed), actions[:, 2 * i : 2 * i + 2])
+        torch.testing.assert_close(got[:, 2 * i : 2 * i + 2], alone, atol=0, rtol=0)
+    # each block's generator state on its own, for each run's checkpoint
+    state = blocked.rng_state(1)
+    first = blocked.reset()["observation"][2:4]
+    blocked.set_rng_state(state, 1)
+    torch.testing.assert_close(blocked.reset()["observation"][2:4], first, atol=0, rtol=0)
+    with pytest.raises(ValueError, match="seed: 4 seeds cannot split 6 rows"):
+        build(lshape, nominal, "vmp", "relu", n=6, seed=[1, 2, 3, 4])
+
+
 def test_set_seed_restarts_the_stream_and_scenes_match_across_primitives(lshape, nominal):
     env = build(lshape, nominal, "vmp", "relu", n=5, seed=0)
     env.set_seed(3)

@@ -232,6 +232,37 @@ def test_stacked_policy_acts_as_each_runs_own_actor():
         assert stacked["action"].abs().max() <= 1.0
 
 
+def test_stacked_policy_acts_with_the_weights_the_stacked_step_trained():
+    """The policy reads views of StackedSAC's stacked actor parameters: after gradient steps it still acts as
+    each run's own (updated) actor; a copy of the parameters would act with the initial weights."""
+    cfgs = [compose_tiny(seed=seed) for seed in range(2)]
+    losses, actors, batches = [], [], []
+    for k, cfg in enumerate(cfgs):
+        env = factory.make_env(cfg, num_envs=16, seed=k)
+        torch.manual_seed(k)
+        actor, critic = factory.make_sac_agent(cfg, env, torch.device("cpu"))
+        losses.append(factory.make_loss(cfg, actor, critic)[0])
+        actors.append(actor)
+        rollout = env.rollout(16, break_when_any_done=False).reshape(-1).exclude("loc", "scale")
+        batches.append(rollout[torch.randint(rollout.numel(), (16,))])
+    stacked = StackedSAC(losses, actors, lr=1e-2, tau=0.005)
+    policy = StackedPolicy(actors[0], stacked.params["actor_network_params"].detach())
+    observation = torch.randn(4, env.observation_spec["observation"].shape[-1])
+    before = policy(TensorDict({"observation": observation}, batch_size=[4]))["loc"].clone()
+    for _ in range(5):
+        stacked.update(torch.stack(batches))
+    with torch.no_grad():
+        after = policy(TensorDict({"observation": observation}, batch_size=[4]))["loc"]
+        own = torch.cat(
+            [
+                actors[i](TensorDict({"observation": observation[2 * i : 2 * i + 2]}, [2]))["loc"]
+                for i in range(2)
+            ]
+        )
+    assert (after - before).abs().max() > 1e-3  # the steps moved the weights
+    torch.testing.assert_close(after, own, rtol=1e-6, atol=1e-6)
+
+
 def test_collection_groups_are_the_cells():
     cells = [compose_tiny(seed=0), compose_tiny(seed=1, phase="linear"), compose_tiny(seed=2)]
     cells.append(compose_tiny(seed=3, **{"+env.overrides.k_col": 2.0}))

@@ -580,8 +580,8 @@ def test_a_compiled_gradient_step_compiles_once_and_takes_the_eager_step(monkeyp
         update = make_update(cfg, loss, make_optimizer(cfg, loss), target)
         batch = env.rollout(4, break_when_any_done=False).reshape(-1).exclude("loc", "scale")
         torch.manual_seed(1)
-        # one graph per optimizer group plus one recompilation after the first step are expected; one per
-        # call (the bug) exceeds a limit of 6 by the eighth call and raises
+        # one graph for the objective plus a recompilation after the first step are expected; one per call
+        # (the bug) exceeds a limit of 6 by the eighth call and raises
         with torch._dynamo.config.patch(recompile_limit=6, fail_on_recompile_limit_hit=True):
             results[enabled] = torch.stack([update(batch) for _ in range(8)])
     torch._dynamo.reset()

@@ -100,8 +100,9 @@ SAC_KEYS = (
 LOSS_KEYS = ("loss_actor", "loss_qvalue", "loss_alpha", "alpha", "entropy", "loss_bc")
 
 
-def make_env(cfg: DictConfig, *, num_envs: int, seed: int) -> EnvBase:
-    """The batched via-point environment of the configured dataset x MP x phase cell, ``batch_size=[num_envs]``."""
+def make_env(cfg: DictConfig, *, num_envs: int, seed: int | list[int]) -> EnvBase:
+    """The batched via-point environment of the configured dataset x MP x phase cell, ``batch_size=[num_envs]``
+    (a list of seeds: one generator per equal block of rows, see :class:`envs.ViaPointEnv`)."""
     return envs.make_env(
         dataset=cfg.dataset.name,
         mp=cfg.mp.name,
@@ -510,7 +511,9 @@ def make_update(
     # checks cost ~0.1 ms each per step; eager, the fused Adam step is one kernel per group.
     compiled = torch.compile(objective, mode=cfg.compile.mode)
     # read when AOTAutograd partitions forward and backward, at the first calls and any recompilation
-    recompute = bool(OmegaConf.select(cfg, "compile.recompute", default=False))
+    recompute = bool(
+        OmegaConf.select(cfg, "compile.recompute", default=True)
+    )  # (configs saved before it: on)
     # auto turned compilation on by itself: where it fails (a compiler's headers missing, say), train eager
     fall_back = cfg.compile.enabled == "auto"
 

@@ -204,7 +204,11 @@ class _Run:
                 if (dtype := matmul_dtype(cfg, device)) == torch.float32
                 else f" (network products in {dtype})"
             )
-            + (" (gradient step compiled: compile.enabled)" if compile_enabled(cfg) else "")
+            + (
+                f" (compiling the gradient step: compile.enabled={cfg.compile.enabled})"
+                if compile_enabled(cfg)
+                else ""
+            )
         )
         # the planner's transitions, planned (or read from the cache) once for the batches and the pretraining
         pretrain_steps = OmegaConf.select(cfg, "planner_data.pretrain_steps", default=0)
@@ -345,19 +349,20 @@ class _SharedCollector:
     """One collector for the runs of one cell trained in one process (``collector.batch_runs``).
 
     The ``k`` runs (contiguous in :class:`trainers.multirun.StackedSAC`'s stack) step one environment of
-    ``k * env.num_envs`` rows, rows ``[i * n, (i + 1) * n)`` run ``i``'s, with one vmapped policy call
-    (:class:`trainers.multirun.StackedPolicy`): one environment step and one policy call per iteration instead
-    of ``k``. Each run still accounts for, stores and logs its own rows. Its checkpoint holds what a collector
+    ``k * env.num_envs`` rows, rows ``[i * n, (i + 1) * n)`` run ``i``'s, with one policy call for all
+    (:class:`trainers.multirun.StackedPolicy`, batched products over the stacked actors): one environment step
+    and one policy call per iteration instead of ``k``. Each run still accounts for, stores and logs its own rows. Its checkpoint holds what a collector
     of its own would (its frames, its actor's weights) and the shared environment's generator, so the run
-    resumes alone or in the group alike; a group resumes from its first run's collector and generator state.
-    The scenes differ from the runs' trained alone: one generator, seeded by the group's first seed, draws
-    them for all rows.
+    resumes alone or in the group alike. Each run's rows draw their scenes from a generator of their own (seeded,
+    saved and restored as a run trained alone would), so a run meets the same sequence of training scenes
+    whichever runs it is grouped with; the group's step counters resume from its first run's checkpoint.
     """
 
     def __init__(self, runs: list[_Run], stacked: StackedSAC, start: int, device: torch.device):
         first, k = runs[0], len(runs)
         cfg, self.runs, self.rows = first.cfg, runs, first.cfg.env.num_envs
-        self.env = make_env(cfg, num_envs=k * self.rows, seed=cfg.seed)
+        # each run's rows draw from a generator of its own, seeded as the run's own environment would be
+        self.env = make_env(cfg, num_envs=k * self.rows, seed=[run.cfg.seed for run in runs])
         scaled = OmegaConf.merge(
             cfg,
             {
@@ -374,14 +379,18 @@ class _SharedCollector:
         self.collector = make_collector(scaled, self.env, policy, device)
         if first.state is not None:
             self.collector.load_state_dict(self._scaled(first.state["collector"], k), strict=False)
-            if "env_rng" in first.state:
-                self.env.set_rng_state(first.state["env_rng"])
-            else:
-                self.env.set_seed(cfg.seed + first.frames)
+            for block, run in enumerate(runs):  # as each run's own environment continues (see _Run)
+                if "env_rng" in run.state:
+                    state = run.state["env_rng"]
+                else:  # older checkpoints: seeded by the step
+                    state = (
+                        torch.Generator(self.env.device).manual_seed(run.cfg.seed + run.frames).get_state()
+                    )
+                self.env.set_rng_state(state, block)
             self.collector.reset()
-        for index, run in enumerate(runs):
-            run.collector_state = functools.partial(self._run_state, index)
-            run.env_rng_state = self.env.rng_state
+        for block, run in enumerate(runs):
+            run.collector_state = functools.partial(self._run_state, block)
+            run.env_rng_state = functools.partial(self.env.rng_state, block)
 
     @staticmethod
     def _scaled(state: dict, factor: float) -> dict:
@@ -470,10 +479,6 @@ def train_many(jobs: list[tuple[DictConfig, Path]]) -> list[dict[str, torch.Tens
             + ", ".join(f"{run.frames} ({run.run_dir})" for run in runs)
             + ": resume them one at a time"
         )
-    if len(runs) > 1:
-        torch.manual_seed(cfg.seed)  # the runs' shared stream: exploration noise and replay sampling
-    if runs[0].state is not None:
-        ckpt.set_rng_state(runs[0].state["rng"])
     stacked = None
     if len(runs) > 1:
         stacked = StackedSAC(
@@ -494,6 +499,12 @@ def train_many(jobs: list[tuple[DictConfig, Path]]) -> list[dict[str, torch.Tens
         else:
             sources.append([batch] for batch in members[0].collector)
         start += len(group)
+    # after everything is built (a collector draws from torch's generator as it starts), so that a resumed
+    # process continues the stream where the killed one saved it
+    if len(runs) > 1:
+        torch.manual_seed(cfg.seed)  # the runs' shared stream: exploration noise and replay sampling
+    if runs[0].state is not None:
+        ckpt.set_rng_state(runs[0].state["rng"])
     if cfg.collector.total_frames < THESIS_STEPS:
         print(
             f"hvmp-train: a short budget, minutes on a laptop CPU (the progress bar shows the ETA); the thesis "
