@@ -485,6 +485,8 @@ class ViaPointEnv(EnvBase):
         )
 
         def uniform(*shape):
+            if len(rngs) == 1:
+                return torch.rand(n, *shape, dtype=dtype, device=dev, generator=rngs[0])
             return torch.cat(
                 [
                     torch.rand(rows, *shape, dtype=dtype, device=dev, generator=rng)
