@@ -25,7 +25,7 @@ from omegaconf import OmegaConf
 from trainers import checkpoint as ckpt
 from trainers.config import CONFIG_DIR
 from trainers.evaluate import EXTRA_ROWS, GAP_ROWS, TEST_ROWS
-from trainers.factory import LOSS_KEYS
+from trainers.factory import LOSS_KEYS, compiler_available
 from trainers.train import train
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -587,6 +587,41 @@ def test_a_compiled_gradient_step_compiles_once_and_takes_the_eager_step(monkeyp
     torch._dynamo.reset()
     # the same eight steps: same losses, up to float rounding (compiled vmap or fused against eager)
     torch.testing.assert_close(results["true"], results["false"], rtol=1e-4, atol=1e-5)
+
+
+@pytest.mark.skipif(
+    not compiler_available(torch.device("cpu")),
+    reason="inductor needs a C++ compiler (compile.enabled=auto stays eager without one)",
+)
+def test_an_inductor_compiled_step_takes_the_eager_step(monkeypatch):
+    """compile.enabled=auto compiles the thesis's long runs with inductor and compile.recompute: their steps must
+    be the eager ones (the other compile tests use dynamo's eager backend, which generates no code). With the
+    policy noise set to zero both paths are deterministic: 10 steps on fixed batches, float32, 1e-5."""
+    import torch.distributions.normal
+
+    from trainers.factory import make_env, make_loss, make_optimizer, make_sac_agent, make_update
+
+    monkeypatch.setattr(
+        torch.distributions.normal,
+        "_standard_normal",
+        lambda shape, dtype, device: torch.zeros(shape, dtype=dtype, device=device),
+    )
+    torch._dynamo.reset()
+    steps = {}
+    for enabled in ("false", "true"):
+        cfg = compose_tiny(**{"compile.enabled": enabled, "network.hidden_sizes": "[16,16]"})
+        env = make_env(cfg, num_envs=16, seed=0)
+        torch.manual_seed(0)
+        actor, critic = make_sac_agent(cfg, env, torch.device("cpu"))
+        loss, target = make_loss(cfg, actor, critic)
+        update = make_update(cfg, loss, make_optimizer(cfg, loss), target)
+        torch.manual_seed(1)
+        batch = env.rollout(4, break_when_any_done=False).reshape(-1).exclude("loc", "scale")
+        losses = torch.stack([update(batch) for _ in range(10)])
+        steps[enabled] = (losses, torch.cat([p.detach().flatten() for p in loss.parameters()]))
+    torch._dynamo.reset()
+    for compiled, eager in zip(steps["true"], steps["false"]):
+        torch.testing.assert_close(compiled, eager, rtol=1e-5, atol=1e-5)
 
 
 def test_compile_recompute_saves_no_boolean_masks_for_the_backward(monkeypatch):
