@@ -351,11 +351,12 @@ class _SharedCollector:
     The ``k`` runs (contiguous in :class:`trainers.multirun.StackedSAC`'s stack) step one environment of
     ``k * env.num_envs`` rows, rows ``[i * n, (i + 1) * n)`` run ``i``'s, with one policy call for all
     (:class:`trainers.multirun.StackedPolicy`, batched products over the stacked actors): one environment step
-    and one policy call per iteration instead of ``k``. Each run still accounts for, stores and logs its own rows. Its checkpoint holds what a collector
-    of its own would (its frames, its actor's weights) and the shared environment's generator, so the run
-    resumes alone or in the group alike. Each run's rows draw their scenes from a generator of their own (seeded,
-    saved and restored as a run trained alone would), so a run meets the same sequence of training scenes
-    whichever runs it is grouped with; the group's step counters resume from its first run's checkpoint.
+    and one policy call per iteration instead of ``k``. Each run still accounts for, stores and logs its own
+    rows, and its rows draw their scenes from a generator of their own (the environment's per-block seeds),
+    seeded, saved and restored as a run trained alone would: a run meets the same sequence of training scenes
+    whichever runs it is grouped with. Its checkpoint holds what a collector of its own would (its frames, its
+    actor's weights, its generator's state), so it resumes alone or in a group alike; the group's step
+    counters resume from its first run's checkpoint.
     """
 
     def __init__(self, runs: list[_Run], stacked: StackedSAC, start: int, device: torch.device):
