@@ -51,6 +51,7 @@ from trainers.config import CONFIG_DIR, resolve_device, validate_config
 from trainers.episodes import run_episodes
 from trainers.factory import (
     SAC_KEYS,
+    compile_env,
     make_collector,
     make_env,
     make_loss,
@@ -149,7 +150,7 @@ def run_ours(args, eval_env, seed: int) -> Curve:
     validate_config(cfg)
     torch.manual_seed(cfg.seed)
     device = resolve_device(cfg.device)
-    env = make_env(cfg, num_envs=cfg.env.num_envs, seed=cfg.seed)
+    env = compile_env(cfg, make_env(cfg, num_envs=cfg.env.num_envs, seed=cfg.seed))
     actor, critic = make_sac_agent(cfg, env, device)
     loss, target_updater = make_loss(cfg, actor, critic)
     update = make_update(cfg, loss, make_optimizer(cfg, loss), target_updater)

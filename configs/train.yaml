@@ -138,6 +138,11 @@ compile:
   # were 4 of its 5 ms of generated code. The objective compiled alone (now) saved none at 256 x 256, and
   # recomputing still made its step 1.09x faster there (benchmarks/profile_compile.py). Measured on a CPU only
   recompute: true
+  # Also compile the training environment's dynamics (envs.ViaPointEnv.compile) whenever the gradient step is
+  # compiled: a macro step is ~1000 small tensor operations, fused into a few kernels compiled. At Table A.1's
+  # N = 1 with VMP, 1 thread on the 2-core CPU: 1.28 -> 0.48 ms per environment step. Evaluation and planner
+  # environments stay eager (they run rarely, at other batch sizes)
+  env: true
 
 # A single run writes to runs/<dataset>/<mp>-<phase>/seed=<seed>/<time>/; each cell of a sweep (-m) to a
 # sub-directory named after its overrides, e.g. runs/sweeps/<time>/dataset=angle,mp=vmp,phase=relu,seed=1/.

@@ -326,6 +326,7 @@ class ViaPointEnv(EnvBase):
         self._rngs = [torch.Generator(device=self.device) for _ in seeds]
         for block, block_seed in enumerate(seeds):
             self._seed_block(block, block_seed)
+        self._dynamics = self._transition  # eager until compile()
         # zeros until the first reset(), which draws the first episodes: a seed fixes them wherever it is set
         self._allocate_state()
 
@@ -578,7 +579,33 @@ class ViaPointEnv(EnvBase):
 
     def _advance(self, action: torch.Tensor) -> None:
         """One macro step for every episode, from an already validated ``action [N, 4]`` in the MP's dtype."""
-        self._s = self._transition(self._s, action, path_metrics=True)
+        self._s = self._dynamics(self._s, action, path_metrics=True)
+
+    def compile(self, fallback: bool = False, **options) -> ViaPointEnv:
+        """Compile the dynamics of this environment's own steps with ``torch.compile(**options)``, in place.
+
+        A macro step is about a thousand small tensor operations (condition the lower layer on two via points,
+        decode the segment, test it for collisions, score it), so at small ``N`` it is bound by per-operation
+        overhead; compiled, they fuse into a few kernels (``N = 1``, VMP, 1 thread on the 2-core CI machine:
+        1.28 -> 0.48 ms per ``step_and_maybe_reset``). The lower layer compiles without graph breaks (hvmp's
+        primitives take branch-free paths under ``torch.compile``). Compiling takes seconds at the first step,
+        and again for another device; :meth:`simulate` stays eager, and so does the scene drawing at resets.
+        Needs what ``torch.compile`` needs (a C++ compiler on the CPU, Triton on CUDA). ``options`` default to
+        ``dynamic=False`` (the batch size is fixed); ``fallback=True`` runs a step eager where compiling it
+        fails, with a warning, instead of raising (dynamo's ``suppress_errors``). Returns ``self``.
+        """
+        options.setdefault("dynamic", False)
+        compiled = torch.compile(self._transition, **options)
+        if not fallback:
+            self._dynamics = compiled
+            return self
+
+        def dynamics(*args, **kwargs):
+            with torch._dynamo.config.patch(suppress_errors=True):
+                return compiled(*args, **kwargs)
+
+        self._dynamics = dynamics
+        return self
 
     def _transition(self, s: dict, action: torch.Tensor, *, path_metrics: bool) -> dict:
         """The dynamics: state dict ``s`` (any batch ``[M]``) and ``action [M, 4]`` -> the next state dict.

@@ -32,8 +32,15 @@ def lapack_pays(
 ) -> bool:
     """Whether ``n_matrices`` small systems of ``x``'s device go to LAPACK: a CPU batch of at most ``limit``
     that needs no gradient (LAPACK's backward would symmetrize the gradient with respect to the matrix, the
-    unrolled code's reads its lower triangle, and a gradient must not depend on the batch size)."""
-    return x.device.type == "cpu" and n_matrices <= limit and not V.needs_grad(x, *others)
+    unrolled code's reads its lower triangle, and a gradient must not depend on the batch size). Never under
+    ``torch.compile``: LAPACK's failure flag would be a data-dependent branch (a graph break), while the
+    unrolled code is branch-free elementwise work that the compiler fuses."""
+    return (
+        not torch.compiler.is_compiling()
+        and x.device.type == "cpu"
+        and n_matrices <= limit
+        and not V.needs_grad(x, *others)
+    )
 
 
 def _small_cpu(x: torch.Tensor, batch_dims: int, *others: torch.Tensor) -> bool:

@@ -22,6 +22,8 @@ def broadcast_shapes(*shapes) -> torch.Size:
     """``torch.broadcast_shapes`` for plain shapes, in a tenth of its time: the primitives call it several times
     per conditioning, where torch's version (its reference implementation) was 16 % of a small batch's cost.
     Raises RuntimeError, as torch's does, when the shapes do not broadcast."""
+    if torch.compiler.is_compiling():  # dynamo traces torch's own and folds it into guards
+        return torch.broadcast_shapes(*shapes)
     ndim = max(map(len, shapes), default=0)
     out = [1] * ndim
     for shape in shapes:

@@ -288,9 +288,12 @@ class ProMP:
             [] if self._prior_factor is None else [self._prior_factor[0]]
         )
         # rebuilt when a source changed in place (an optimizer step on nn.Parameters) and, under autograd, on
-        # every call, so that gradients reach the primitive's own tensors through a fresh cast
-        fresh = torch.is_grad_enabled() and any(t.requires_grad for t in sources)
-        key = (wide, *(t._version for t in sources))
+        # every call, so that gradients reach the primitive's own tensors through a fresh cast; under
+        # torch.compile on every call too (tensor versions cannot be guarded on, and the casts fuse)
+        fresh = torch.compiler.is_compiling() or (
+            torch.is_grad_enabled() and any(t.requires_grad for t in sources)
+        )
+        key = None if fresh else (wide, *(t._version for t in sources))
         if fresh or self._wide_copy is None or self._wide_key != key:
 
             def up(x):

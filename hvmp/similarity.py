@@ -6,8 +6,6 @@ demonstrations when its squared distance is below the chi-square quantile of the
 
 from __future__ import annotations
 
-import functools
-
 import torch
 
 from hvmp import _linalg, _validation
@@ -75,7 +73,7 @@ def mahalanobis(
     return d2 if squared else d2.clamp_min(0).sqrt()
 
 
-@functools.lru_cache(maxsize=64)
+@torch.compiler.assume_constant_result  # a Python float of Python arguments: a constant to torch.compile
 def chi2_quantile(confidence: float, dof: int) -> float:
     """The ``confidence`` quantile of the chi-square distribution with ``dof`` degrees of freedom.
 
@@ -87,6 +85,18 @@ def chi2_quantile(confidence: float, dof: int) -> float:
         raise ValueError(f"confidence must lie in (0, 1), got {confidence!r}")
     if not isinstance(dof, int) or dof < 1:
         raise ValueError(f"dof must be a positive integer, got {dof!r}")
+    # a dict, not functools.lru_cache: dynamo would trace through lru_cache's wrapper (and warn) instead of
+    # calling the marked function
+    key = (float(confidence), dof)
+    if key not in _CHI2_QUANTILES:
+        _CHI2_QUANTILES[key] = _chi2_quantile(*key)
+    return _CHI2_QUANTILES[key]
+
+
+_CHI2_QUANTILES: dict[tuple[float, int], float] = {}
+
+
+def _chi2_quantile(confidence: float, dof: int) -> float:
     k = torch.tensor(dof / 2.0, dtype=torch.float64)
     lo, hi = 0.0, 1.0
     while float(torch.special.gammainc(k, torch.tensor(hi / 2.0, dtype=torch.float64))) < confidence:

@@ -302,8 +302,12 @@ class VMP:
         n_via = z_via.shape[-1]
         same = z_via[..., :, None] == z_via[..., None, :] if n_via > 1 else None  # [*B, V, V]
         # all phases distinct (the common case) needs no gather; on the CPU that check is cheaper than the
-        # gather, on a GPU it would be a host sync
-        if same is not None and (z_via.device.type != "cpu" or int(same.sum()) > same.shape[:-1].numel()):
+        # gather, on a GPU (and under torch.compile) it would be a host sync (a graph break)
+        if same is not None and (
+            z_via.device.type != "cpu"
+            or torch.compiler.is_compiling()
+            or int(same.sum()) > same.shape[:-1].numel()
+        ):
             newest = torch.where(same, torch.arange(n_via, device=z_via.device), -1).amax(-1)  # [*B, V]
             y_via = torch.gather(y_via, -2, newest[..., None].expand(*newest.shape, y_via.shape[-1]))
             if cov_via is not None:

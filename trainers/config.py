@@ -191,7 +191,13 @@ def validate_config(cfg: DictConfig) -> None:
     if "discount" in cfg.loss:
         _check_choice(cfg, "loss.discount", ("step", "time"))
     _check_int(cfg, "loss.num_qvalue_nets", 1)
-    for key in ("loss.deactivate_vmap", "loss.fused_critics", "collector.batch_runs", "compile.recompute"):
+    for key in (
+        "loss.deactivate_vmap",
+        "loss.fused_critics",
+        "collector.batch_runs",
+        "compile.recompute",
+        "compile.env",
+    ):
         if not isinstance(OmegaConf.select(cfg, key, default=False), bool):
             _fail(key, OmegaConf.select(cfg, key), "true or false")
 

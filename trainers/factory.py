@@ -35,6 +35,7 @@ __all__ = [
     "SAC_KEYS",
     "batch_split",
     "compile_enabled",
+    "compile_env",
     "fuse_critics",
     "gradient_step",
     "logger_state",
@@ -449,6 +450,15 @@ def compile_enabled(cfg: DictConfig) -> bool:
         updates = max(cfg.collector.total_frames - cfg.collector.init_random_frames, 0) * cfg.optim.utd_ratio
         return updates >= cfg.compile.min_updates and compiler_available(resolve_device(cfg.device))
     return bool(enabled)
+
+
+def compile_env(cfg: DictConfig, env: envs.ViaPointEnv) -> envs.ViaPointEnv:
+    """The training environment ``env``, its dynamics compiled in place (:meth:`envs.ViaPointEnv.compile`)
+    where the gradient step is (:func:`compile_enabled`) and ``compile.env`` is on. Under ``auto`` a step
+    whose compilation fails runs eager, as the gradient step does."""
+    if compile_enabled(cfg) and OmegaConf.select(cfg, "compile.env", default=True):
+        env.compile(fallback=cfg.compile.enabled == "auto")
+    return env
 
 
 def make_update(

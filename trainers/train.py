@@ -51,6 +51,7 @@ from trainers.factory import (
     SAC_KEYS,
     batch_split,
     compile_enabled,
+    compile_env,
     logger_state,
     make_collector,
     make_env,
@@ -145,7 +146,7 @@ class _Run:
         self.state = state
 
         torch.manual_seed(cfg.seed)  # each run's networks start as they would in a process of their own
-        self.train_env = make_env(cfg, num_envs=cfg.env.num_envs, seed=cfg.seed)
+        self.train_env = compile_env(cfg, make_env(cfg, num_envs=cfg.env.num_envs, seed=cfg.seed))
         self.eval_env = (
             make_env(cfg, num_envs=cfg.eval.episodes, seed=cfg.eval.seed) if cfg.eval.interval else None
         )
@@ -205,7 +206,8 @@ class _Run:
                 else f" (network products in {dtype})"
             )
             + (
-                f" (compiling the gradient step: compile.enabled={cfg.compile.enabled})"
+                f" (compiling the gradient step{' and the dynamics' if cfg.compile.get('env', True) else ''}: "
+                f"compile.enabled={cfg.compile.enabled})"
                 if compile_enabled(cfg)
                 else ""
             )
