@@ -10,11 +10,18 @@ alternate repeat by repeat, so that a shared machine's load falls on all alike; 
 
     .venv/bin/python benchmarks/bench_lower_layers.py                # B = 256 and 4096, 1 thread
     .venv/bin/python benchmarks/bench_lower_layers.py --quick
+    .venv/bin/python benchmarks/bench_lower_layers.py --batches 1 16 256 4096 --compile
+
+``--compile`` adds hvmp's and the plain versions' calls compiled with ``torch.compile(dynamic=False)`` (inductor;
+one compilation per batch size, layout and layer, its time printed), timed in the same alternation: hvmp's
+primitives trace into one graph (tests/test_compile.py), so a user who compiles the code around them gets
+the conditioning fused as well.
 """
 
 from __future__ import annotations
 
 import argparse
+import functools
 import os
 import platform
 import statistics
@@ -33,9 +40,30 @@ except ImportError:
 
 def conditioned_mean(impl, model, name, z_via, y_via, z):
     """One unit of work: hvmp's ``condition(...).mean(z)`` or the plain torch version of it."""
-    if impl == "hvmp":
+    if impl.startswith("hvmp"):
         return model.condition(z_via, y_via).mean(z)
     return plain_torch.MEANS[name](model, z_via, y_via, z)
+
+
+class Compiled:
+    """``torch.compile``'d units of work, one per (implementation, layer, layout, batch size), compiled at
+    their first call; ``seconds`` records how long each first call took."""
+
+    def __init__(self):
+        # one code object (conditioned_mean) serves every cell: let each keep its own compiled graph
+        torch._dynamo.config.recompile_limit = 10_000
+        torch._dynamo.config.accumulated_recompile_limit = 10_000
+        self.functions: dict[tuple, object] = {}
+        self.seconds: dict[tuple, float] = {}
+
+    def __call__(self, key: tuple, *args):
+        if key not in self.functions:
+            self.functions[key] = torch.compile(conditioned_mean, dynamic=False)
+            start = time.perf_counter()
+            out = self.functions[key](*args)
+            self.seconds[key] = time.perf_counter() - start
+            return out
+        return self.functions[key](*args)
 
 
 def main() -> None:
@@ -45,6 +73,7 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=7, help="alternating repeats (default 7)")
     parser.add_argument("--n-basis", type=int, default=20, help="basis functions per DoF (default 20)")
     parser.add_argument("--quick", action="store_true", help="a tiny run in seconds: proves the script works")
+    parser.add_argument("--compile", action="store_true", help="also time both implementations compiled")
     args = parser.parse_args()
     if args.quick:
         args.batches, args.repeats = [64], 2
@@ -62,7 +91,9 @@ def main() -> None:
     grid = torch.linspace(0.0, 1.0, 200)
     plain_torch.check_against_hvmp(models, grid)
     plain_torch.check_against_hvmp(models, grid.expand(64, -1))
-    lines = {"hvmp": [], "plain": []}
+    impls = ("hvmp", "plain") + (("hvmp compiled", "plain compiled") if args.compile else ())
+    compiled = Compiled()
+    lines = {impl: [] for impl in impls}
     for batch in args.batches:
         generator = torch.Generator().manual_seed(0)
         z0 = 0.5 * torch.rand(batch, generator=generator)
@@ -72,37 +103,54 @@ def main() -> None:
         times: dict[tuple[str, str], list[float]] = {}
         with torch.no_grad(), hvmp.validation(False):
             targets = {name: model.mean(z_via) + 0.1 for name, model in models.items()}
-            for _ in range(args.repeats):
+            for repeat in range(args.repeats):
                 for layout, z in layouts.items():
                     for name, model in models.items():
-                        for impl in ("hvmp", "plain"):
+                        for impl in impls:
                             args_ = (impl, model, name, z_via, targets[name], z)
-                            conditioned_mean(*args_)  # warm
+                            call = conditioned_mean
+                            if impl.endswith("compiled"):
+                                call = functools.partial(compiled, (impl, name, layout, batch))
+                                if repeat == 0:  # the compiled mean is the eager one
+                                    torch.testing.assert_close(
+                                        call(*args_), conditioned_mean(*args_), rtol=1e-3, atol=1e-3
+                                    )
+                            call(*args_)  # warm
                             start = time.perf_counter()
                             for _ in range(calls):
-                                conditioned_mean(*args_)
+                                call(*args_)
                             times.setdefault((impl, layout, name), []).append(
                                 (time.perf_counter() - start) / calls
                             )
         for layout in layouts:
-            base = statistics.median(times[("hvmp", layout, "ProMP")])
-            hvmp_cells, plain_cells = [], []
-            for name in models:
-                ours, plain = (statistics.median(times[(impl, layout, name)]) for impl in ("hvmp", "plain"))
-                hvmp_cells.append(f"{1e3 * ours:.2f} ms ({ours / base:.2f}x)")
-                plain_cells.append(f"{1e3 * plain:.2f} ms ({plain / ours:.2f}x)")
-            lines["hvmp"].append(f"| {batch} | {layout} | " + " | ".join(hvmp_cells) + " |")
-            lines["plain"].append(f"| {batch} | {layout} | " + " | ".join(plain_cells) + " |")
-    print("hvmp, time per call (in brackets: / hvmp ProMP's on the same layout)\n")
-    print("| B | phase grid | " + " | ".join(models) + " |")
-    print("|---|---|" + "---|" * len(models))
-    print("\n".join(lines["hvmp"]))
-    print(
-        "\nplain batched torch, time per call (in brackets: / hvmp's for the same layer; > 1: hvmp is faster)\n"
-    )
-    print("| B | phase grid | " + " | ".join(models) + " |")
-    print("|---|---|" + "---|" * len(models))
-    print("\n".join(lines["plain"]))
+            for impl in impls:
+                # hvmp's rows against its ProMP; the plain rows against hvmp's row of the same mode
+                ours = "hvmp compiled" if impl.endswith("compiled") else "hvmp"
+                base = statistics.median(times[(ours, layout, "ProMP")])
+                cells = []
+                for name in models:
+                    t = statistics.median(times[(impl, layout, name)])
+                    ratio = t / base if impl == ours else t / statistics.median(times[(ours, layout, name)])
+                    cells.append(f"{1e3 * t:.2f} ms ({ratio:.2f}x)")
+                lines[impl].append(f"| {batch} | {layout} | " + " | ".join(cells) + " |")
+    titles = {
+        "hvmp": "hvmp, time per call (in brackets: / hvmp ProMP's on the same layout)",
+        "plain": "plain batched torch, time per call (in brackets: / hvmp's for the same layer; > 1: hvmp is faster)",
+        "hvmp compiled": "hvmp compiled, time per call (in brackets: / compiled hvmp ProMP's on the same layout)",
+        "plain compiled": "plain batched torch compiled (in brackets: / compiled hvmp's; > 1: hvmp is faster)",
+    }
+    for impl in impls:
+        print(("\n" if impl != "hvmp" else "") + titles[impl] + "\n")
+        print("| B | phase grid | " + " | ".join(models) + " |")
+        print("|---|---|" + "---|" * len(models))
+        print("\n".join(lines[impl]))
+    if compiled.seconds:
+        for impl in impls[2:]:
+            seconds = [s for key, s in compiled.seconds.items() if key[0] == impl]
+            print(
+                f"\n{impl}: first call (compiling) {statistics.median(seconds):.1f} s median, "
+                f"{min(seconds):.1f}-{max(seconds):.1f} s over {len(seconds)} cells"
+            )
 
 
 if __name__ == "__main__":

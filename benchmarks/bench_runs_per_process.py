@@ -8,7 +8,11 @@ Measured, on one machine in one invocation, for K in ``--runs``:
     and the steady rate), and after how many gradient steps compilation pays for itself;
 (b) end to end (``--frames`` env steps per run, evaluation and test off): ``trainers.train.train_many`` with
     K runs in one process against the same K runs as separate ``python -m trainers.train`` processes,
-    ``--parallel`` at a time (two on a 2-core machine); run-env-steps per second, wall clock included start-up.
+    ``--parallel`` at a time (two on a 2-core machine); run-env-steps per second, wall clock included start-up;
+    with ``--split P`` also the K runs as one sweep through the batched launcher, ``K / P`` runs per process and
+    ``P`` processes at a time (``hydra.launcher.runs_per_process``, ``hydra.launcher.processes``: the same
+    cores as the separate processes), the sweep listing each cell's seeds together so that they collect
+    together.
 
 Runs are the cells of one table (``--preset``, LASA Angle, 4 MP x phase cells x seeds), one torch thread per
 process. ``python benchmarks/bench_runs_per_process.py --runs 1 3 --frames 400`` is a quick check.
@@ -171,6 +175,35 @@ def bench_end_to_end(k_runs: int, args, root: Path) -> tuple[float, float]:
     return separate, together
 
 
+def bench_split(k_runs: int, args, root: Path) -> float:
+    """Run-env-steps per second of the K runs as one sweep, ``K / args.split`` per process, ``args.split``
+    processes at a time (``python -m trainers.train -m ... hydra/launcher=batched``), start-up included."""
+    seeds = ",".join(str(seed) for seed in range(k_runs // len(CELLS)))
+    common = [o for o in cell_overrides(0, args) if not o.startswith(("mp=", "phase=", "seed="))]
+    command = [
+        sys.executable,
+        "-m",
+        "trainers.train",
+        "-m",
+        *common,
+        # cell by cell, seeds innermost: a process's share is whole cells, whose runs collect together
+        f"mp={','.join(sorted({mp for mp, _ in CELLS}, reverse=True))}",
+        f"phase={','.join(sorted({phase for _, phase in CELLS}, reverse=True))}",
+        f"seed={seeds}",
+        "hydra/launcher=batched",
+        f"hydra.launcher.runs_per_process={k_runs // args.split}",
+        f"hydra.launcher.processes={args.split}",
+        f"hydra.sweep.dir={root}/split-{k_runs}",
+    ]
+    env = {**os.environ, "OMP_WAIT_POLICY": "PASSIVE"}
+    start = time.perf_counter()
+    done = subprocess.run(command, cwd=ROOT, env=env, capture_output=True, text=True)
+    seconds = time.perf_counter() - start
+    if done.returncode != 0:
+        raise SystemExit(f"the split sweep failed:\n{done.stderr[-3000:]}")
+    return k_runs * args.frames / seconds
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--runs", type=int, nargs="+", default=[1, 3, 12], help="K, runs per process")
@@ -180,6 +213,12 @@ def main() -> None:
         "--frames", type=int, default=2000, help="env steps per run in (b), a multiple of 16; 0 skips"
     )
     parser.add_argument("--parallel", type=int, default=2, help="separate processes at a time in (b)")
+    parser.add_argument(
+        "--split",
+        type=int,
+        default=0,
+        help="(b) also as P batched processes of K / P runs, P at a time (K a multiple of 4 and of P); 0: not",
+    )
     parser.add_argument("--override", nargs="*", default=[], help="hydra overrides for every run")
     parser.add_argument("--compile", action="store_true", help="(c): torch.compile's gain and its break-even")
     parser.add_argument(
@@ -233,14 +272,21 @@ def main() -> None:
                     f"| {k_runs} | {rates[0]:.0f} | {rates[1]:.0f} | {rates[1] / rates[0]:.2f} |", flush=True
                 )
         return
+    split = f" | {args.split} processes of K / {args.split} runs | ratio" if args.split else ""
     print(
-        f"\n| K | (b) run-env-steps/s, K processes {args.parallel} at a time | K runs in one process | ratio |"
+        f"\n| K | (b) run-env-steps/s, K processes {args.parallel} at a time | K runs in one process | ratio{split} |"
     )
-    print("|---|---|---|---|")
+    print("|---|---|---|---|" + ("---|---|" if args.split else ""))
     with tempfile.TemporaryDirectory() as tmp:
         for k_runs in args.runs:
             separate, together = bench_end_to_end(k_runs, args, Path(tmp))
-            print(f"| {k_runs} | {separate:.0f} | {together:.0f} | {together / separate:.2f} |", flush=True)
+            row = f"| {k_runs} | {separate:.0f} | {together:.0f} | {together / separate:.2f}"
+            if args.split and k_runs % len(CELLS) == 0 and k_runs % args.split == 0:
+                shared = bench_split(k_runs, args, Path(tmp))
+                row += f" | {shared:.0f} | {shared / separate:.2f}"
+            elif args.split:
+                row += " | | "
+            print(row + " |", flush=True)
 
 
 if __name__ == "__main__":

@@ -143,6 +143,8 @@ compile:
   # N = 1 with VMP, 1 thread on the 2-core CPU: 1.28 -> 0.48 ms per environment step. Evaluation and planner
   # environments stay eager (they run rarely, at other batch sizes)
   env: true
+  # And the collector's policy (TorchRL's compile_policy): at one row a 256 x 256 actor is mostly module overhead
+  policy: true
 
 # A single run writes to runs/<dataset>/<mp>-<phase>/seed=<seed>/<time>/; each cell of a sweep (-m) to a
 # sub-directory named after its overrides, e.g. runs/sweeps/<time>/dataset=angle,mp=vmp,phase=relu,seed=1/.

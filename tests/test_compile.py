@@ -9,8 +9,11 @@ one test runs inductor where a compiler exists.
 
 from __future__ import annotations
 
+import functools
+
 import pytest
 import torch
+from tensordict import TensorDict
 
 import envs
 import hvmp
@@ -167,3 +170,48 @@ def test_an_inductor_compiled_environment_steps_like_the_eager_one():
     compiled = _rollouts(make().compile(), 20)
     torch._dynamo.reset()
     torch.testing.assert_close(compiled, eager, rtol=1e-5, atol=1e-5)
+
+
+def _stored_transitions(tmp_path, monkeypatch, enabled: str) -> TensorDict:
+    """The replay buffer of a tiny run after 40 env steps (no gradient step: the acting path alone), with
+    torch.compile on dynamo's ``aot_eager`` backend (no code generated) where ``compile.enabled=true``."""
+    from test_train import compose_tiny
+
+    from trainers.train import _Run
+
+    monkeypatch.setattr(torch, "compile", functools.partial(REAL_COMPILE, backend="aot_eager"))
+    torch._dynamo.reset()
+    cfg = compose_tiny(
+        **{"compile.enabled": enabled, "collector.init_random_frames": 8, "collector.total_frames": 40}
+    )
+    torch.manual_seed(0)
+    run = _Run(cfg, tmp_path / enabled, torch.device("cpu"))
+    if enabled == "true":  # the acting path is what compile.env and compile.policy compile
+        assert run.train_env._dynamics is not run.train_env._transition
+    for batch in run.collector:
+        run.collect(batch)
+    run.collector.shutdown()
+    torch._dynamo.reset()
+    return run.replay_buffer[:].clone()
+
+
+REAL_COMPILE = torch.compile
+
+
+def test_a_compiled_acting_path_stores_the_eager_transitions(tmp_path, monkeypatch):
+    """compile.env and compile.policy (with compile.enabled): the replay buffer receives the transitions the
+    eager collector stores (1e-5), and each batch's own, though the collector refills one tensordict
+    (return_same_td): within an episode every transition starts where the previous one ended."""
+    eager = _stored_transitions(tmp_path, monkeypatch, "false")
+    compiled = _stored_transitions(tmp_path, monkeypatch, "true")
+    assert eager.shape == compiled.shape == torch.Size([40])
+    for key in ("observation", "action", ("next", "observation"), ("next", "reward"), ("next", "done")):
+        torch.testing.assert_close(compiled[key], eager[key], rtol=1e-5, atol=1e-5, msg=str(key))
+    # two environments interleaved: rows 2t and 2t + 1 are step t of each
+    obs, following, done = eager["observation"], eager["next", "observation"], eager["next", "done"][:, 0]
+    for env in range(2):
+        rows = torch.arange(env, 40, 2)
+        continuing = ~done[rows[:-1]]
+        assert continuing.sum() >= 5
+        torch.testing.assert_close(obs[rows[1:]][continuing], following[rows[:-1]][continuing])
+    assert not torch.equal(obs[:20], obs[20:])  # not one batch stored over and over

@@ -154,7 +154,8 @@ def test_runs_at_different_steps_are_not_continued_together(tmp_path: Path):
 
 
 def test_batched_launcher_trains_a_sweep_in_groups(tmp_path: Path, tiny_preset):  # noqa: F811
-    """``hydra/launcher=batched``: 4 jobs in groups of 3 and 1, each in its own sweep directory with its test."""
+    """``hydra/launcher=batched``: 4 jobs in groups of 3 and 1, trained in two processes at once, each job in its
+    own sweep directory with its test."""
     sweep = tmp_path / "sweep"
     done = cli(
         "-m",
@@ -162,6 +163,7 @@ def test_batched_launcher_trains_a_sweep_in_groups(tmp_path: Path, tiny_preset):
         tiny_preset,
         "hydra/launcher=batched",
         "hydra.launcher.runs_per_process=3",
+        "hydra.launcher.processes=2",
         "seed=0,1",
         "phase=relu,linear",
         f"hydra.sweep.dir={sweep}",
@@ -317,3 +319,12 @@ def test_runs_of_one_cell_collect_together_and_resume_alone_or_together(tmp_path
             for line in (run_dir / "logs/scalars/train/env_steps_per_s.csv").read_text().split()
         ]
         assert steps == list(range(20, 81, 20))  # every row once, across the resume
+
+
+def test_batched_launcher_refuses_bad_group_sizes():
+    from trainers.launcher import BatchedLauncher
+
+    with pytest.raises(ValueError, match=r"hydra\.launcher\.processes: a positive integer, got 0"):
+        BatchedLauncher(processes=0)
+    with pytest.raises(ValueError, match=r"hydra\.launcher\.runs_per_process: a positive integer, got True"):
+        BatchedLauncher(runs_per_process=True)

@@ -197,6 +197,7 @@ def validate_config(cfg: DictConfig) -> None:
         "collector.batch_runs",
         "compile.recompute",
         "compile.env",
+        "compile.policy",
     ):
         if not isinstance(OmegaConf.select(cfg, key, default=False), bool):
             _fail(key, OmegaConf.select(cfg, key), "true or false")

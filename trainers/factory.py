@@ -573,8 +573,11 @@ def make_collector(
     """Steps ``env`` with the exploring actor, ``collector.frames_per_batch`` transitions per iteration.
 
     The first ``collector.init_random_frames`` transitions use uniform random actions (learning starts).
-    Batches come out ``[num_envs, frames_per_batch / num_envs]``, time last.
+    Batches come out ``[num_envs, frames_per_batch / num_envs]``, time last, and each batch is the same
+    tensordict refilled: consume it (account for it, copy it into the replay buffer) before the next. The policy
+    is compiled (TorchRL's ``compile_policy``) where the gradient step is and ``compile.policy`` is on.
     """
+    compile_policy = compile_enabled(cfg) and bool(OmegaConf.select(cfg, "compile.policy", default=True))
     return Collector(
         env,
         actor,
@@ -589,6 +592,11 @@ def make_collector(
         # trajectory ids cost a copy and an update of the carrier per step, and nothing here reads them (the
         # episode accounting uses the done flags)
         track_traj_ids=False,
+        # every batch is consumed before the next is collected: a fresh one per iteration would cost a clone
+        # (~0.15 ms at N = 1, 1 thread on the 2-core CI machine: 1.04 -> 0.89 ms per collector step)
+        return_same_td=True,
+        # a 256 x 256 actor at one row is ~0.2 ms of module overhead eager (0.89 -> 0.79 ms per step with both)
+        compile_policy=compile_policy,
     )
 
 

@@ -2,18 +2,23 @@
 
     python -m trainers.train -m experiment=table4_3_angle hydra/launcher=batched        # 12 runs, one process
     python -m trainers.train -m experiment=table4_3_angle hydra/launcher=batched hydra.launcher.runs_per_process=4
+    python -m trainers.train -m experiment=table4_3_angle hydra/launcher=batched \
+        hydra.launcher.runs_per_process=6 hydra.launcher.processes=2         # two groups of 6, on two cores
 
 Every job is composed, checked and given its directory exactly as hydra's basic launcher does (all of them
 before any training starts, so a bad override fails at once); then each group of ``runs_per_process`` jobs is
-trained by :func:`trainers.train.train_many`, one vmapped gradient step for the group. The jobs of a group must
+trained by :func:`trainers.train.train_many`, one vmapped gradient step for the group, ``processes`` groups at a
+time (each in a process of its own: a group steps its runs in lockstep on one core). The jobs of a group must
 share networks, optimizer and loop settings (:func:`trainers.multirun.check_batchable`); they may differ in
 dataset, MP, phase, seed and env overrides, which is what the thesis's tables sweep.
 """
 
 from __future__ import annotations
 
+import concurrent.futures
 import contextlib
 import logging
+import multiprocessing
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 
@@ -48,17 +53,17 @@ class BatchedLauncher(Launcher):
     """Hydra's basic launcher, except that the task runs ``runs_per_process`` jobs at a time, together.
 
     Configured by configs/hydra/launcher/batched.yaml (``runs_per_process``: jobs trained together, the last
-    group may be smaller; 1 trains them one at a time, as hydra's basic launcher does).
+    group may be smaller; 1 trains them one at a time, as hydra's basic launcher does; ``processes``: groups
+    trained at the same time, each in a spawned process of its own; 1 trains them one after the other in the
+    launcher's process).
     """
 
-    def __init__(self, runs_per_process: int = 12) -> None:
-        if (
-            isinstance(runs_per_process, bool)
-            or not isinstance(runs_per_process, int)
-            or runs_per_process < 1
-        ):
-            raise ValueError(f"hydra.launcher.runs_per_process: a positive integer, got {runs_per_process!r}")
+    def __init__(self, runs_per_process: int = 12, processes: int = 1) -> None:
+        for name, value in (("runs_per_process", runs_per_process), ("processes", processes)):
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"hydra.launcher.{name}: a positive integer, got {value!r}")
         self.runs_per_process = runs_per_process
+        self.processes = processes
         self.config: DictConfig | None = None
         self.task_function: TaskFunction | None = None
         self.hydra_context: HydraContext | None = None
@@ -109,7 +114,22 @@ class BatchedLauncher(Launcher):
             run_dir.mkdir(parents=True, exist_ok=True)
             if not (run_dir / RUN_CONFIG).exists():
                 OmegaConf.save(cfg, run_dir / RUN_CONFIG, resolve=True)
-        for start, group in zip(range(0, len(jobs), self.runs_per_process), groups):
-            log.info(f"Training jobs {start}-{start + len(group) - 1} in one process")
-            train_many(group)
+        starts = range(0, len(jobs), self.runs_per_process)
+        if self.processes == 1 or len(groups) == 1:
+            for start, group in zip(starts, groups):
+                log.info(f"Training jobs {start}-{start + len(group) - 1} in one process")
+                train_many(group)
+            return returns
+        # spawned, not forked: a fork would copy this process's torch thread pools and hydra's state
+        workers = min(self.processes, len(groups))
+        log.info(f"Training {len(groups)} groups, {workers} processes at a time")
+        with concurrent.futures.ProcessPoolExecutor(
+            workers, mp_context=multiprocessing.get_context("spawn")
+        ) as pool:
+            futures = {}
+            for start, group in zip(starts, groups):
+                futures[pool.submit(train_many, group)] = f"jobs {start}-{start + len(group) - 1}"
+            for future in concurrent.futures.as_completed(futures):
+                future.result()  # a group's error, re-raised here once the groups already running have ended
+                log.info(f"Trained {futures[future]}")
         return returns

@@ -206,8 +206,7 @@ class _Run:
                 else f" (network products in {dtype})"
             )
             + (
-                f" (compiling the gradient step{' and the dynamics' if cfg.compile.get('env', True) else ''}: "
-                f"compile.enabled={cfg.compile.enabled})"
+                f" (compiling {_compiled_parts(cfg)}: compile.enabled={cfg.compile.enabled})"
                 if compile_enabled(cfg)
                 else ""
             )
@@ -423,6 +422,14 @@ class _SharedCollector:
 
     def shutdown(self) -> None:
         self.collector.shutdown()
+
+
+def _compiled_parts(cfg: DictConfig) -> str:
+    """What a compiled run compiles, for its start line."""
+    parts = ["the gradient step"]
+    parts += ["the environment's dynamics"] if OmegaConf.select(cfg, "compile.env", default=True) else []
+    parts += ["the policy"] if OmegaConf.select(cfg, "compile.policy", default=True) else []
+    return ", ".join(parts[:-1]) + " and " + parts[-1] if len(parts) > 1 else parts[0]
 
 
 def train(cfg: DictConfig, run_dir: Path) -> dict[str, torch.Tensor] | None:
