@@ -6,6 +6,8 @@ the particle and the via point, decode the segment at ``n_samples`` phases and c
 * Batched: ``envs.make_env(num_envs=N)`` for N in {1, 64, 1024, 16384}, driven the way a TorchRL collector
   drives it, ``env.step_and_maybe_reset(td)`` with uniform random actions (finished episodes restart through
   partial resets inside the timed loop).
+* ``--compile``: the same batch with its dynamics compiled (``ViaPointEnv.compile()``, inductor, one
+  compilation per batch size, its time reported), as the trainer's ``compile.env`` runs it.
 * Gymnasium view: ``envs.ViaPointGymEnv`` stepped one environment at a time with ``action_space.sample()``
   and ``reset()`` at the end of each episode, the loop stable-baselines3 runs.
 
@@ -63,8 +65,10 @@ def median_call(fn: Callable[[], object], min_time: float, warmup: int = 2) -> t
     return statistics.median(wall), statistics.median(cpu)
 
 
-def batched_step(mp: str, n: int) -> tuple[Callable[[], object], envs.ViaPointEnv]:
+def batched_step(mp: str, n: int, compile: bool = False) -> tuple[Callable[[], object], envs.ViaPointEnv]:
     env = envs.make_env(DATASET, mp=mp, phase=PHASE, num_envs=n, seed=0)
+    if compile:
+        env.compile()  # compiled at the first step (timed by the caller)
     g = torch.Generator().manual_seed(0)
     td = env.reset()
 
@@ -126,6 +130,8 @@ def throughput(args) -> None:
     header = "| N | MP | macro steps/s | ms per step | CPU ms per step | x gymnasium view | state bytes/env |"
     if args.memory:
         header += " peak RSS bytes/env |"
+    if args.compile:
+        header += " compiled: macro steps/s | x eager | compiling s |"
     print(header)
     print("|" + "---|" * (header.count("|") - 1))
     results = {}
@@ -142,6 +148,13 @@ def throughput(args) -> None:
             row += f"{state_bytes(env) / n:,.0f} |"
             if args.memory:
                 row += f" {peak_memory(mp, n) / n:,.0f} |" if n >= 64 else " |"
+            if args.compile:
+                step, env = batched_step(mp, n, compile=True)
+                start = time.perf_counter()
+                step()
+                compiling = time.perf_counter() - start
+                compiled = n / median_call(step, args.min_time)[0]
+                row += f" {compiled:,.0f} | {compiled / rate:.2f} | {compiling:.1f} |"
             print(row, flush=True)
     if not args.quick:
         n = batches[-1]
@@ -200,6 +213,11 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true", help="N in {1, 64}, short cells: a smoke run")
     parser.add_argument("--memory", action="store_true", help="measure peak RSS per env in subprocesses")
     parser.add_argument(
+        "--compile",
+        action="store_true",
+        help="also each batch with its dynamics compiled (ViaPointEnv.compile)",
+    )
+    parser.add_argument(
         "--tables",
         nargs="+",
         choices=("throughput", "rates"),
@@ -211,6 +229,8 @@ def main() -> None:
     if args.quick:
         args.min_time, args.rate_envs = min(args.min_time, 0.2), min(args.rate_envs, 256)
     torch.set_num_threads(args.threads)
+    if args.compile:  # every cell's environment compiles the same method: let each keep its own graph
+        torch._dynamo.config.recompile_limit = 64
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     print(
         f"torch {torch.__version__}, numpy {np.__version__}, {platform.processor() or platform.machine()}, "

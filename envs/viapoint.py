@@ -326,7 +326,7 @@ class ViaPointEnv(EnvBase):
         self._rngs = [torch.Generator(device=self.device) for _ in seeds]
         for block, block_seed in enumerate(seeds):
             self._seed_block(block, block_seed)
-        self._dynamics = self._transition  # eager until compile()
+        self._dynamics = ViaPointEnv._transition  # eager until compile(); called with the environment
         # zeros until the first reset(), which draws the first episodes: a seed fixes them wherever it is set
         self._allocate_state()
 
@@ -579,7 +579,7 @@ class ViaPointEnv(EnvBase):
 
     def _advance(self, action: torch.Tensor) -> None:
         """One macro step for every episode, from an already validated ``action [N, 4]`` in the MP's dtype."""
-        self._s = self._dynamics(self._s, action, path_metrics=True)
+        self._s = self._dynamics(self, self._s, action, path_metrics=True)
 
     def compile(self, fallback: bool = False, **options) -> ViaPointEnv:
         """Compile the dynamics of this environment's own steps with ``torch.compile(**options)``, in place.
@@ -595,7 +595,8 @@ class ViaPointEnv(EnvBase):
         fails, with a warning, instead of raising (dynamo's ``suppress_errors``). Returns ``self``.
         """
         options.setdefault("dynamic", False)
-        compiled = torch.compile(self._transition, **options)
+        # the function, not the bound method: a copy of the environment then steps itself, not this one
+        compiled = torch.compile(ViaPointEnv._transition, **options)
         if not fallback:
             self._dynamics = compiled
             return self

@@ -186,8 +186,9 @@ def _stored_transitions(tmp_path, monkeypatch, enabled: str) -> TensorDict:
     )
     torch.manual_seed(0)
     run = _Run(cfg, tmp_path / enabled, torch.device("cpu"))
-    if enabled == "true":  # the acting path is what compile.env and compile.policy compile
-        assert run.train_env._dynamics is not run.train_env._transition
+    # the acting path is what compile.env and compile.policy compile
+    assert (run.train_env._dynamics is not envs.ViaPointEnv._transition) == (enabled == "true")
+    assert bool(run.collector.compiled_policy) == (enabled == "true")
     for batch in run.collector:
         run.collect(batch)
     run.collector.shutdown()

@@ -194,7 +194,8 @@ def test_batched_launcher_refuses_runs_that_differ_before_training(tmp_path: Pat
 
 
 def test_a_sweep_is_continued_in_one_process(tmp_path: Path, tiny_preset):  # noqa: F811
-    """``resume=<sweep dir> hydra/launcher=batched``: the sweep's runs continue together to a larger budget."""
+    """``resume=<sweep dir> hydra/launcher=batched``: the sweep's runs continue together to a larger budget (and
+    with ``runs_per_process=1 processes=2``, each in a process of its own, at the same time)."""
     sweep = tmp_path / "sweep"
     first = cli(
         "-m", "preset=tiny", tiny_preset, "hydra/launcher=batched", "seed=0,1", f"hydra.sweep.dir={sweep}"
@@ -205,6 +206,15 @@ def test_a_sweep_is_continued_in_one_process(tmp_path: Path, tiny_preset):  # no
     runs = sorted(path.parent for path in sweep.rglob(ckpt.CHECKPOINT))
     assert len(runs) == 2
     assert all(ckpt.load_checkpoint(run / ckpt.CHECKPOINT)["frames"] == 80 for run in runs)
+    apart = cli(
+        f"resume={sweep}",
+        "hydra/launcher=batched",
+        "hydra.launcher.runs_per_process=1",
+        "hydra.launcher.processes=2",
+        "collector.total_frames=100",
+    )
+    assert apart.returncode == 0, apart.stderr[-3000:]
+    assert all(ckpt.load_checkpoint(run / ckpt.CHECKPOINT)["frames"] == 100 for run in runs)
 
 
 def test_stacked_policy_acts_as_each_runs_own_actor():

@@ -454,10 +454,10 @@ def compile_enabled(cfg: DictConfig) -> bool:
 
 def compile_env(cfg: DictConfig, env: envs.ViaPointEnv) -> envs.ViaPointEnv:
     """The training environment ``env``, its dynamics compiled in place (:meth:`envs.ViaPointEnv.compile`)
-    where the gradient step is (:func:`compile_enabled`) and ``compile.env`` is on. Under ``auto`` a step
-    whose compilation fails runs eager, as the gradient step does."""
+    where the gradient step is (:func:`compile_enabled`) and ``compile.env`` is on. (Under ``auto`` the
+    trainer's loop runs with dynamo's ``suppress_errors``: a failed compilation steps eager.)"""
     if compile_enabled(cfg) and OmegaConf.select(cfg, "compile.env", default=True):
-        env.compile(fallback=cfg.compile.enabled == "auto")
+        env.compile()
     return env
 
 
@@ -593,8 +593,10 @@ def make_collector(
         # episode accounting uses the done flags)
         track_traj_ids=False,
         # every batch is consumed before the next is collected: a fresh one per iteration would cost a clone
-        # (~0.15 ms at N = 1, 1 thread on the 2-core CI machine: 1.04 -> 0.89 ms per collector step)
-        return_same_td=True,
+        # (~0.15 ms at N = 1, 1 thread on the 2-core CI machine: 1.04 -> 0.89 ms per collector step). CPU only:
+        # on CUDA TorchRL then runs the whole iteration, the caller's code between batches included, on a side
+        # stream and synchronizes the host after every batch
+        return_same_td=device.type == "cpu" and torch.device(cfg.env.device).type == "cpu",
         # a 256 x 256 actor at one row is ~0.2 ms of module overhead eager (0.89 -> 0.79 ms per step with both)
         compile_policy=compile_policy,
     )

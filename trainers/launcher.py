@@ -27,7 +27,7 @@ from hydra.plugins.launcher import Launcher
 from hydra.types import HydraContext, TaskFunction
 from omegaconf import DictConfig, OmegaConf, open_dict
 
-__all__ = ["BatchedLauncher", "deferred", "deferred_training"]
+__all__ = ["BatchedLauncher", "deferred", "deferred_training", "train_groups"]
 
 log = logging.getLogger(__name__)
 
@@ -74,7 +74,6 @@ class BatchedLauncher(Launcher):
     def launch(self, job_overrides: Sequence[Sequence[str]], initial_job_idx: int) -> Sequence[JobReturn]:
         from trainers.config import RUN_CONFIG
         from trainers.multirun import check_batchable
-        from trainers.train import train_many  # imports this module: import late
 
         setup_globals()
         assert self.config is not None and self.hydra_context is not None and self.task_function is not None
@@ -114,22 +113,46 @@ class BatchedLauncher(Launcher):
             run_dir.mkdir(parents=True, exist_ok=True)
             if not (run_dir / RUN_CONFIG).exists():
                 OmegaConf.save(cfg, run_dir / RUN_CONFIG, resolve=True)
-        starts = range(0, len(jobs), self.runs_per_process)
-        if self.processes == 1 or len(groups) == 1:
-            for start, group in zip(starts, groups):
-                log.info(f"Training jobs {start}-{start + len(group) - 1} in one process")
-                train_many(group)
-            return returns
-        # spawned, not forked: a fork would copy this process's torch thread pools and hydra's state
-        workers = min(self.processes, len(groups))
-        log.info(f"Training {len(groups)} groups, {workers} processes at a time")
-        with concurrent.futures.ProcessPoolExecutor(
-            workers, mp_context=multiprocessing.get_context("spawn")
-        ) as pool:
-            futures = {}
-            for start, group in zip(starts, groups):
-                futures[pool.submit(train_many, group)] = f"jobs {start}-{start + len(group) - 1}"
-            for future in concurrent.futures.as_completed(futures):
-                future.result()  # a group's error, re-raised here once the groups already running have ended
-                log.info(f"Trained {futures[future]}")
+        train_groups(groups, self.processes)
         return returns
+
+
+def train_groups(groups: list[list[tuple[DictConfig, Path]]], processes: int = 1) -> None:
+    """Train each group of jobs with :func:`trainers.train.train_many`, ``processes`` groups at a time.
+
+    With ``processes > 1`` every group trains in a spawned process of its own (a fresh one per group: nothing
+    of one group's torch or dynamo state carries over to the next); the first group that fails cancels the
+    groups not yet started, and its error is raised once the groups already running have ended.
+    """
+    from trainers.train import train_many  # imports this module: import late
+
+    starts = [sum(len(group) for group in groups[:i]) for i in range(len(groups))]
+    if processes == 1 or len(groups) == 1:
+        for start, group in zip(starts, groups):
+            log.info(f"Training jobs {start}-{start + len(group) - 1} in one process")
+            train_many(group)
+        return
+    workers = min(processes, len(groups))
+    log.info(f"Training {len(groups)} groups, {workers} processes at a time")
+    # spawned, not forked: a fork would copy this process's torch thread pools and hydra's state
+    context = multiprocessing.get_context("spawn")
+    with concurrent.futures.ProcessPoolExecutor(workers, mp_context=context, max_tasks_per_child=1) as pool:
+        futures = {
+            pool.submit(_train_group, group): (start, len(group)) for start, group in zip(starts, groups)
+        }
+        for future in concurrent.futures.as_completed(futures):
+            start, size = futures[future]
+            try:
+                future.result()
+            except BaseException:
+                pool.shutdown(wait=True, cancel_futures=True)
+                raise
+            log.info(f"Trained jobs {start}-{start + size - 1}")
+
+
+def _train_group(group: list[tuple[DictConfig, Path]]) -> None:
+    """A worker's :func:`~trainers.train.train_many`. Its results stay in the runs' directories: tensors sent back
+    would travel as file descriptors of a process that has already exited (``max_tasks_per_child=1``)."""
+    from trainers.train import train_many
+
+    train_many(group)

@@ -532,33 +532,39 @@ def train_many(jobs: list[tuple[DictConfig, Path]]) -> list[dict[str, torch.Tens
         disable=not cfg.logger.progress_bar,
         dynamic_ncols=True,
     )
-    for parts in zip(*sources):
-        batches = [batch for part in parts for batch in part]
-        spans = [run.collect(batch) for run, batch in zip(runs, batches)]
-        due = runs[0].updates_due()
-        if stacked is None:
-            run = runs[0]
-            for _ in range(due):
-                run.window.losses.append(run.update(run.sample()))
-        else:
-            for _ in range(due):
-                per_run = stacked.update(torch.stack([run.sample() for run in runs]))
-                for run, losses in zip(runs, per_run.unbind(0)):
-                    run.window.losses.append(losses)
-        # every run checked before any logs or saves: runs of one process stay at one checkpointed step
-        problems = [problem for run, (before, _) in zip(runs, spans) if (problem := run.non_finite(before))]
-        if problems:
-            raise FloatingPointError(
-                "\n".join(problems) + "\nnothing was saved at this step; the last checkpoint is at step "
-                f"{runs[0].saved_frames}: continue from it (resume=<run dir>) with a change that steadies the "
-                "step (e.g. a lower optim.lr), or start anew"
-            )
-        for run, (before, _) in zip(runs, spans):
-            run.after_updates(before, due)
-        successes = [run.last_success for run in runs if run.last_success is not None]
-        if successes:
-            progress.set_postfix(success=f"{sum(successes) / len(successes):.2f}", refresh=False)
-        progress.update(sum(after - before for before, after in spans))
+    # compile.enabled=auto: a part that fails to compile (the step, the dynamics, or the policy, which the
+    # collector compiles at its first calls inside this loop) trains eager with a warning instead of raising
+    fall_back = stacked is None and cfg.compile.enabled == "auto" and compile_enabled(cfg)
+    with torch._dynamo.config.patch(suppress_errors=fall_back):
+        for parts in zip(*sources):
+            batches = [batch for part in parts for batch in part]
+            spans = [run.collect(batch) for run, batch in zip(runs, batches)]
+            due = runs[0].updates_due()
+            if stacked is None:
+                run = runs[0]
+                for _ in range(due):
+                    run.window.losses.append(run.update(run.sample()))
+            else:
+                for _ in range(due):
+                    per_run = stacked.update(torch.stack([run.sample() for run in runs]))
+                    for run, losses in zip(runs, per_run.unbind(0)):
+                        run.window.losses.append(losses)
+            # every run checked before any logs or saves: runs of one process stay at one checkpointed step
+            problems = [
+                problem for run, (before, _) in zip(runs, spans) if (problem := run.non_finite(before))
+            ]
+            if problems:
+                raise FloatingPointError(
+                    "\n".join(problems) + "\nnothing was saved at this step; the last checkpoint is at step "
+                    f"{runs[0].saved_frames}: continue from it (resume=<run dir>) with a change that steadies the "
+                    "step (e.g. a lower optim.lr), or start anew"
+                )
+            for run, (before, _) in zip(runs, spans):
+                run.after_updates(before, due)
+            successes = [run.last_success for run in runs if run.last_success is not None]
+            if successes:
+                progress.set_postfix(success=f"{sum(successes) / len(successes):.2f}", refresh=False)
+            progress.update(sum(after - before for before, after in spans))
     progress.close()
     for source in sources:
         if isinstance(source, _SharedCollector):
@@ -588,6 +594,11 @@ def _log_video(cfg: DictConfig, logger, env, actor, *, step: int) -> None:
     logger.log_video("eval/episode", frames[None], step=step, fps=VIDEO_FPS)
 
 
+#: switches added after runs were saved without them (their code defaults apply there): a resumed old run may
+#: still set them
+_ADDED_LEAVES = ("collector.batch_runs", "compile.recompute", "compile.env", "compile.policy")
+
+
 def _resume_config(cfg: DictConfig, run_dir: Path, overrides: list[str] | None = None) -> DictConfig:
     """The config saved in ``run_dir``, with the plain-value overrides of this command applied.
 
@@ -602,7 +613,7 @@ def _resume_config(cfg: DictConfig, run_dir: Path, overrides: list[str] | None =
         if key == "resume":
             continue
         current = OmegaConf.select(saved, key, default=absent)
-        if current is absent or isinstance(current, (DictConfig, ListConfig)):
+        if (current is absent and key not in _ADDED_LEAVES) or isinstance(current, (DictConfig, ListConfig)):
             raise ValueError(
                 f"{key}: a resumed run keeps its saved config (its dataset, MP, phase, networks, ...); only "
                 f"plain values such as collector.total_frames can be overridden, got {item!r}"
@@ -649,22 +660,25 @@ def unfinished_runs(sweep_dir: Path, budget: int | None = None) -> list[Path]:
 
 
 #: ``resume=<sweep dir>`` with one of these continues the unfinished runs together, K per process
-_BATCHED = ("hydra/launcher=batched", "hydra.launcher.runs_per_process=")
+_BATCHED = ("hydra/launcher=batched", "hydra.launcher.runs_per_process=", "hydra.launcher.processes=")
 
 
 def _resume_sweep(sweep_dir: Path, overrides: list[str]) -> None:
     """``resume=<sweep dir>``: continue every unfinished run below it, one after the other, each with
     ``resume=<run dir>`` and this command's other overrides; with ``hydra/launcher=batched`` (and optionally
-    ``hydra.launcher.runs_per_process=K``, default 12) K at a time in this process, one vmapped step."""
+    ``hydra.launcher.runs_per_process=K``, default 12, and ``hydra.launcher.processes=P``, default 1) K at a
+    time in one process, one vmapped step, P such groups at a time."""
     budgets = [arg.partition("=")[2] for arg in overrides if arg.startswith("collector.total_frames=")]
     runs = unfinished_runs(sweep_dir, int(budgets[-1].replace("_", "")) if budgets else None)
     print(f"hvmp-train: {sweep_dir} is a sweep: continuing its {len(runs)} unfinished run(s)")
     batched = [arg for arg in overrides if arg.startswith(_BATCHED)]
     if batched:
         per_process = [int(arg.partition("=")[2]) for arg in batched if arg.startswith(_BATCHED[1])]
-        k = per_process[-1] if per_process else 12
-        if k < 1:
-            raise SystemExit(f"hydra.launcher.runs_per_process: a positive integer, got {k}")
+        processes = [int(arg.partition("=")[2]) for arg in batched if arg.startswith(_BATCHED[2])]
+        k, p = per_process[-1] if per_process else 12, processes[-1] if processes else 1
+        for name, value in (("runs_per_process", k), ("processes", p)):
+            if value < 1:
+                raise SystemExit(f"hydra.launcher.{name}: a positive integer, got {value}")
         plain = [arg for arg in overrides if not arg.startswith(_BATCHED)]
         by_step: dict[int, list] = {}  # runs continue together only from the same step
         for run in runs:
@@ -678,8 +692,7 @@ def _resume_sweep(sweep_dir: Path, overrides: list[str]) -> None:
         for group in groups:
             if len(group) > 1:
                 check_batchable([cfg for cfg, _ in group])
-        for group in groups:
-            train_many(group)
+        launcher.train_groups(groups, p)
         return
     for run in runs:
         command = [sys.executable, "-m", "trainers.train", *quote_paths([f"resume={run}", *overrides])]
