@@ -329,6 +329,9 @@ def main() -> None:
         (curves,) = runs.values()
         rates = [_rate(curve) for curve in curves]
         print(f"\n{curves[0].name}: env steps/s {_pm(rates, '.1f')} ({', '.join(f'{r:.1f}' for r in rates)})")
+        for mark in sorted(args.eval_steps):  # the learning per step, comparable across runs of one agent
+            returns = [curve.at_steps.get(mark, math.nan) for curve in curves]
+            print(f"return at {mark} env steps: {_pm(returns)} ({', '.join(f'{r:.2f}' for r in returns)})")
 
 
 if __name__ == "__main__":

@@ -586,8 +586,11 @@ class ViaPointEnv(EnvBase):
 
         A macro step is about a thousand small tensor operations (condition the lower layer on two via points,
         decode the segment, test it for collisions, score it), so at small ``N`` it is bound by per-operation
-        overhead; compiled, they fuse into a few kernels (``N = 1``, VMP, 1 thread on the 2-core CI machine:
-        1.28 -> 0.48 ms per ``step_and_maybe_reset``). The lower layer compiles without graph breaks (hvmp's
+        overhead; compiled, they fuse into a few kernels: ``benchmarks/bench_env.py --threads 1 --compile`` on
+        the 2-core CI machine measured VMP 3.16x as many macro steps per second at ``N = 1`` and 2.98x at 64,
+        but 0.88x at 1024 and 0.77x at 16,384, where a step is memory-bound and inductor's CPU code is slower
+        than eager torch's (ProMP: 1.93x, 3.28x, 0.77x, 0.59x). Compile small batches only (the trainer's
+        ``compile.env`` does, up to 256 rows). The lower layer compiles without graph breaks (hvmp's
         primitives take branch-free paths under ``torch.compile``). Compiling takes seconds at the first step,
         and again for another device; :meth:`simulate` stays eager, and so does the scene drawing at resets.
         Needs what ``torch.compile`` needs (a C++ compiler on the CPU, Triton on CUDA). ``options`` default to

@@ -452,11 +452,20 @@ def compile_enabled(cfg: DictConfig) -> bool:
     return bool(enabled)
 
 
+#: environments of at most this many rows are compiled by ``compile.env``: there a step is per-operation
+#: overhead that compiling fuses away; larger batches are memory-bound and inductor's code is slower than eager
+#: torch's (``bench_env.py --threads 1 --compile``, session 11, VMP: 3.16x at N = 1, 2.98x at 64, 0.88x at 1024,
+#: 0.77x at 16,384; ProMP 1.93x, 3.28x, 0.77x, 0.59x)
+COMPILE_ENV_MAX_ROWS = 256
+
+
 def compile_env(cfg: DictConfig, env: envs.ViaPointEnv) -> envs.ViaPointEnv:
     """The training environment ``env``, its dynamics compiled in place (:meth:`envs.ViaPointEnv.compile`)
-    where the gradient step is (:func:`compile_enabled`) and ``compile.env`` is on. (Under ``auto`` the
-    trainer's loop runs with dynamo's ``suppress_errors``: a failed compilation steps eager.)"""
-    if compile_enabled(cfg) and OmegaConf.select(cfg, "compile.env", default=True):
+    where the gradient step is (:func:`compile_enabled`), ``compile.env`` is on and the batch has at most
+    :data:`COMPILE_ENV_MAX_ROWS` rows. (Under ``auto`` the trainer's loop runs with dynamo's
+    ``suppress_errors``: a failed compilation steps eager.)"""
+    small = env.batch_size.numel() <= COMPILE_ENV_MAX_ROWS
+    if small and compile_enabled(cfg) and OmegaConf.select(cfg, "compile.env", default=True):
         env.compile()
     return env
 
