@@ -216,3 +216,21 @@ def test_a_compiled_acting_path_stores_the_eager_transitions(tmp_path, monkeypat
         assert continuing.sum() >= 5
         torch.testing.assert_close(obs[rows[1:]][continuing], following[rows[:-1]][continuing])
     assert not torch.equal(obs[:20], obs[20:])  # not one batch stored over and over
+
+
+def test_compile_env_compiles_small_batches_only():
+    """compile.env: a training environment of at most COMPILE_ENV_MAX_ROWS rows is compiled (there compiling
+    pays), a larger one stays eager (there inductor's code was slower than eager torch's); nothing without
+    compile.enabled."""
+    from test_train import compose_tiny
+
+    from trainers.factory import COMPILE_ENV_MAX_ROWS, compile_env, make_env
+
+    def compiled(rows: int, enabled: str) -> bool:
+        cfg = compose_tiny(**{"compile.enabled": enabled})
+        env = compile_env(cfg, make_env(cfg, num_envs=rows, seed=0))
+        return env._dynamics is not envs.ViaPointEnv._transition
+
+    assert compiled(COMPILE_ENV_MAX_ROWS, "true")
+    assert not compiled(COMPILE_ENV_MAX_ROWS + 1, "true")
+    assert not compiled(4, "false")
