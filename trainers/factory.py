@@ -601,12 +601,13 @@ def make_collector(
         # trajectory ids cost a copy and an update of the carrier per step, and nothing here reads them (the
         # episode accounting uses the done flags)
         track_traj_ids=False,
-        # every batch is consumed before the next is collected: a fresh one per iteration would cost a clone
-        # (~0.15 ms at N = 1, 1 thread on the 2-core CI machine: 1.04 -> 0.89 ms per collector step). CPU only:
+        # every batch is consumed before the next is collected: a fresh one per iteration would cost a clone of
+        # the whole carrier per env step (with the policy compiled, benchmarks/profile_loop.py's collector step
+        # at Table A.1's N = 1 went 2.80 -> 1.90 ms together with compile.env, session 11). CPU only:
         # on CUDA TorchRL then runs the whole iteration, the caller's code between batches included, on a side
         # stream and synchronizes the host after every batch
         return_same_td=device.type == "cpu" and torch.device(cfg.env.device).type == "cpu",
-        # a 256 x 256 actor at one row is ~0.2 ms of module overhead eager (0.89 -> 0.79 ms per step with both)
+        # a 256 x 256 actor acting on one row is mostly module overhead eager
         compile_policy=compile_policy,
     )
 

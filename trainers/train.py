@@ -206,7 +206,7 @@ class _Run:
                 else f" (network products in {dtype})"
             )
             + (
-                f" (compiling {_compiled_parts(cfg)}: compile.enabled={cfg.compile.enabled})"
+                f" (compiling {_compiled_parts(cfg, self.train_env)}: compile.enabled={cfg.compile.enabled})"
                 if compile_enabled(cfg)
                 else ""
             )
@@ -424,10 +424,10 @@ class _SharedCollector:
         self.collector.shutdown()
 
 
-def _compiled_parts(cfg: DictConfig) -> str:
-    """What a compiled run compiles, for its start line."""
+def _compiled_parts(cfg: DictConfig, env) -> str:
+    """What a compiled run compiles, for its start line (``env``: its training environment)."""
     parts = ["the gradient step"]
-    parts += ["the environment's dynamics"] if OmegaConf.select(cfg, "compile.env", default=True) else []
+    parts += ["the environment's dynamics"] if env._dynamics is not type(env)._transition else []
     parts += ["the policy"] if OmegaConf.select(cfg, "compile.policy", default=True) else []
     return ", ".join(parts[:-1]) + " and " + parts[-1] if len(parts) > 1 else parts[0]
 
