@@ -581,7 +581,7 @@ class ViaPointEnv(EnvBase):
         """One macro step for every episode, from an already validated ``action [N, 4]`` in the MP's dtype."""
         self._s = self._dynamics(self, self._s, action, path_metrics=True)
 
-    def compile(self, fallback: bool = False, **options) -> ViaPointEnv:
+    def compile(self, **options) -> ViaPointEnv:
         """Compile the dynamics of this environment's own steps with ``torch.compile(**options)``, in place.
 
         A macro step is about a thousand small tensor operations (condition the lower layer on two via points,
@@ -594,21 +594,13 @@ class ViaPointEnv(EnvBase):
         primitives take branch-free paths under ``torch.compile``). Compiling takes seconds at the first step,
         and again for another device; :meth:`simulate` stays eager, and so does the scene drawing at resets.
         Needs what ``torch.compile`` needs (a C++ compiler on the CPU, Triton on CUDA). ``options`` default to
-        ``dynamic=False`` (the batch size is fixed); ``fallback=True`` runs a step eager where compiling it
-        fails, with a warning, instead of raising (dynamo's ``suppress_errors``). Returns ``self``.
+        ``dynamic=False`` (the batch size is fixed). To step eager where compiling fails instead of raising,
+        step under ``torch._dynamo.config.patch(suppress_errors=True)``, as the trainer's ``auto`` does.
+        Returns ``self``.
         """
         options.setdefault("dynamic", False)
         # the function, not the bound method: a copy of the environment then steps itself, not this one
-        compiled = torch.compile(ViaPointEnv._transition, **options)
-        if not fallback:
-            self._dynamics = compiled
-            return self
-
-        def dynamics(*args, **kwargs):
-            with torch._dynamo.config.patch(suppress_errors=True):
-                return compiled(*args, **kwargs)
-
-        self._dynamics = dynamics
+        self._dynamics = torch.compile(ViaPointEnv._transition, **options)
         return self
 
     def _transition(self, s: dict, action: torch.Tensor, *, path_metrics: bool) -> dict:

@@ -455,7 +455,8 @@ def compile_enabled(cfg: DictConfig) -> bool:
 #: environments of at most this many rows are compiled by ``compile.env``: there a step is per-operation
 #: overhead that compiling fuses away; larger batches are memory-bound and inductor's code is slower than eager
 #: torch's (``bench_env.py --threads 1 --compile``, session 11, VMP: 3.16x at N = 1, 2.98x at 64, 0.88x at 1024,
-#: 0.77x at 16,384; ProMP 1.93x, 3.28x, 0.77x, 0.59x)
+#: 0.77x at 16,384; ProMP 1.93x, 3.28x, 0.77x, 0.59x). 256 lies between the measured 64 and 1024 rows; the
+#: break-even itself was not measured
 COMPILE_ENV_MAX_ROWS = 256
 
 
