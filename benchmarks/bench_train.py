@@ -168,7 +168,7 @@ def run_ours(args, eval_env, seed: int) -> Curve:
     frames = updates = 0
     for batch in collector:
         frames += batch.numel()
-        buffer.extend(batch.reshape(-1).select(*SAC_KEYS))  # what trainers.train stores
+        buffer.extend(batch.select(*SAC_KEYS).reshape(-1))  # what trainers.train stores
         due = math.floor(max(frames - cfg.collector.init_random_frames, 0) * cfg.optim.utd_ratio) - updates
         for _ in range(due):
             update(buffer.sample().to(device))

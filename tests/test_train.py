@@ -537,6 +537,33 @@ def test_auto_matmul_dtype_is_bfloat16_only_where_the_device_multiplies_it_nativ
     assert type(actor.module[0].module[0]) is type(critic.module)
 
 
+def test_foreach_soft_update_moves_the_targets_as_torchrl_soft_update_does():
+    """make_loss's target updater (one foreach lerp per parameter group) against TorchRL's SoftUpdate, from the
+    same online and target parameters: the targets after three steps agree to float32 rounding, and moved."""
+    from torchrl.objectives import SoftUpdate
+
+    from trainers.factory import ForeachSoftUpdate, make_env, make_loss, make_sac_agent
+
+    cfg = compose_tiny()
+    env = make_env(cfg, num_envs=2, seed=0)
+    targets = {}
+    for updater_class in (SoftUpdate, ForeachSoftUpdate):
+        torch.manual_seed(0)
+        loss, updater = make_loss(cfg, *make_sac_agent(cfg, env, torch.device("cpu")))
+        assert type(updater) is ForeachSoftUpdate
+        updater = updater_class(loss, tau=cfg.loss.tau)
+        start = loss.target_qvalue_network_params.clone()
+        with torch.no_grad():
+            for k, p in enumerate(loss.qvalue_network_params.flatten_keys().values()):
+                p.add_(torch.full_like(p, 1.0 + k))
+        for _ in range(3):
+            updater.step()
+        targets[updater_class] = loss.target_qvalue_network_params.clone()
+    for key, ours in targets[ForeachSoftUpdate].flatten_keys().items():
+        torch.testing.assert_close(ours, targets[SoftUpdate].flatten_keys()[key], rtol=1e-6, atol=1e-7)
+        assert not torch.allclose(ours, start.flatten_keys()[key])
+
+
 def test_fused_critics_refuse_a_critic_layer_they_cannot_read():
     from torchrl.modules import ValueOperator
     from torchrl.objectives import SACLoss

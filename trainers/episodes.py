@@ -116,6 +116,19 @@ class EpisodeTracker:
         self.terms = reward_terms(terms)
         #: what each record holds, in order (:func:`episode_fields`)
         self.fields = episode_fields(self.terms)
+        #: the transition entries :meth:`accumulate` and :meth:`update` read: select them before indexing a
+        #: collector's batch, whose dozens of other entries would each be indexed too
+        read = (
+            "collision",
+            "r_sim",
+            "path_points",
+            "path_inside",
+            "path_mahalanobis",
+            "n_via",
+            "done",
+            "success",
+        )
+        self.keys = tuple(("next", key) for key in ("reward", *self.terms, *read))
         zeros = functools.partial(torch.zeros, device=self.device)
         self.sums = zeros(num_envs, 1 + len(self.terms))  # [n_envs, return + terms]
         self.collided = zeros(num_envs, dtype=torch.bool)

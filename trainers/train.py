@@ -270,9 +270,10 @@ class _Run:
     def collect(self, batch) -> tuple[int, int]:
         """Account for a collected batch and store it; returns the step counts before and after it."""
         before, self.frames = self.frames, self.frames + batch.numel()
+        tracked = batch.select(*self.tracker.keys)  # select, then index or reshape: a few entries, not all
         for t in range(batch.shape[-1]):
-            self.tracker.accumulate(batch[..., t])
-        self.replay_buffer.extend(batch.reshape(-1).select(*SAC_KEYS))
+            self.tracker.accumulate(tracked[..., t])
+        self.replay_buffer.extend(batch.select(*SAC_KEYS).reshape(-1))
         return before, self.frames
 
     def updates_due(self) -> int:
