@@ -24,7 +24,9 @@ Reported:
 
 With ``--seeds 0 1 2`` every agent trains once per seed (one after the other, never side by side) and the
 tables show mean ± population std over the seeds (numpy's default, as the test tables), then the per-seed
-values.
+values. From 3 seeds each, (c) adds the difference of the mean returns at each env-step mark with its 95 %
+confidence interval and Welch's p-value. The return at 2000 env steps spreads by ~0.4 from seed to seed, so
+3 seeds cannot tell the two trainers' learning per step apart; 8 can bound it (benchmarks/README.md).
 
 Both train with ``torch.set_num_threads(--threads)``. The full comparison takes about twice the largest budget
 plus evaluations (about 25 minutes for the default 2/5/10-minute budgets): run it on a quiet machine.
@@ -242,6 +244,21 @@ def _pm(values: list[float], fmt: str = ".2f") -> str:
     return text + ("" if len(finite) == len(values) else f" ({len(finite)} of {len(values)})")
 
 
+def _welch(a: list[float], b: list[float]) -> str:
+    """The difference of the two agents' mean returns with its 95 % confidence interval and Welch's t-test
+    p-value (seeds as samples; unequal variances), or nothing with fewer than 3 seeds reaching the mark each.
+    Learning curves spread widely from seed to seed: 3 seeds can show a 'gap' that 8 seeds dissolve
+    (benchmarks/README.md), so read the interval, not the two means."""
+    a, b = [x for x in a if math.isfinite(x)], [x for x in b if math.isfinite(x)]
+    if min(len(a), len(b)) < 3:
+        return ""
+    from scipy import stats
+
+    test = stats.ttest_ind(a, b, equal_var=False)
+    low, high = test.confidence_interval(0.95)
+    return f"; means differ by {np.mean(a) - np.mean(b):+.2f}, 95 % CI [{low:+.2f}, {high:+.2f}], Welch p = {test.pvalue:.2f}"
+
+
 def _rate(curve: Curve) -> float:
     """Env steps per training second at the last evaluation."""
     _, seconds, steps, _, _ = curve.points[-1]
@@ -285,7 +302,8 @@ def report(runs: dict[str, list[Curve]], args) -> None:
         a = [curve.at_steps.get(mark, math.nan) for curve in ours]
         b = [curve.at_steps.get(mark, math.nan) for curve in sb3]
         print(
-            f"| return at {mark} env steps | {_pm(a)} | {_pm(b)} | difference {_pm([x - y for x, y in zip(a, b)])} |"
+            f"| return at {mark} env steps | {_pm(a)} | {_pm(b)} | difference {_pm([x - y for x, y in zip(a, b)])}"
+            f"{_welch(a, b)} |"
         )
     print("\nper seed: env steps/s hvmp / SB3; return at each env-step mark, hvmp / SB3\n")
     for k, seed in enumerate(args.seeds):

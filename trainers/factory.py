@@ -177,8 +177,11 @@ class MatmulDtypeMLP(MLP):
     float32 (benchmarks/README.md), so the replay batches of a gradient step gain. Below ``min_rows`` rows
     casting the weights costs more than the products save: measured on the 2-core CI machine for a 256 x 256
     MLP, forward and backward break even near 64 rows, the forward alone near 100. The loss arithmetic after
-    the networks (tanh-Gaussian log-probabilities, TD targets) is float32 in either case: the output is cast
-    back. Same parameter names as :class:`torchrl.modules.MLP`, so checkpoints move between the two.
+    the networks (tanh-Gaussian log-probabilities, TD targets) is float32 in either case, and so is the output
+    layer's product: its outputs are the Q-values and the policy's location and scale, which a bfloat16 product
+    would round to 8 significant bits (a Q-value near -10 to steps of 0.06, noise in every TD target), and at
+    256 -> 1 or 256 -> 8 it is the cheapest product. Same parameter names as :class:`torchrl.modules.MLP`, so
+    checkpoints move between the two.
 
     Each Linear casts its input and parameters itself (what ``torch.autocast`` does for a linear layer) rather
     than running under ``torch.autocast``: autocast does not reach into ``torch.vmap``, and the K stacked runs
@@ -189,14 +192,17 @@ class MatmulDtypeMLP(MLP):
     def __init__(self, *args, matmul_dtype: torch.dtype, min_rows: int = 64, **kwargs):
         super().__init__(*args, **kwargs)
         self.matmul_dtype, self.min_rows = matmul_dtype, min_rows
+        self._output_layer = max(i for i, layer in enumerate(self) if isinstance(layer, nn.Linear))
 
     def forward(self, *inputs: torch.Tensor) -> torch.Tensor:
         x = torch.cat(inputs, -1) if len(inputs) > 1 else inputs[0]
         if not _GRADIENT_STEPS_OPEN or x.numel() < self.min_rows * x.shape[-1]:
             return super().forward(x)
         dtype, h = self.matmul_dtype, x
-        for layer in self:
-            if isinstance(layer, nn.Linear):
+        for index, layer in enumerate(self):
+            if index == self._output_layer:  # float32: see the class docstring
+                h = F.linear(h.to(x.dtype), layer.weight, layer.bias)
+            elif isinstance(layer, nn.Linear):
                 bias = None if layer.bias is None else layer.bias.to(dtype)
                 h = F.linear(h.to(dtype), layer.weight.to(dtype), bias)
             elif isinstance(layer, nn.LayerNorm):
@@ -320,6 +326,7 @@ class FusedLayers:
 
     def __init__(self, mlp: nn.Sequential, prefix: tuple[str, ...], *, what: str, hint: str):
         self.layers: list[tuple[str, tuple[str, ...], object]] = []
+        self._output_layer = max(i for i, layer in enumerate(mlp) if isinstance(layer, nn.Linear))
         for index, layer in enumerate(mlp):
             path = (*prefix, str(index))
             if isinstance(layer, nn.Linear) and layer.bias is not None:
@@ -337,14 +344,16 @@ class FusedLayers:
     def __call__(
         self, h: torch.Tensor, params: TensorDictBase, dtype: torch.dtype | None = None
     ) -> torch.Tensor:
-        """The layers on ``h [1 or Q, N, F]``; with ``dtype``, each Linear's product in it (see
-        :class:`MatmulDtypeMLP`; LayerNorm then normalizes in float32)."""
+        """The layers on ``h [1 or Q, N, F]``; with ``dtype``, each hidden Linear's product in it (see
+        :class:`MatmulDtypeMLP`: the output layer's stays float32, and LayerNorm normalizes in float32)."""
         float_dtype = h.dtype
-        for kind, path, layer in self.layers:
+        for index, (kind, path, layer) in enumerate(self.layers):
             if kind == "linear":
                 # [Q, out, in], [Q, out]
                 weight, bias = params.get((*path, "weight")), params.get((*path, "bias"))
-                if dtype is not None:
+                if index == self._output_layer:  # float32, as MatmulDtypeMLP's output layer
+                    h = h.to(float_dtype)
+                elif dtype is not None:
                     h, weight, bias = h.to(dtype), weight.to(dtype), bias.to(dtype)
                 h = torch.baddbmm(bias.unsqueeze(-2), h.expand(weight.shape[0], *h.shape[-2:]), weight.mT)
             elif kind == "norm":
