@@ -520,12 +520,13 @@ def test_bfloat16_products_keep_float32_parameters_and_the_float32_step_within_b
     assert inside.dtype == torch.float32 and not torch.equal(inside, actors["float32"](many))
 
 
-def test_bfloat16_products_leave_the_output_layers_in_float32(monkeypatch):
-    """Q-values and the policy's location and scale come out of a float32 product: bfloat16 would round them to 8
-    significant bits. Hidden products run in bfloat16, in the MLP's own forward and in the fused critics."""
+def test_bfloat16_products_leave_the_input_and_output_layers_in_float32(monkeypatch):
+    """Observations and actions go in, Q-values and the policy's location and scale come out, through float32
+    products: bfloat16 would round them to 8 significant bits. The hidden products run in bfloat16, in the
+    MLP's own forward and in the fused critics."""
     from trainers.factory import FusedLayers, MatmulDtypeMLP, gradient_step
 
-    mlp = MatmulDtypeMLP(in_features=6, out_features=3, num_cells=[32, 32], matmul_dtype=torch.bfloat16)
+    mlp = MatmulDtypeMLP(in_features=6, out_features=3, num_cells=[32, 32, 32], matmul_dtype=torch.bfloat16)
     fused = FusedLayers(mlp, (), what="test", hint="")
     params = TensorDict.from_module(mlp).expand(2).clone()  # two stacked copies, as the critics
     seen = []
@@ -545,10 +546,10 @@ def test_bfloat16_products_leave_the_output_layers_in_float32(monkeypatch):
     bf16, f32 = (torch.bfloat16, torch.bfloat16), (torch.float32, torch.float32)
     with gradient_step():
         out = mlp(x)
-        assert seen == [bf16, bf16, f32] and out.dtype == torch.float32
+        assert seen == [f32, bf16, bf16, f32] and out.dtype == torch.float32
         seen.clear()
         stacked = fused(x[None], params, torch.bfloat16)
-        assert seen == [bf16, bf16, f32] and stacked.dtype == torch.float32
+        assert seen == [f32, bf16, bf16, f32] and stacked.dtype == torch.float32
     torch.testing.assert_close(stacked[0], out, rtol=0, atol=1e-6)
 
 

@@ -177,11 +177,14 @@ class MatmulDtypeMLP(MLP):
     float32 (benchmarks/README.md), so the replay batches of a gradient step gain. Below ``min_rows`` rows
     casting the weights costs more than the products save: measured on the 2-core CI machine for a 256 x 256
     MLP, forward and backward break even near 64 rows, the forward alone near 100. The loss arithmetic after
-    the networks (tanh-Gaussian log-probabilities, TD targets) is float32 in either case, and so is the output
-    layer's product: its outputs are the Q-values and the policy's location and scale, which a bfloat16 product
-    would round to 8 significant bits (a Q-value near -10 to steps of 0.06, noise in every TD target), and at
-    256 -> 1 or 256 -> 8 it is the cheapest product. Same parameter names as :class:`torchrl.modules.MLP`, so
-    checkpoints move between the two.
+    the networks (tanh-Gaussian log-probabilities, TD targets) is float32 in either case, and so are the input
+    and output layers' products: only the hidden 256 x 256 products, most of the arithmetic, run in bfloat16.
+    In bfloat16 the first layer would round the observation and action to 8 significant bits and the last the
+    Q-values (a Q near -10 to steps of 0.06) and the policy's location and scale. With every product in
+    bfloat16 the compiled trainer's return at 3000 env steps trailed stable-baselines3's by 0.25 over 8 seeds
+    (Welch p = 0.03); with these two in float32 it is within 0.11 of it (p = 0.35), at ~0.5 ms more per
+    gradient step (benchmarks/README.md). Same parameter names as :class:`torchrl.modules.MLP`, so checkpoints
+    move between the two.
 
     Each Linear casts its input and parameters itself (what ``torch.autocast`` does for a linear layer) rather
     than running under ``torch.autocast``: autocast does not reach into ``torch.vmap``, and the K stacked runs
@@ -192,7 +195,8 @@ class MatmulDtypeMLP(MLP):
     def __init__(self, *args, matmul_dtype: torch.dtype, min_rows: int = 64, **kwargs):
         super().__init__(*args, **kwargs)
         self.matmul_dtype, self.min_rows = matmul_dtype, min_rows
-        self._output_layer = max(i for i, layer in enumerate(self) if isinstance(layer, nn.Linear))
+        linears = [i for i, layer in enumerate(self) if isinstance(layer, nn.Linear)]
+        self._float32_layers = {linears[0], linears[-1]}
 
     def forward(self, *inputs: torch.Tensor) -> torch.Tensor:
         x = torch.cat(inputs, -1) if len(inputs) > 1 else inputs[0]
@@ -200,7 +204,7 @@ class MatmulDtypeMLP(MLP):
             return super().forward(x)
         dtype, h = self.matmul_dtype, x
         for index, layer in enumerate(self):
-            if index == self._output_layer:  # float32: see the class docstring
+            if index in self._float32_layers:  # float32: see the class docstring
                 h = F.linear(h.to(x.dtype), layer.weight, layer.bias)
             elif isinstance(layer, nn.Linear):
                 bias = None if layer.bias is None else layer.bias.to(dtype)
@@ -326,7 +330,8 @@ class FusedLayers:
 
     def __init__(self, mlp: nn.Sequential, prefix: tuple[str, ...], *, what: str, hint: str):
         self.layers: list[tuple[str, tuple[str, ...], object]] = []
-        self._output_layer = max(i for i, layer in enumerate(mlp) if isinstance(layer, nn.Linear))
+        linears = [i for i, layer in enumerate(mlp) if isinstance(layer, nn.Linear)]
+        self._float32_layers = {linears[0], linears[-1]}
         for index, layer in enumerate(mlp):
             path = (*prefix, str(index))
             if isinstance(layer, nn.Linear) and layer.bias is not None:
@@ -345,13 +350,13 @@ class FusedLayers:
         self, h: torch.Tensor, params: TensorDictBase, dtype: torch.dtype | None = None
     ) -> torch.Tensor:
         """The layers on ``h [1 or Q, N, F]``; with ``dtype``, each hidden Linear's product in it (see
-        :class:`MatmulDtypeMLP`: the output layer's stays float32, and LayerNorm normalizes in float32)."""
+        :class:`MatmulDtypeMLP`: the input and output layers' stay float32, and LayerNorm normalizes in float32)."""
         float_dtype = h.dtype
         for index, (kind, path, layer) in enumerate(self.layers):
             if kind == "linear":
                 # [Q, out, in], [Q, out]
                 weight, bias = params.get((*path, "weight")), params.get((*path, "bias"))
-                if index == self._output_layer:  # float32, as MatmulDtypeMLP's output layer
+                if index in self._float32_layers:  # float32, as MatmulDtypeMLP's input and output layers
                     h = h.to(float_dtype)
                 elif dtype is not None:
                     h, weight, bias = h.to(dtype), weight.to(dtype), bias.to(dtype)
