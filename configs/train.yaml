@@ -31,8 +31,9 @@ network:
   activation: relu          # relu | tanh | elu
   critic_layer_norm: false  # LayerNorm after every hidden layer of the Q networks (RLPD); equal widths only
   scale_lb: 1.0e-4          # lower bound of the policy's std before tanh, keeps log-probabilities finite
-  # The dtype of the networks' matrix products in gradient steps (cast as torch.autocast would; parameters,
-  # Adam and the loss arithmetic stay float32; acting, evaluation and test stay float32): float32 | bfloat16 |
+  # The dtype of the networks' hidden matrix products in gradient steps (cast as torch.autocast would; the input
+  # and output layers, parameters, Adam and the loss arithmetic stay float32; acting, evaluation and test stay
+  # float32): float32 | bfloat16 |
   # auto (bfloat16 where the device multiplies it natively: CPUs with AVX512-BF16 or AMX, CUDA GPUs from
   # compute capability 8.0; else float32). Emulated bfloat16 is slower than float32. docs/training.md.
   matmul_dtype: float32
