@@ -124,7 +124,7 @@ class PlainSAC:
             optimizer.zero_grad(set_to_none=True)
         t3 = time.perf_counter()
         with torch.no_grad():
-            torch._foreach_lerp_(self.target, self.online, 1.0 - self.tau)
+            torch._foreach_lerp_(self.target, self.online, self.tau)
         _record(clock, t0, t1, t2, t3, time.perf_counter())
 
 

@@ -127,7 +127,7 @@ compile:
                         # gradient steps, on a device torch.compile can generate code for; a failed compilation
                         # then runs eager with a warning). Measured on the 2-core CPU
                         # (benchmarks/bench_runs_per_process.py --compile, quiet, 1 thread): Table A.1's 256 x 256
-                        # step 1.33x faster (1.37x with bfloat16 products), preset=quality's 128 x 128 2.08x,
+                        # step 1.33x faster (1.37x with every product bfloat16, session 10), preset=quality's 128 x 128 2.08x,
                         # after ~28 s of compiling. Several runs in one process are never compiled. A compiled
                         # step uses SACLoss's vmap whatever loss.deactivate_vmap says (trainers/factory.py says why)
   min_updates: 15_000   # auto: compile runs of at least this many gradient steps (compiling paid for itself after

@@ -66,7 +66,7 @@ def test_stacked_step_equals_each_runs_own_step(monkeypatch, matmul_dtype, tol):
     for _ in range(3):
         seen.clear()
         stats = stacked.update(torch.stack(batches))
-        # the hidden layers' products in bfloat16, the output layer's in float32 (MatmulDtypeMLP)
+        # the hidden layers' products in bfloat16, the input and output layers' in float32 (MatmulDtypeMLP)
         assert seen == ({torch.bfloat16, torch.float32} if matmul_dtype == "bfloat16" else {torch.float32})
         for k, (_single, update) in enumerate(singles):
             expected = update(batches[k])

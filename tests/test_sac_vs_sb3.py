@@ -4,8 +4,9 @@ Same networks (the actor's scale mapped by ``exp`` as SB3's is), same weights, s
 the actor's and entropy coefficient's gradients must agree, the critics' up to a constant factor of 2 that Adam
 cancels, so that a difference in learning between the two trainers (benchmarks/bench_train.py) is not one of
 their arithmetic. The one known difference of
-arithmetic: SB3 scores tanh's Jacobian as ``log(1 - tanh(x)^2 + 1e-6)``, TorchRL exactly; the actions here stay
-well inside the bounds, where the two agree to ~1e-6.
+arithmetic: SB3 scores tanh's Jacobian as ``log(1 - tanh(x)^2 + 1e-6)``, TorchRL exactly; the policy's samples
+at these fresh weights and unit noise stay away from saturation, where the two agree to ~1e-6 (6e-5 relative in
+the gradients, measured).
 
 The step order is not compared: SB3 steps the critics before it evaluates the actor's loss, this trainer
 evaluates all three losses at the pre-step parameters (``trainers.factory.make_update``). The test therefore

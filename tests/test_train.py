@@ -550,7 +550,7 @@ def test_bfloat16_products_leave_the_input_and_output_layers_in_float32(monkeypa
         seen.clear()
         stacked = fused(x[None], params, torch.bfloat16)
         assert seen == [f32, bf16, bf16, f32] and stacked.dtype == torch.float32
-    torch.testing.assert_close(stacked[0], out, rtol=0, atol=1e-6)
+    torch.testing.assert_close(stacked[0], out, rtol=1e-2, atol=1e-2)  # two bfloat16 kernels: to its rounding
 
 
 @pytest.mark.parametrize("native", [False, True])

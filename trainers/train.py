@@ -203,7 +203,7 @@ class _Run:
             + (
                 ""
                 if (dtype := matmul_dtype(cfg, device)) == torch.float32
-                else f" (network products in {dtype})"
+                else f" (networks' hidden products in {dtype})"
             )
             + (
                 f" (compiling {_compiled_parts(cfg, self.train_env)}: compile.enabled={cfg.compile.enabled})"
