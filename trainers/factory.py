@@ -168,6 +168,12 @@ def gradient_step():
         _GRADIENT_STEPS_OPEN -= 1
 
 
+def input_and_output_layers(mlp: nn.Sequential) -> set[int]:
+    """Indices of ``mlp``'s first and last Linear: the products a ``matmul_dtype`` network keeps in float32."""
+    linears = [index for index, layer in enumerate(mlp) if isinstance(layer, nn.Linear)]
+    return {linears[0], linears[-1]}
+
+
 class MatmulDtypeMLP(MLP):
     """TorchRL's MLP whose matrix products run in ``matmul_dtype`` inside a :func:`gradient_step`, on batches of
     at least ``min_rows`` rows; parameters, their gradients and the output stay float32, and so does every
@@ -195,8 +201,7 @@ class MatmulDtypeMLP(MLP):
     def __init__(self, *args, matmul_dtype: torch.dtype, min_rows: int = 64, **kwargs):
         super().__init__(*args, **kwargs)
         self.matmul_dtype, self.min_rows = matmul_dtype, min_rows
-        linears = [i for i, layer in enumerate(self) if isinstance(layer, nn.Linear)]
-        self._float32_layers = {linears[0], linears[-1]}
+        self._float32_layers = input_and_output_layers(self)
 
     def forward(self, *inputs: torch.Tensor) -> torch.Tensor:
         x = torch.cat(inputs, -1) if len(inputs) > 1 else inputs[0]
@@ -330,8 +335,7 @@ class FusedLayers:
 
     def __init__(self, mlp: nn.Sequential, prefix: tuple[str, ...], *, what: str, hint: str):
         self.layers: list[tuple[str, tuple[str, ...], object]] = []
-        linears = [i for i, layer in enumerate(mlp) if isinstance(layer, nn.Linear)]
-        self._float32_layers = {linears[0], linears[-1]}
+        self._float32_layers = input_and_output_layers(mlp)
         for index, layer in enumerate(mlp):
             path = (*prefix, str(index))
             if isinstance(layer, nn.Linear) and layer.bias is not None:
