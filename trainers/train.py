@@ -418,7 +418,10 @@ class _SharedCollector:
 
     def __iter__(self):
         n = self.rows
+        # what the runs store and account for (_Run.collect), selected before slicing: ~19 of ~30 entries
+        keys = {*SAC_KEYS, *self.runs[0].tracker.keys}
         for batch in self.collector:
+            batch = batch.select(*keys)
             yield [batch[i * n : (i + 1) * n] for i in range(len(self.runs))]
 
     def shutdown(self) -> None:
