@@ -202,7 +202,8 @@ class _Run:
             f"-> {run_dir}"
             + (
                 ""
-                if (dtype := matmul_dtype(cfg, device)) == torch.float32
+                # one hidden layer has no hidden product: its network runs in float32 whatever matmul_dtype says
+                if (dtype := matmul_dtype(cfg, device)) == torch.float32 or len(cfg.network.hidden_sizes) < 2
                 else f" (networks' hidden products in {dtype})"
             )
             + (
