@@ -33,6 +33,7 @@ import torch
 from hydra import compose, initialize_config_dir
 
 from trainers import factory
+from trainers.allocator import keep_freed_memory
 from trainers.config import CONFIG_DIR, validate_config
 from trainers.multirun import StackedSAC
 from trainers.train import train_many
@@ -233,8 +234,12 @@ def main() -> None:
     )
     args = parser.parse_args()
     torch.set_num_threads(1)
+    # (a) in this process as the trainer runs: with the allocator its config asks for (the processes of (b)
+    # set it themselves); glibc's setting cannot be undone, so an A/B takes two invocations
+    kept = compose_cells(1, args)[0].keep_freed_memory and keep_freed_memory()
     print(
-        f"# runs per process, preset={args.preset or 'Table A.1'}, LASA Angle cells, 1 torch thread per process"
+        f"# runs per process, preset={args.preset or 'Table A.1'}, LASA Angle cells, 1 torch thread per process, "
+        f"keep_freed_memory={kept}"
     )
     print(
         f"# {platform.processor() or platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}\n"

@@ -49,6 +49,7 @@ from tensordict import TensorDictBase
 from torch import nn
 
 import envs
+from trainers.allocator import keep_freed_memory
 from trainers.config import CONFIG_DIR, resolve_device, validate_config
 from trainers.episodes import run_episodes
 from trainers.factory import (
@@ -270,7 +271,7 @@ def report(runs: dict[str, list[Curve]], args) -> None:
     names = (ours[0].name, sb3[0].name)
     print(
         f"\nLASA Angle, VMP, ReLU phase; {platform.processor() or platform.machine()}, torch threads "
-        f"{args.threads}; seeds {args.seeds} (mean ± std over seeds)"
+        f"{args.threads}; keep_freed_memory={args.kept_memory}; seeds {args.seeds} (mean ± std over seeds)"
     )
     print(f"\n(a) until evaluation success >= {args.target} ({EVAL_EPISODES} fixed-seed episodes)\n")
     print("| agent | wall-clock s | env steps | seeds reaching it |")
@@ -329,9 +330,18 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=1, help="torch threads, the same for both")
     parser.add_argument("--seeds", type=int, nargs="+", default=[0], help="training seeds, one run each")
     parser.add_argument("--eval-seed", type=int, default=12_345)
+    parser.add_argument(
+        "--keep-freed-memory",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="glibc keeps freed memory for reuse (trainers.allocator), for both agents",
+    )
     args = parser.parse_args()
     args.budgets = sorted(args.budgets)
     torch.set_num_threads(args.threads)
+    # both agents under the allocator this trainer runs with (configs/train.yaml keep_freed_memory), as they
+    # share this process; glibc's setting cannot be undone, so compare without it in another invocation
+    args.kept_memory = args.keep_freed_memory and keep_freed_memory()
     eval_env = envs.make_env(**TASK, num_envs=EVAL_EPISODES, seed=args.eval_seed)
     runs: dict[str, list[Curve]] = {agent: [] for agent in args.agents}
     for seed in args.seeds:
@@ -346,7 +356,10 @@ def main() -> None:
     else:  # one agent: its rate alone, to set beside another run's
         (curves,) = runs.values()
         rates = [_rate(curve) for curve in curves]
-        print(f"\n{curves[0].name}: env steps/s {_pm(rates, '.1f')} ({', '.join(f'{r:.1f}' for r in rates)})")
+        print(
+            f"\n{curves[0].name} (keep_freed_memory={args.kept_memory}): env steps/s {_pm(rates, '.1f')} "
+            f"({', '.join(f'{r:.1f}' for r in rates)})"
+        )
         for mark in sorted(args.eval_steps):  # the learning per step, comparable across runs of one agent
             returns = [curve.at_steps.get(mark, math.nan) for curve in curves]
             print(f"return at {mark} env steps: {_pm(returns)} ({', '.join(f'{r:.2f}' for r in returns)})")

@@ -16,6 +16,9 @@ seed: 0          # seeds torch, numpy, python and the training envs: same seed, 
                  # process share torch's stream: exploration noise, replay sampling; each keeps its scenes)
 device: cpu      # networks and replay buffer: cpu | cuda | cuda:N | auto (cuda when available)
 threads: 1       # torch intra-op threads: these small MLPs gain nothing from more; null: torch's default
+keep_freed_memory: true  # glibc keeps freed blocks for reuse instead of unmapping them: no page faults on the
+                 # step's buffers every step (1.3-1.4x for 12 stacked runs; trainers/allocator.py); the process
+                 # then holds its peak memory
 resume: null     # a run directory: continue that run in place from its last checkpoint
 imports: []      # Python modules imported before the config is checked, e.g. imports=[my_lab.terms]: their
                  # register_* calls (datasets, phases, lower layers, activations, reward terms) then reach

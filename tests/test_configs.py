@@ -159,6 +159,7 @@ def test_run_directories_are_named_after_the_cell_and_resume_reuses_its_own():
         (["compile.recompute=2"], r"compile\.recompute \(2\) must be true or false"),
         (["compile.env=maybe"], r"compile\.env \('maybe'\) must be true or false"),
         (["compile.policy=0"], r"compile\.policy \(0\) must be true or false"),
+        (["keep_freed_memory=yes"], r"keep_freed_memory \('yes'\) must be true or false"),
         (
             ["collector.batch_runs=yes please"],
             r"collector\.batch_runs \('yes please'\) must be true or false",

@@ -192,6 +192,7 @@ def validate_config(cfg: DictConfig) -> None:
         _check_choice(cfg, "loss.discount", ("step", "time"))
     _check_int(cfg, "loss.num_qvalue_nets", 1)
     for key in (
+        "keep_freed_memory",
         "loss.deactivate_vmap",
         "loss.fused_critics",
         "collector.batch_runs",

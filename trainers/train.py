@@ -35,6 +35,7 @@ from omegaconf import DictConfig, ListConfig, OmegaConf
 
 from trainers import checkpoint as ckpt
 from trainers import launcher
+from trainers.allocator import keep_freed_memory
 from trainers.config import (
     CONFIG_DIR,
     CONFIG_NAME,
@@ -486,6 +487,8 @@ def train_many(jobs: list[tuple[DictConfig, Path]]) -> list[dict[str, torch.Tens
     random.seed(cfg.seed)
     if cfg.threads is not None:
         torch.set_num_threads(cfg.threads)
+    if OmegaConf.select(cfg, "keep_freed_memory", default=False):  # (configs saved before it: off)
+        keep_freed_memory()
     device = resolve_device(cfg.device)
     runs = [_Run(run_cfg, run_dir, device) for run_cfg, run_dir in jobs]
     if len({run.frames for run in runs}) > 1:
