@@ -16,6 +16,7 @@ from omegaconf import DictConfig, OmegaConf
 
 import envs
 import hvmp
+from trainers.allocator import keep_freed_memory
 
 __all__ = [
     "CONFIG_DIR",
@@ -266,6 +267,15 @@ def validate_config(cfg: DictConfig) -> None:
         _check_int(cfg, "compile.min_updates", 0)
     if cfg.compile.mode is not None and cfg.compile.enabled is False:
         _fail("compile.mode", cfg.compile.mode, "null unless compile.enabled is true or auto")
+
+
+def apply_process_settings(cfg: DictConfig) -> None:
+    """What a process that trains or plans with ``cfg`` sets for itself: ``threads`` (torch's intra-op threads)
+    and ``keep_freed_memory`` (:func:`trainers.allocator.keep_freed_memory`; configs saved before it: off)."""
+    if cfg.threads is not None:
+        torch.set_num_threads(cfg.threads)
+    if OmegaConf.select(cfg, "keep_freed_memory", default=False):
+        keep_freed_memory()
 
 
 def resolve_device(name: str) -> torch.device:

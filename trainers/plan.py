@@ -32,7 +32,7 @@ from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDictBase
 
 import envs
-from trainers.config import CONFIG_DIR, CONFIG_NAME, validate_config
+from trainers.config import CONFIG_DIR, CONFIG_NAME, apply_process_settings, validate_config
 from trainers.episodes import episode_fields, run_episodes
 from trainers.factory import make_env
 
@@ -368,8 +368,7 @@ def main(cfg: DictConfig) -> None:
     from trainers.evaluate import test_table  # evaluate imports this module for the gap rows
 
     validate_config(cfg)
-    if cfg.threads is not None:
-        torch.set_num_threads(cfg.threads)
+    apply_process_settings(cfg)
     episodes = planner_test(cfg)
     config = PlannerConfig.from_config(cfg)
     mode = "receding horizon" if config.receding else "open loop"

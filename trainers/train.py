@@ -35,11 +35,11 @@ from omegaconf import DictConfig, ListConfig, OmegaConf
 
 from trainers import checkpoint as ckpt
 from trainers import launcher
-from trainers.allocator import keep_freed_memory
 from trainers.config import (
     CONFIG_DIR,
     CONFIG_NAME,
     RUN_CONFIG,
+    apply_process_settings,
     flat_items,
     load_run_config,
     resolve_device,
@@ -485,10 +485,7 @@ def train_many(jobs: list[tuple[DictConfig, Path]]) -> list[dict[str, torch.Tens
     cfg = cfgs[0]
     np.random.seed(cfg.seed)  # noqa: NPY002  (the legacy global RNG, for libraries that draw from it)
     random.seed(cfg.seed)
-    if cfg.threads is not None:
-        torch.set_num_threads(cfg.threads)
-    if OmegaConf.select(cfg, "keep_freed_memory", default=False):  # (configs saved before it: off)
-        keep_freed_memory()
+    apply_process_settings(cfg)
     device = resolve_device(cfg.device)
     runs = [_Run(run_cfg, run_dir, device) for run_cfg, run_dir in jobs]
     if len({run.frames for run in runs}) > 1:
