@@ -143,7 +143,7 @@ def bench_one_process(k_runs: int, args, root: Path, *extra: str) -> float:
 
 def bench_end_to_end(k_runs: int, args, root: Path) -> tuple[float, float]:
     """Run-env-steps per second: (K separate processes, ``args.parallel`` at a time; K runs in one process)."""
-    together = bench_one_process(k_runs, args, root)
+    together = bench_one_process(k_runs, args, root, *args.together_override)
 
     env = {**os.environ, "OMP_WAIT_POLICY": "PASSIVE"}
     commands = [
@@ -152,6 +152,7 @@ def bench_end_to_end(k_runs: int, args, root: Path) -> tuple[float, float]:
             "-m",
             "trainers.train",
             *cell_overrides(k, args),
+            *args.separate_override,
             f"hydra.run.dir={root}/alone-{k_runs}/{k}",
         ]
         for k in range(k_runs)
@@ -221,6 +222,19 @@ def main() -> None:
         help="(b) also as P batched processes of K / P runs, P at a time (K a multiple of 4 and of P); 0: not",
     )
     parser.add_argument("--override", nargs="*", default=[], help="hydra overrides for every run")
+    parser.add_argument(
+        "--together-override",
+        nargs="*",
+        default=[],
+        help="(b): further overrides of the K runs in one process only",
+    )
+    parser.add_argument(
+        "--separate-override",
+        nargs="*",
+        default=[],
+        help="(b): further overrides of the separate processes only, e.g. compile.enabled=true: their step "
+        "compiled, as runs of the thesis's 500k steps compile it (compile.enabled=auto)",
+    )
     parser.add_argument("--compile", action="store_true", help="(c): torch.compile's gain and its break-even")
     parser.add_argument(
         "--batch-runs-ab",
@@ -240,6 +254,7 @@ def main() -> None:
     print(
         f"# runs per process, preset={args.preset or 'Table A.1'}, LASA Angle cells, 1 torch thread per process, "
         f"keep_freed_memory={kept}"
+        + (f"; (b)'s one process: {' '.join(args.together_override)}" * bool(args.together_override))
     )
     print(
         f"# {platform.processor() or platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}\n"

@@ -15,7 +15,9 @@ defaults:
 seed: 0          # seeds torch, numpy, python and the training envs: same seed, same run (runs trained in one
                  # process share torch's stream: exploration noise, replay sampling; each keeps its scenes)
 device: cpu      # networks and replay buffer: cpu | cuda | cuda:N | auto (cuda when available)
-threads: 1       # torch intra-op threads: these small MLPs gain nothing from more; null: torch's default
+threads: auto    # torch intra-op threads. auto: 1 for a single run (its small products gain ~5 % from more),
+                 # the cores shared out between processes for runs stacked in one (hydra/launcher=batched: 1.4x
+                 # for 12 runs on 2 cores); the planner 1; null: torch's default
 keep_freed_memory: true  # glibc keeps freed blocks for reuse instead of unmapping them: no page faults on the
                  # step's buffers every step (1.3-1.4x for 12 stacked runs; trainers/allocator.py); the process
                  # then holds its peak memory

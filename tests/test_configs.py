@@ -160,6 +160,8 @@ def test_run_directories_are_named_after_the_cell_and_resume_reuses_its_own():
         (["compile.env=maybe"], r"compile\.env \('maybe'\) must be true or false"),
         (["compile.policy=0"], r"compile\.policy \(0\) must be true or false"),
         (["keep_freed_memory=yes"], r"keep_freed_memory \('yes'\) must be true or false"),
+        (["threads=0"], r"threads \(0\) must be an integer >= 1, auto or null"),
+        (["threads=many"], r"threads \('many'\) must be an integer >= 1, auto or null"),
         (
             ["collector.batch_runs=yes please"],
             r"collector\.batch_runs \('yes please'\) must be true or false",
@@ -206,6 +208,20 @@ def test_compile_auto_compiles_long_budgets_only(monkeypatch):
     assert compile_enabled(_compose("compile.enabled=true"))
     with pytest.raises(ValueError, match=r"compile\.enabled"):
         validate_config(_compose("compile.enabled=sometimes"))
+
+
+def test_threads_auto_gives_stacked_runs_the_cores_their_processes_share(monkeypatch):
+    import trainers.config
+    from trainers.config import process_threads
+
+    monkeypatch.setattr(trainers.config, "usable_cores", lambda: 8)
+    cfg = _compose()  # threads=auto by default
+    assert process_threads(cfg) == 1  # a single run: its small products gain nothing from more
+    assert process_threads(cfg, runs=12) == 8
+    assert process_threads(cfg, runs=6, processes=2) == 4
+    assert process_threads(cfg, runs=2, processes=16) == 1
+    assert process_threads(_compose("threads=3"), runs=12) == 3  # as configured
+    assert process_threads(_compose("threads=null"), runs=12) is None  # torch's default
 
 
 def test_compile_auto_stays_eager_without_a_compiler(monkeypatch):

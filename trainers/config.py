@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import importlib
 import importlib.util
+import os
 from pathlib import Path
 
 import torch
@@ -144,8 +145,9 @@ def validate_config(cfg: DictConfig) -> None:
             raise ValueError(f"{field}: {err}") from None
     _check_int(cfg, "seed", 0)
     resolve_device(cfg.device)
-    if cfg.threads is not None:
-        _check_int(cfg, "threads", 1)
+    if cfg.threads is not None and cfg.threads != "auto":
+        if isinstance(cfg.threads, bool) or not isinstance(cfg.threads, int) or cfg.threads < 1:
+            _fail("threads", cfg.threads, "an integer >= 1, auto or null")
 
     _check_int(cfg, "env.num_envs", 1)
     resolve_device(cfg.env.device)
@@ -269,11 +271,29 @@ def validate_config(cfg: DictConfig) -> None:
         _fail("compile.mode", cfg.compile.mode, "null unless compile.enabled is true or auto")
 
 
-def apply_process_settings(cfg: DictConfig) -> None:
-    """What a process that trains or plans with ``cfg`` sets for itself: ``threads`` (torch's intra-op threads)
-    and ``keep_freed_memory`` (:func:`trainers.allocator.keep_freed_memory`; configs saved before it: off)."""
-    if cfg.threads is not None:
-        torch.set_num_threads(cfg.threads)
+def usable_cores() -> int:
+    """The CPU cores this process may run on (its affinity mask where the OS has one)."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+
+
+def process_threads(cfg: DictConfig, *, runs: int = 1, processes: int = 1) -> int | None:
+    """torch's intra-op threads for a process that trains ``runs`` runs of ``cfg`` while ``processes`` such
+    processes share the machine: ``threads`` as configured, or for ``auto`` 1 for a single run (its 256 x 256
+    products gain ~5 % from a second thread, benchmarks/README.md) and the cores shared out between the
+    processes for stacked runs, whose ``[K, ...]`` products and elementwise work split well (12 runs at Table
+    A.1's sizes: 1.4x on two threads). ``None``: torch's default."""
+    if cfg.threads != "auto":
+        return cfg.threads
+    return 1 if runs == 1 else max(1, usable_cores() // processes)
+
+
+def apply_process_settings(cfg: DictConfig, *, runs: int = 1, processes: int = 1) -> None:
+    """What a process that trains (``runs`` runs of ``cfg``, ``processes`` such processes at once) or plans with
+    ``cfg`` sets for itself: torch's threads (:func:`process_threads`) and ``keep_freed_memory``
+    (:func:`trainers.allocator.keep_freed_memory`; configs saved before it: off)."""
+    threads = process_threads(cfg, runs=runs, processes=processes)
+    if threads is not None:
+        torch.set_num_threads(threads)
     if OmegaConf.select(cfg, "keep_freed_memory", default=False):
         keep_freed_memory()
 

@@ -138,7 +138,8 @@ def train_groups(groups: list[list[tuple[DictConfig, Path]]], processes: int = 1
     context = multiprocessing.get_context("spawn")
     with concurrent.futures.ProcessPoolExecutor(workers, mp_context=context, max_tasks_per_child=1) as pool:
         futures = {
-            pool.submit(_train_group, group): (start, len(group)) for start, group in zip(starts, groups)
+            pool.submit(_train_group, group, workers): (start, len(group))
+            for start, group in zip(starts, groups)
         }
         for future in concurrent.futures.as_completed(futures):
             start, size = futures[future]
@@ -150,9 +151,10 @@ def train_groups(groups: list[list[tuple[DictConfig, Path]]], processes: int = 1
             log.info(f"Trained jobs {start}-{start + size - 1}")
 
 
-def _train_group(group: list[tuple[DictConfig, Path]]) -> None:
-    """A worker's :func:`~trainers.train.train_many`. Its results stay in the runs' directories: tensors sent back
-    would travel as file descriptors of a process that has already exited (``max_tasks_per_child=1``)."""
+def _train_group(group: list[tuple[DictConfig, Path]], processes: int) -> None:
+    """A worker's :func:`~trainers.train.train_many`, one of ``processes`` at a time. Its results stay in the runs'
+    directories: tensors sent back would travel as file descriptors of a process that has already exited
+    (``max_tasks_per_child=1``)."""
     from trainers.train import train_many
 
-    train_many(group)
+    train_many(group, processes=processes)

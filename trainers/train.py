@@ -453,13 +453,16 @@ def train(cfg: DictConfig, run_dir: Path) -> dict[str, torch.Tensor] | None:
     return train_many([(cfg, run_dir)])[0]
 
 
-def train_many(jobs: list[tuple[DictConfig, Path]]) -> list[dict[str, torch.Tensor] | None]:
+def train_many(
+    jobs: list[tuple[DictConfig, Path]], *, processes: int = 1
+) -> list[dict[str, torch.Tensor] | None]:
     """Train K runs in one process, in lockstep: K collectors, K replay buffers, one gradient step for all.
 
     With K = 1 this is the plain single-run trainer (its update may be compiled). With K > 1 the runs' networks
     are stacked and updated by one vmapped step (:class:`trainers.multirun.StackedSAC`); the runs may differ in
     cell, seed and scenes (:data:`trainers.multirun.SHARED_KEYS_FREE`), nothing else. Each run writes its own
-    directory exactly as :func:`train` does, so it can later be resumed alone.
+    directory exactly as :func:`train` does, so it can later be resumed alone. ``processes``: how many such
+    processes train at the same time (the batched launcher's); ``threads=auto`` shares the cores out between them.
 
     Returns
     -------
@@ -485,7 +488,7 @@ def train_many(jobs: list[tuple[DictConfig, Path]]) -> list[dict[str, torch.Tens
     cfg = cfgs[0]
     np.random.seed(cfg.seed)  # noqa: NPY002  (the legacy global RNG, for libraries that draw from it)
     random.seed(cfg.seed)
-    apply_process_settings(cfg)
+    apply_process_settings(cfg, runs=len(jobs), processes=processes)
     device = resolve_device(cfg.device)
     runs = [_Run(run_cfg, run_dir, device) for run_cfg, run_dir in jobs]
     if len({run.frames for run in runs}) > 1:
