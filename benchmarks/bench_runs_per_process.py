@@ -23,6 +23,7 @@ from __future__ import annotations
 import argparse
 import os
 import platform
+import resource
 import subprocess
 import sys
 import tempfile
@@ -75,8 +76,9 @@ def compose_cells(k_runs: int, args, preset: str | None = None):
     return cfgs
 
 
-def bench_update(k_runs: int, args) -> tuple[float, float]:
-    """Run-updates per second: (K single-run steps in a row, one stacked step), ``args.steps`` steps each."""
+def bench_update(k_runs: int, args) -> tuple[float, float, float]:
+    """Run-updates per second (K single-run steps in a row, one stacked step; ``args.steps`` steps each) and the
+    minor page faults per timed stacked step (per single-run step at K = 1)."""
     cfgs = compose_cells(k_runs, args)
     losses, actors, updates, batches = [], [], [], []
     for k, cfg in enumerate(cfgs):
@@ -90,20 +92,23 @@ def bench_update(k_runs: int, args) -> tuple[float, float]:
         rollout = env.rollout(16, break_when_any_done=False).reshape(-1).exclude("loc", "scale")
         batches.append(rollout[torch.randint(rollout.numel(), (cfg.optim.batch_size,))])
 
-    def timed(step) -> float:
+    def timed(step) -> tuple[float, float]:
         for _ in range(5):
             step()
+        faults = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
         start = time.perf_counter()
         for _ in range(args.steps):
             step()
-        return args.steps * k_runs / (time.perf_counter() - start)
+        seconds = time.perf_counter() - start
+        faults = resource.getrusage(resource.RUSAGE_SELF).ru_minflt - faults
+        return args.steps * k_runs / seconds, faults / args.steps
 
-    separate = timed(lambda: [update(batch) for update, batch in zip(updates, batches)])
+    separate, faults = timed(lambda: [update(batch) for update, batch in zip(updates, batches)])
     if k_runs == 1:
-        return separate, separate
+        return separate, separate, faults
     stacked = StackedSAC(losses, actors, lr=cfgs[0].optim.lr, tau=cfgs[0].loss.tau)
     batch = torch.stack(batches)
-    return separate, timed(lambda: stacked.update(batch))
+    return separate, *timed(lambda: stacked.update(batch))
 
 
 def bench_compile(args) -> tuple[float, float, float]:
@@ -252,18 +257,25 @@ def main() -> None:
     # set it themselves); glibc's setting cannot be undone, so an A/B takes two invocations
     kept = compose_cells(1, args)[0].keep_freed_memory and keep_freed_memory()
     print(
-        f"# runs per process, preset={args.preset or 'Table A.1'}, LASA Angle cells, 1 torch thread per process, "
+        f"# runs per process, preset={args.preset or 'Table A.1'}, LASA Angle cells; (a) on 1 torch thread; (b) "
+        "as configured (threads=auto: 1 per single run, the cores for a group); "
         f"keep_freed_memory={kept}"
         + (f"; (b)'s one process: {' '.join(args.together_override)}" * bool(args.together_override))
+        + (f"; (b)'s separate processes: {' '.join(args.separate_override)}" * bool(args.separate_override))
     )
     print(
         f"# {platform.processor() or platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}\n"
     )
-    print("| K | (a) run-updates/s, K steps in a row | (a) one stacked step | ratio |")
-    print("|---|---|---|---|")
+    print(
+        "| K | (a) run-updates/s, K steps in a row | (a) one stacked step | ratio | page faults per stacked step |"
+    )
+    print("|---|---|---|---|---|")
     for k_runs in args.runs:
-        separate, stacked = bench_update(k_runs, args)
-        print(f"| {k_runs} | {separate:.0f} | {stacked:.0f} | {stacked / separate:.2f} |", flush=True)
+        separate, stacked, faults = bench_update(k_runs, args)
+        print(
+            f"| {k_runs} | {separate:.0f} | {stacked:.0f} | {stacked / separate:.2f} | {faults:.0f} |",
+            flush=True,
+        )
     if args.compile:
         eager, compiled, first = bench_compile(args)
         gain = 1 / eager - 1 / compiled  # seconds saved per update

@@ -12,8 +12,9 @@ defaults:
   - preset: null      # preset=fast: the settings tuned for wall-clock speed (configs/preset/fast.yaml)
   - experiment: null  # experiment=table4_3_angle: a thesis table's cells as one sweep (configs/experiment/)
 
-seed: 0          # seeds torch, numpy, python and the training envs: same seed, same run (runs trained in one
-                 # process share torch's stream: exploration noise, replay sampling; each keeps its scenes)
+seed: 0          # seeds torch, numpy, python and the training envs: same seed, same run on the same number of
+                 # threads (runs trained in one process share torch's stream: exploration noise, replay
+                 # sampling; each keeps its scenes)
 device: cpu      # networks and replay buffer: cpu | cuda | cuda:N | auto (cuda when available)
 threads: auto    # torch intra-op threads. auto: 1 for a single run (its small products gain ~5 % from more),
                  # the cores shared out between processes for runs stacked in one (hydra/launcher=batched: 1.4x

@@ -15,7 +15,7 @@ export OMP_WAIT_POLICY=PASSIVE
 
 for batch in true false; do
   for seeds in 0,1,2 3,4,5; do
-    "$PY" -m trainers.train -m experiment=table4_3_angle hydra/launcher=batched "seed=$seeds" \
+    "$PY" -m trainers.train -m experiment=table4_3_angle hydra/launcher=batched threads=1 "seed=$seeds" \
       "collector.batch_runs=$batch" network.matmul_dtype=bfloat16 collector.total_frames=4000 \
       eval.interval=1000 eval.test_at_end=false logger.interval=250 checkpoint.interval=1000 \
       logger.progress_bar=false "hydra.sweep.dir=$OUT/$batch/seeds$seeds" >"$OUT-$batch-$seeds.log" 2>&1

@@ -31,7 +31,7 @@ continue_to() { # budget, experiment, cells...: copies of those cells' runs cont
 lever() { # name, phases, overrides...: the Sine ProMP cells at 20k with one change
   local name=$1 phases=$2
   shift 2
-  "$PY" -m trainers.train -m experiment=table4_4_sine preset=quality hydra/launcher=batched \
+  "$PY" -m trainers.train -m experiment=table4_4_sine preset=quality hydra/launcher=batched threads=1 \
     hydra.sweeper.params.mp=promp "hydra.sweeper.params.phase=$phases" "$@" \
     checkpoint.interval=5000 eval.interval=5000 logger.interval=1000 logger.progress_bar=false \
     "plan_cache_dir=$OUT/plans" "hydra.sweep.dir=$OUT/$name" \

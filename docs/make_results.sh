@@ -15,7 +15,7 @@ PY=${PYTHON:-.venv/bin/python}
 export OMP_WAIT_POLICY=PASSIVE # idle OpenMP threads sleep: the two processes share two cores
 
 table() { # experiment: its 12 runs in one process
-  "$PY" -m trainers.train -m "experiment=$1" preset=quality hydra/launcher=batched \
+  "$PY" -m trainers.train -m "experiment=$1" preset=quality hydra/launcher=batched threads=1 \
     collector.total_frames=20000 checkpoint.interval=5000 eval.interval=5000 logger.interval=1000 \
     logger.progress_bar=false "plan_cache_dir=$OUT/plans" "hydra.sweep.dir=$OUT/$1" \
     'hydra.sweep.subdir=${mp.name}-${phase.name}-seed${seed}' >"$OUT/$1.log" 2>&1

@@ -249,3 +249,32 @@ def test_logger_video_is_off_by_default_a_bool_and_needs_moviepy_for_wandb(monke
     with pytest.raises(ValueError, match=r"logger\.video \(True\) must be false with logger=wandb"):
         validate_config(_compose("logger=wandb", "logger.video=true"))
     validate_config(_compose("logger=none", "logger.video=true"))  # nothing to log to: ignored
+
+
+def test_process_settings_apply_threads_and_the_allocator_once_per_process(monkeypatch):
+    import trainers.config
+
+    calls = []
+    monkeypatch.setattr(trainers.config.torch, "set_num_threads", lambda n: calls.append(("threads", n)))
+    monkeypatch.setattr(trainers.config, "keep_freed_memory", lambda: calls.append(("keep", None)) or True)
+    monkeypatch.setattr(trainers.config, "usable_cores", lambda: 2)
+    trainers.config.apply_process_settings(_compose(), runs=12)
+    assert calls == [("threads", 2), ("keep", None)]
+    calls.clear()
+    trainers.config.apply_process_settings(_compose("keep_freed_memory=false", "threads=null"))
+    assert calls == []
+    old = _compose()
+    OmegaConf.set_struct(old, False)
+    del old["keep_freed_memory"]  # a config saved before the key: kept (speed and memory only, not results)
+    trainers.config.apply_process_settings(old)
+    assert calls == [("threads", 1), ("keep", None)]
+
+
+def test_the_batched_launcher_tells_each_group_how_many_processes_share_the_machine(monkeypatch):
+    import trainers.train
+    from trainers.launcher import _train_group
+
+    seen = []
+    monkeypatch.setattr(trainers.train, "train_many", lambda group, processes: seen.append(processes))
+    _train_group([], 3)
+    assert seen == [3]

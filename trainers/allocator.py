@@ -13,7 +13,6 @@ its heap and reuses them; the process keeps its peak working set instead of retu
 from __future__ import annotations
 
 import ctypes
-import ctypes.util
 import sys
 
 __all__ = ["keep_freed_memory"]
@@ -21,7 +20,8 @@ __all__ = ["keep_freed_memory"]
 # glibc's <malloc.h>
 _M_TRIM_THRESHOLD = -1
 _M_MMAP_THRESHOLD = -3
-#: glibc refuses an mmap threshold above HEAP_MAX_SIZE / 2, 32 MiB on 64-bit Linux; larger blocks stay mmapped
+#: blocks above this stay mmapped; glibc up to 2.34 refuses more than HEAP_MAX_SIZE / 2 (32 MiB on 64-bit), so
+#: this value works with every glibc (a stacked step's largest buffers at K = 12 are ~6 MB)
 MMAP_THRESHOLD = 32 * 2**20
 #: free memory at the heap's top that glibc keeps before giving it back to the kernel
 TRIM_THRESHOLD = 2**30
@@ -33,11 +33,12 @@ def keep_freed_memory() -> bool:
     Both together: setting either one turns off glibc's dynamic mmap threshold, so the trim threshold alone
     makes every block above 128 KiB an ``mmap`` again (measured: 2.4x slower stacked step at K = 12). A no-op
     returning ``False`` off Linux or on a C library without ``mallopt`` (musl); nothing else changes there.
+    It cannot be undone within the process: call it only in processes that train or plan.
     """
     if not sys.platform.startswith("linux"):
         return False
-    try:
-        mallopt = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6").mallopt
+    try:  # the C library this process already resolved its malloc from
+        mallopt = ctypes.CDLL(None).mallopt
     except (OSError, AttributeError):
         return False
     mallopt.argtypes, mallopt.restype = [ctypes.c_int, ctypes.c_int], ctypes.c_int

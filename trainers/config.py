@@ -276,25 +276,32 @@ def usable_cores() -> int:
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
 
 
+#: the most threads ``threads=auto`` gives one process of stacked runs
+MAX_AUTO_THREADS = 8
+
+
 def process_threads(cfg: DictConfig, *, runs: int = 1, processes: int = 1) -> int | None:
     """torch's intra-op threads for a process that trains ``runs`` runs of ``cfg`` while ``processes`` such
     processes share the machine: ``threads`` as configured, or for ``auto`` 1 for a single run (its 256 x 256
-    products gain ~5 % from a second thread, benchmarks/README.md) and the cores shared out between the
-    processes for stacked runs, whose ``[K, ...]`` products and elementwise work split well (12 runs at Table
-    A.1's sizes: 1.4x on two threads). ``None``: torch's default."""
+    step gains ~5 % from a second thread: 14.9 against 15.6 ms, benchmarks/README.md, session 7) and the cores
+    shared out between the processes for stacked runs (at most :data:`MAX_AUTO_THREADS`), whose ``[K, ...]`` products and elementwise
+    work split well (12 runs at Table A.1's sizes: 1.4x on two threads). ``None``: torch's default. Float sums
+    depend on the thread count, so bitwise-reproducible runs need a fixed ``threads``."""
     if cfg.threads != "auto":
         return cfg.threads
-    return 1 if runs == 1 else max(1, usable_cores() // processes)
+    # measured on 2 cores only; the cap keeps a large machine from spreading 12 small products over dozens
+    return 1 if runs == 1 else max(1, min(usable_cores() // processes, MAX_AUTO_THREADS))
 
 
 def apply_process_settings(cfg: DictConfig, *, runs: int = 1, processes: int = 1) -> None:
     """What a process that trains (``runs`` runs of ``cfg``, ``processes`` such processes at once) or plans with
     ``cfg`` sets for itself: torch's threads (:func:`process_threads`) and ``keep_freed_memory``
-    (:func:`trainers.allocator.keep_freed_memory`; configs saved before it: off)."""
+    (:func:`trainers.allocator.keep_freed_memory`; configs saved before it: on, as it changes speed and memory,
+    not results)."""
     threads = process_threads(cfg, runs=runs, processes=processes)
     if threads is not None:
         torch.set_num_threads(threads)
-    if OmegaConf.select(cfg, "keep_freed_memory", default=False):
+    if OmegaConf.select(cfg, "keep_freed_memory", default=True):
         keep_freed_memory()
 
 

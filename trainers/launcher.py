@@ -8,7 +8,7 @@
 Every job is composed, checked and given its directory exactly as hydra's basic launcher does (all of them
 before any training starts, so a bad override fails at once); then each group of ``runs_per_process`` jobs is
 trained by :func:`trainers.train.train_many`, one vmapped gradient step for the group, ``processes`` groups at a
-time (each in a process of its own: a group steps its runs in lockstep on one core). The jobs of a group must
+time (each in a process of its own; with ``threads=auto`` the processes share the cores out). The jobs of a group must
 share networks, optimizer and loop settings (:func:`trainers.multirun.check_batchable`); they may differ in
 dataset, MP, phase, seed and env overrides, which is what the thesis's tables sweep.
 """

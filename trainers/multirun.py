@@ -42,6 +42,9 @@ SHARED_KEYS_FREE = (
     "resume",
     "eval.seed",
     "eval.test_seed",
+    # process-level settings: the group's process takes the first run's (trainers.config.apply_process_settings)
+    "threads",
+    "keep_freed_memory",
 )
 
 

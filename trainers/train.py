@@ -604,7 +604,13 @@ def _log_video(cfg: DictConfig, logger, env, actor, *, step: int) -> None:
 
 #: switches added after runs were saved without them (their code defaults apply there): a resumed old run may
 #: still set them
-_ADDED_LEAVES = ("collector.batch_runs", "compile.recompute", "compile.env", "compile.policy")
+_ADDED_LEAVES = (
+    "collector.batch_runs",
+    "compile.recompute",
+    "compile.env",
+    "compile.policy",
+    "keep_freed_memory",
+)
 
 
 def _resume_config(cfg: DictConfig, run_dir: Path, overrides: list[str] | None = None) -> DictConfig:

@@ -4,5 +4,5 @@
 # seed and env overrides. docs/training.md says when it pays off.
 _target_: hydra_plugins.hvmp_launcher.BatchedLauncher
 runs_per_process: 12  # jobs trained together (the last group may be smaller); 1: one at a time, as hydra's basic launcher
-processes: 1          # groups trained at the same time, each in a process of its own (a group's runs step in lockstep
-                      # on one core: on an n-core machine up to n); 1: one group after the other
+processes: 1          # groups trained at the same time, each in a process of its own (with threads=auto each takes
+                      # 1 / processes of the cores); 1: one group after the other, a group of several runs on all cores
