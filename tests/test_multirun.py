@@ -339,27 +339,3 @@ def test_batched_launcher_refuses_bad_group_sizes():
         BatchedLauncher(processes=0)
     with pytest.raises(ValueError, match=r"hydra\.launcher\.runs_per_process: a positive integer, got True"):
         BatchedLauncher(runs_per_process=True)
-
-
-def test_a_groups_shared_environment_compiles_where_a_single_runs_would(monkeypatch, tmp_path: Path):
-    """compile.enabled=auto on a budget that compiles a single run: the stacked step stays eager, the shared
-    environment of a cell's runs compiles its dynamics (compile.env); with compile.env=false it does not."""
-    import envs
-
-    monkeypatch.setattr(factory, "compiler_available", lambda device: True)
-    compiled = []
-    monkeypatch.setattr(
-        envs.ViaPointEnv, "compile", lambda self, **options: compiled.append(self.batch_size) or self
-    )
-    for env_on in (True, False):
-        compiled.clear()
-        cells = [
-            compose_tiny(
-                seed=seed, **{"compile.min_updates": 1, "compile.env": env_on, "eval.test_at_end": False}
-            )
-            for seed in (0, 1)
-        ]
-        assert factory.compile_enabled(cells[0])  # a single run of this budget would compile
-        train_many([(cell, tmp_path / f"{env_on}-{seed}") for seed, cell in enumerate(cells)])
-        n = cells[0].env.num_envs
-        assert compiled == ([torch.Size([2 * n])] if env_on else [])

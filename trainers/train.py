@@ -48,7 +48,6 @@ from trainers.config import (
 from trainers.episodes import EpisodeTracker, episode_metrics, run_episodes
 from trainers.evaluate import TEST_MD, run_test_protocol
 from trainers.factory import (
-    COMPILE_ENV_MAX_ROWS,
     LOSS_KEYS,
     SAC_KEYS,
     batch_split,
@@ -364,21 +363,11 @@ class _SharedCollector:
     counters resume from its first run's checkpoint.
     """
 
-    def __init__(
-        self,
-        runs: list[_Run],
-        stacked: StackedSAC,
-        start: int,
-        device: torch.device,
-        *,
-        compile_env: bool = False,
-    ):
+    def __init__(self, runs: list[_Run], stacked: StackedSAC, start: int, device: torch.device):
         first, k = runs[0], len(runs)
         cfg, self.runs, self.rows = first.cfg, runs, first.cfg.env.num_envs
         # each run's rows draw from a generator of its own, seeded as the run's own environment would be
         self.env = make_env(cfg, num_envs=k * self.rows, seed=[run.cfg.seed for run in runs])
-        if compile_env and self.env.batch_size.numel() <= COMPILE_ENV_MAX_ROWS:
-            self.env.compile()  # a few rows: per-operation overhead, what compiling fuses (trainers.factory)
         scaled = OmegaConf.merge(
             cfg,
             {
@@ -483,14 +472,8 @@ def train_many(
     cfgs = [cfg for cfg, _ in jobs]
     for cfg in cfgs:  # the Python API checks what the command line checks, before anything is built
         validate_config(cfg)
-    compile_group_envs = False
     if len(jobs) > 1:
         check_batchable(cfgs)
-        # the stacked step stays eager, but a group's shared environment compiles where a run's own would:
-        # compile.enabled=auto on the runs' budget, compile.env on (_SharedCollector)
-        compile_group_envs = compile_enabled(cfgs[0]) and bool(
-            OmegaConf.select(cfgs[0], "compile.env", default=True)
-        )
         # compile.enabled=auto is off with several runs (the stacked step is not compiled): saying so in each
         # run's config keeps its loss on the configured critics' loop and its pretraining eager too
         cfgs = [OmegaConf.merge(run_cfg, {"compile": {"enabled": False}}) for run_cfg in cfgs]
@@ -530,7 +513,7 @@ def train_many(
     for group in groups:
         members = runs[start : start + len(group)]
         if len(members) > 1:
-            sources.append(_SharedCollector(members, stacked, start, device, compile_env=compile_group_envs))
+            sources.append(_SharedCollector(members, stacked, start, device))
         else:
             sources.append([batch] for batch in members[0].collector)
         start += len(group)
@@ -559,9 +542,7 @@ def train_many(
     )
     # compile.enabled=auto: a part that fails to compile (the step, the dynamics, or the policy, which the
     # collector compiles at its first calls inside this loop) trains eager with a warning instead of raising
-    fall_back = (
-        stacked is None and cfg.compile.enabled == "auto" and compile_enabled(cfg)
-    ) or compile_group_envs
+    fall_back = stacked is None and cfg.compile.enabled == "auto" and compile_enabled(cfg)
     with torch._dynamo.config.patch(suppress_errors=fall_back):
         for parts in zip(*sources):
             batches = [batch for part in parts for batch in part]
