@@ -61,8 +61,7 @@ def check_batchable(cfgs: Sequence[DictConfig]) -> None:
     ValueError
         When two runs differ in a key outside :data:`SHARED_KEYS_FREE`, or ask for what the stacked step does
         not do (``compile.enabled=true``, behaviour cloning ``planner_data.bc_weight > 0``);
-        under ``compile.enabled=auto`` the stacked step stays eager (a group's shared environment still compiles,
-        ``trainers.train.train_many``). Planner data itself is fine: each run samples its own mixed batch.
+        ``compile.enabled=auto`` is simply off. Planner data itself is fine: each run samples its own mixed batch.
     """
     flat = [flat_items(OmegaConf.to_container(cfg, resolve=True)) for cfg in cfgs]
     differing = sorted(
