@@ -1,5 +1,7 @@
 """trainers.allocator: freed step buffers stay in the process instead of being faulted in again every step."""
 
+import os
+import platform
 import subprocess
 import sys
 from pathlib import Path
@@ -37,17 +39,27 @@ PAGES_PER_STEP = 6 * 3 * 2**20 // 4096
 
 
 def faults_per_step(mode: str) -> float:
+    # glibc's own defaults: no MALLOC_* tuning from the caller's environment
+    env = {key: value for key, value in os.environ.items() if not key.startswith("MALLOC_")}
     done = subprocess.run(
-        [sys.executable, "-c", STEPS, mode], cwd=ROOT, capture_output=True, text=True, timeout=120, check=True
+        [sys.executable, "-c", STEPS, mode],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=True,
     )
     return float(done.stdout.strip())
 
 
-@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's mallopt (Linux)")
+@pytest.mark.skipif(platform.libc_ver()[0] != "glibc", reason="glibc's mallopt")
 def test_kept_memory_is_reused_without_page_faults():
-    kept, default = faults_per_step("keep"), faults_per_step("default")
-    # glibc by default gives the freed buffers back to the kernel and faults them in again: measured 2,600-5,300
-    # faults per step here against 0-134 kept (of 4,608 pages written)
-    assert kept < 0.2 * PAGES_PER_STEP, (
-        f"{kept} page faults per step with freed memory kept (default: {default})"
+    default = faults_per_step("default")
+    # measured here: 1,981-5,326 faults per step by default, 0-154 kept (of 4,608 pages written per step)
+    if default < 0.4 * PAGES_PER_STEP:
+        pytest.skip(f"this system's allocator reuses the freed pages by itself ({default} faults per step)")
+    kept = faults_per_step("keep")
+    assert kept < 0.2 * PAGES_PER_STEP and kept < default / 5, (
+        f"{kept} page faults per step with freed memory kept, {default} by default"
     )

@@ -216,7 +216,7 @@ def test_threads_auto_gives_stacked_runs_the_cores_their_processes_share(monkeyp
 
     monkeypatch.setattr(trainers.config, "usable_cores", lambda: 8)
     cfg = _compose()  # threads=auto by default
-    assert process_threads(cfg) == 1  # a single run: its small products gain nothing from more
+    assert process_threads(cfg) == 1  # a single run: ~5 % from a second thread is not worth a core
     assert process_threads(cfg, runs=12) == 8
     assert process_threads(cfg, runs=6, processes=2) == 4
     assert process_threads(cfg, runs=2, processes=16) == 1
