@@ -20,7 +20,7 @@ threads: auto    # torch intra-op threads. auto: 1 for a single run (its small p
                  # the cores shared out between processes for runs stacked in one (hydra/launcher=batched: 1.4x
                  # for 12 runs on 2 cores); the planner 1; null: torch's default
 keep_freed_memory: true  # glibc keeps freed blocks for reuse instead of unmapping them: no page faults on the
-                 # step's buffers every step (1.3-1.4x for 12 stacked runs; trainers/allocator.py); the process
+                 # step's buffers every step (1.2-1.5x for 12 stacked runs; trainers/allocator.py); the process
                  # then holds its peak memory
 resume: null     # a run directory: continue that run in place from its last checkpoint
 imports: []      # Python modules imported before the config is checked, e.g. imports=[my_lab.terms]: their

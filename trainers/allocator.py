@@ -5,7 +5,7 @@ raised as large blocks are freed) with ``mmap`` and hands them back with ``munma
 top of its heap back to the kernel beyond a trim threshold. A gradient step allocates the same buffers every
 step, so every step then faults their pages in again, one page fault (and the kernel zeroing the page) per
 4 KiB. The K stacked runs of :class:`trainers.multirun.StackedSAC` allocate megabyte-sized activations
-(``[2, K, 256, 256]`` at K = 12, Table A.1's sizes): there the faults cost about a quarter of the step
+(``[2, K, 256, 256]`` at K = 12, Table A.1's sizes): there the faults cost a fifth to a third of the step
 (benchmarks/README.md, ``bench_runs_per_process.py``). With both thresholds raised, glibc keeps freed blocks on
 its heap and reuses them; the process keeps its peak working set instead of returning it between steps.
 """
