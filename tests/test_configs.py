@@ -251,7 +251,7 @@ def test_logger_video_is_off_by_default_a_bool_and_needs_moviepy_for_wandb(monke
     validate_config(_compose("logger=none", "logger.video=true"))  # nothing to log to: ignored
 
 
-def test_process_settings_apply_threads_and_the_allocator_once_per_process(monkeypatch):
+def test_process_settings_apply_threads_and_the_allocator(monkeypatch):
     import trainers.config
 
     calls = []

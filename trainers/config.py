@@ -284,9 +284,10 @@ def process_threads(cfg: DictConfig, *, runs: int = 1, processes: int = 1) -> in
     """torch's intra-op threads for a process that trains ``runs`` runs of ``cfg`` while ``processes`` such
     processes share the machine: ``threads`` as configured, or for ``auto`` 1 for a single run (its 256 x 256
     step gains ~5 % from a second thread: 14.9 against 15.6 ms, benchmarks/README.md, session 7) and the cores
-    shared out between the processes for stacked runs (at most :data:`MAX_AUTO_THREADS`), whose ``[K, ...]`` products and elementwise
-    work split well (12 runs at Table A.1's sizes: 1.4x on two threads). ``None``: torch's default. Float sums
-    depend on the thread count, so bitwise-reproducible runs need a fixed ``threads``."""
+    shared out between the processes for stacked runs (at most :data:`MAX_AUTO_THREADS`), whose ``[K, ...]``
+    products and elementwise work split well (12 runs at Table A.1's sizes: 1.4x on two threads). ``None``:
+    torch's default. Float sums depend on the thread count, so bitwise-reproducible runs need a fixed
+    ``threads``."""
     if cfg.threads != "auto":
         return cfg.threads
     # measured on 2 cores only; the cap keeps a large machine from spreading 12 small products over dozens
