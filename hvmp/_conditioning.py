@@ -42,6 +42,10 @@ def decode_t(phi: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
     The layout a shared phase grid produces with one GEMM ([B * D, K] @ [K, n_z]); callers that add more
     terms (VMP's h) do so in it before the final transpose.
     """
+    if phi.dim() == 3 and weights.dim() == 3 and phi.shape[0] == weights.shape[0]:
+        # a grid per trajectory: bmm directly; matmul's broadcasting costs four more dispatched views, which
+        # at a few trajectories take longer than the product
+        return torch.bmm(weights, phi.transpose(1, 2))
     return torch.matmul(weights, phi.transpose(-1, -2))
 
 
@@ -89,6 +93,8 @@ def decode_t_rows(basis, z: torch.Tensor, weights: torch.Tensor, each=None) -> t
 
 def decode(phi: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
     """phi [*Bz, n_z, K], weights [*B, D, K] -> [*B', n_z, D] (a transposed view of :func:`decode_t`)."""
+    if weights.dim() == 2:  # shared weights (a prior at via points): one GEMM with phases and batch folded
+        return (phi.reshape(-1, phi.shape[-1]) @ weights.t()).view(*phi.shape[:-1], weights.shape[0])
     return decode_t(phi, weights).transpose(-1, -2)
 
 
@@ -208,15 +214,19 @@ class FastGain:
 class Gain:
     """Conditioning terms at fixed via phases; ``U^T = H Sigma_w`` [*B, V*D, D*K] is built only on demand."""
 
-    __slots__ = ("_ut", "factor", "hf", "lam", "mean_w", "phi", "s")
+    __slots__ = ("_ut", "_via_mean", "factor", "hf", "lam", "mean_w", "phi", "s")
 
     def __init__(self, phi, s, ut=None, hf=None, factor=None, lam=0.0, mean_w=None):
         self.phi, self.s, self._ut, self.hf, self.factor, self.lam = phi, s, ut, hf, factor, lam
         self.mean_w = mean_w
+        self._via_mean = None
 
     def via_mean(self) -> torch.Tensor:
-        """Prior mean at the via points, [*B, V, D]."""
-        return decode(self.phi, self.mean_w)
+        """Prior mean at the via points, [*B, V, D]; computed once (VMP's inside test and the conditioning
+        that follows both need it)."""
+        if self._via_mean is None:
+            self._via_mean = decode(self.phi, self.mean_w)
+        return self._via_mean
 
     def via_cov(self) -> torch.Tensor:
         """Prior covariance (no observation noise) at each via point, [*B, V, D, D]."""
@@ -244,7 +254,11 @@ class Gain:
         n_via, k = phi.shape[-2:]
         if self._ut is not None:
             d = self._ut.shape[-1] // k
-            delta = (c.transpose(-1, -2) @ self._ut).squeeze(-2)  # [*B, DK]
+            if c.shape[:-2] == self._ut.shape[:-2]:  # bmm on the flattened batch, without matmul's views
+                delta = torch.bmm(c.reshape(-1, 1, c.shape[-2]), self._ut.reshape(-1, *self._ut.shape[-2:]))
+                delta = delta.view(*c.shape[:-2], -1)  # [*B, DK]
+            else:
+                delta = (c.transpose(-1, -2) @ self._ut).squeeze(-2)
             return delta.reshape(*delta.shape[:-1], d, k)
         d = self.hf.shape[-2] // n_via
         low = (self.hf * c).sum(-2) @ self.factor.transpose(-1, -2)  # F (HF)^T c, [*B, DK]

@@ -35,6 +35,8 @@ def _flush_subnormal(x: torch.Tensor) -> torch.Tensor:
     below any tolerance the primitives keep; their gradient is dropped with them."""
     if x.dtype == torch.float64:  # float64 subnormals (< 2e-308) arise nowhere here
         return x
+    if not (torch.is_grad_enabled() and x.requires_grad):  # no gradient to keep: three operations, not five
+        return torch.where(x.abs() < torch.finfo(x.dtype).tiny, 0.0, x)
     # exact zeros stay out of the mask: masked_fill blocks their gradient, which need not be zero (z = 0)
     return x.masked_fill((x != 0) & (x.abs() < torch.finfo(x.dtype).tiny), 0.0)
 
@@ -553,10 +555,15 @@ class ProDMP:
             Batch shape ``broadcast(self.batch_shape, B)``; the initial velocity unchanged.
         """
         z_via, y_via, cov_via = self.shape.check_via(z_via, y_via, cov_via)
-        at_start = (z_via == 0).to(y_via.dtype).unsqueeze(-1)  # [*B, n_via, 1]
-        count = at_start.sum(-2)  # [*B, 1]
-        # no host sync: a where over the batch instead of a branch on whether any via point is at z = 0
-        y0 = torch.where(count > 0, (y_via * at_start).sum(-2) / count.clamp_min(1), self.y0)
+        at_zero = z_via == 0
+        # On a GPU (and under torch.compile) a where over the batch, not a host sync on whether any via point
+        # is at z = 0; on the CPU that check is cheaper than the where's six operations it usually skips
+        if z_via.device.type != "cpu" or torch.compiler.is_compiling() or bool(at_zero.any()):
+            at_start = at_zero.to(y_via.dtype).unsqueeze(-1)  # [*B, n_via, 1]
+            count = at_start.sum(-2)  # [*B, 1]
+            y0 = torch.where(count > 0, (y_via * at_start).sum(-2) / count.clamp_min(1), self.y0)
+        else:
+            y0 = self.y0
         target = y_via - self.basis.offset(z_via, y0, self.dy0)
         return type(self)(self.shape.condition_on(z_via, target, cov_via), y0, self.dy0)
 

@@ -658,7 +658,11 @@ class ProMP:
             hw = torch.einsum("...vl,...dlm->...vdm", phi, w.reshape(*w.shape[:-2], d, k, -1))
             ut = ut - (hw.reshape(*hw.shape[:-3], n_via * d, -1) @ w.transpose(-1, -2))
         # S[n, (u, e)] = sum_l U^T[n, (e, l)] phi[u, l]: a batched matmul with the via and DoF axes folded
-        s = ut.reshape(*ut.shape[:-2], n_via * d * d, k) @ phi.transpose(-1, -2)  # [*B, V*D*D, V]
+        if ut.shape[:-2] == phi.shape[:-2]:  # bmm on the flattened batch: fewer dispatched views than matmul
+            s = torch.bmm(ut.reshape(-1, n_via * d * d, k), phi.reshape(-1, n_via, k).transpose(1, 2))
+            s = s.view(*phi.shape[:-2], n_via * d * d, n_via)  # [*B, V*D*D, V]
+        else:
+            s = ut.reshape(*ut.shape[:-2], n_via * d * d, k) @ phi.transpose(-1, -2)
         s = (
             s.reshape(*s.shape[:-2], n_via * d, d, n_via)
             .transpose(-1, -2)
@@ -716,7 +720,7 @@ class ProMP:
             mean_w, chol = gain.solve(y_via, cov_via)
         else:
             # [*B', V, D]: y_via may broadcast over z_via's batch
-            offset = y_via - self._decode(gain.phi, wide.mean_w)
+            offset = y_via - gain.via_mean()
             residual = offset.reshape(*offset.shape[:-2], n_via * d, 1)
             s = regularized(gain.s, cov_via, n_via, d)
             # LAPACK's backward would symmetrize the gradient in S (from cov_via, or a chained downdate), the

@@ -86,6 +86,7 @@ class VMP:
         self.confidence = float(confidence)
         self.inside = inside
         self.via_d2 = via_d2
+        self._segments_cache = None
 
     # -- construction --------------------------------------------------------------------------------
     @classmethod
@@ -227,6 +228,30 @@ class VMP:
         z = self.shape.check_phases(z)
         return _interp(self.knot_z, self.knot_y, z)
 
+    def _segments(self):
+        """:func:`_segments` of this VMP's knots, computed once: the environment conditions one prior VMP
+        every step, and its 13 slicing ops took longer than evaluating ``h`` at the via points. Recomputed
+        when a knot tensor was replaced or changed in place (its version counter), or needs a gradient (a
+        cached graph could be backpropagated only once); not cached under ``torch.compile``, which fuses the
+        slicing anyway and cannot trace version counters."""
+        knot_z, knot_y = self.knot_z, self.knot_y
+        if needs_grad(knot_z, knot_y) or torch.compiler.is_compiling():
+            return _segments(knot_z, knot_y)
+        cache = self._segments_cache
+        if not (
+            cache is not None
+            and cache[0] is knot_z
+            and cache[1] is knot_y
+            and cache[2] == (knot_z._version, knot_y._version)
+        ):
+            cache = self._segments_cache = (
+                knot_z,
+                knot_y,
+                (knot_z._version, knot_y._version),
+                _segments(knot_z, knot_y),
+            )
+        return cache[3]
+
     def mean(self, z) -> torch.Tensor:
         """Mean trajectory ``h(z) + E[f(z)]``, shape (*B, n_z, n_dof)."""
         z = self.shape.check_phases(z)
@@ -239,10 +264,13 @@ class VMP:
             flat_knot_y = knot_y.expand(*batch, m, d).reshape(n, m, d)
             flat_z = z if z.dim() == 1 else z.expand(*batch, n_z).reshape(n, n_z)
 
+            segments = _segments(flat_knot_z, flat_knot_y)
+
             def add_h(out, rows):
-                _add_h_(
-                    flat_knot_z[rows], flat_knot_y[rows], flat_z if flat_z.dim() == 1 else flat_z[rows], out
-                )
+                if rows != slice(0, n):  # one chunk of several: its rows of the segments
+                    _add_h_([x[rows] for x in segments], flat_z if flat_z.dim() == 1 else flat_z[rows], out)
+                else:
+                    _add_h_(segments, flat_z, out)
 
             weights = mean_w.expand(*batch, *mean_w.shape[-2:])
             out = decode_t_rows(self.shape.basis, z, weights, each=add_h)
@@ -315,7 +343,7 @@ class VMP:
                 cov_via = torch.gather(cov_via.expand(*newest.shape, *cov_via.shape[-2:]), -3, index)
         terms = self.shape.via_terms(z_via)  # in hvmp.promp.SOLVE_DTYPE; the inside test in ours
         f_mean = terms.via_mean().to(self.dtype)  # [*B, V, D]
-        h_via = _interp(self.knot_z, self.knot_y, z_via)
+        h_via = _interp_t(self.knot_z, self.knot_y, z_via, segments=self._segments()).transpose(-1, -2)
         cov = terms.via_cov().to(self.dtype) + self.shape.obs_cov  # the nominal marginal at each via point
         if cov_via is not None:
             cov = cov + cov_via
@@ -336,7 +364,9 @@ class VMP:
         )
 
 
-def _interp_t(knot_z: torch.Tensor, knot_y: torch.Tensor, z: torch.Tensor, base=None) -> torch.Tensor:
+def _interp_t(
+    knot_z: torch.Tensor, knot_y: torch.Tensor, z: torch.Tensor, base=None, segments=None
+) -> torch.Tensor:
     """Piecewise-linear interpolation as a sum of clamped ramps, DoFs before phases: [*B', D, n_z].
 
     ``h(z) = y_0 + sum_j (y_{j+1} - y_j) * clamp((z - z_j) / (z_{j+1} - z_j), 0, 1)``. Bounded ramps, not
@@ -344,9 +374,9 @@ def _interp_t(knot_z: torch.Tensor, knot_y: torch.Tensor, z: torch.Tensor, base=
     step, so duplicated knots need no special case. No gather; batched; differentiable. ``base``
     ([*B', D, n_z], e.g. the decoded f) is added in the same batched matmul.
 
-    knot_z [*B, M], knot_y [*B, M, D], z [*Bz, n_z]
+    knot_z [*B, M], knot_y [*B, M, D], z [*Bz, n_z]; ``segments``: :func:`_segments` of the knots, if known
     """
-    z0, inv, steps, start = _segments(knot_z, knot_y)
+    z0, inv, steps, start = _segments(knot_z, knot_y) if segments is None else segments
     if needs_grad(knot_z, knot_y, z, base):
         ramp = z.unsqueeze(-2) - z0  # [*B', M-1, n_z]
         x = ramp * inv
@@ -361,15 +391,17 @@ def _interp_t(knot_z: torch.Tensor, knot_y: torch.Tensor, z: torch.Tensor, base=
         return base + steps @ x.clamp(0.0, 1.0)
     ramp = (z.unsqueeze(-2) - z0).mul_(inv).clamp_(0.0, 1.0)
     base = start if base is None else base + start
+    if steps.shape[-1] == 1:  # one segment (an unconditioned h): an outer product, without matmul's views
+        return torch.addcmul(base, steps, ramp)
     return base + steps @ ramp
 
 
-def _add_h_(knot_z: torch.Tensor, knot_y: torch.Tensor, z: torch.Tensor, out: torch.Tensor) -> None:
+def _add_h_(segments, z: torch.Tensor, out: torch.Tensor) -> None:
     """``out += h(z)`` in place, DoFs before phases (:func:`_interp_t`'s sum of ramps, without autograd).
 
-    knot_z [R, M], knot_y [R, M, D], z [n_z] or [R, n_z], out [R, D, n_z]
+    segments: :func:`_segments` of knots [R, M] and [R, M, D]; z [n_z] or [R, n_z]; out [R, D, n_z]
     """
-    z0, inv, steps, start = _segments(knot_z, knot_y)
+    z0, inv, steps, start = segments
     ramp = (z.unsqueeze(-2) - z0).mul_(inv).clamp_(0.0, 1.0)  # [R, M-1, n_z]
     out.add_(start).baddbmm_(steps, ramp)
 
