@@ -71,11 +71,11 @@ def decode_t_rows(basis, z: torch.Tensor, weights: torch.Tensor, each=None) -> t
     n = batch.numel()
     shared = z.dim() == 1
     rows = max(1, ROW_CHUNK // max(1, n_z * (d if shared else max(d, k))))  # the largest block of a chunk
-    z = z if shared else z.expand(*batch, n_z).reshape(n, n_z)
+    z = z if shared else V.expand_to(z, (*batch, n_z)).reshape(n, n_z)
     first = basis(z if shared else z[:rows])  # [n_z, K] or [rows, n_z, K]
     if V.needs_grad(first):
         return None
-    weights = weights.expand(*batch, d, k).reshape(n, d, k)
+    weights = V.expand_to(weights, (*batch, d, k)).reshape(n, d, k)
     if n <= rows:  # one chunk: the plain decode, without the copies
         out = decode_t(first, weights)  # [n, D, n_z], contiguous
         if each is not None:

@@ -18,6 +18,12 @@ def needs_grad(*tensors) -> bool:
     return torch.is_grad_enabled() and any(t is not None and t.requires_grad for t in tensors)
 
 
+def expand_to(x: torch.Tensor, shape) -> torch.Tensor:
+    """``x.expand(shape)``, or ``x`` itself where it has that shape already: a shape comparison in Python is a
+    fraction of a dispatched view, and the small-batch paths make several such calls per conditioning."""
+    return x if x.shape == shape else x.expand(shape)
+
+
 def broadcast_shapes(*shapes) -> torch.Size:
     """``torch.broadcast_shapes`` for plain shapes, in a tenth of its time: the primitives call it several times
     per conditioning, where torch's version (its reference implementation) was 16 % of a small batch's cost.

@@ -490,8 +490,10 @@ class ProDMP:
         mean_w, y0, dy0 = self.shape.mean_w, self.y0, self.dy0
         batch = V.broadcast_shapes(mean_w.shape[:-2], y0.shape[:-1], dy0.shape[:-1])
         d = self.n_dof
-        initial = torch.stack([y0.expand(*batch, d), dy0.expand(*batch, d)], -1)
-        weights = torch.cat([mean_w.expand(*batch, *mean_w.shape[-2:]), initial], -1)  # [*B, D, K + 3]
+        initial = torch.stack([V.expand_to(y0, (*batch, d)), V.expand_to(dy0, (*batch, d))], -1)
+        weights = torch.cat(
+            [V.expand_to(mean_w, (*batch, *mean_w.shape[-2:])), initial], -1
+        )  # [*B, D, K + 3]
         if z.dim() > 1 and not needs_grad(z, weights):  # a grid per trajectory: its basis by chunks
             out = decode_t_rows(self.basis.with_initial, z, weights)
             if out is not None:

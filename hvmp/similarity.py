@@ -63,7 +63,9 @@ def mahalanobis(
             chol, info = torch.linalg.cholesky_ex(cov)
             if not info.any():  # else semi-definite: the unrolled factor's clamped pivots below
                 sol = torch.linalg.solve_triangular(
-                    chol.expand(*batch, d, d), diff.unsqueeze(-1).expand(*batch, d, 1), upper=False
+                    _validation.expand_to(chol, (*batch, d, d)),
+                    _validation.expand_to(diff.unsqueeze(-1), (*batch, d, 1)),
+                    upper=False,
                 )
                 d2 = sol.square().sum((-2, -1))
                 return d2 if squared else d2.clamp_min(0).sqrt()

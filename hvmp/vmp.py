@@ -260,9 +260,9 @@ class VMP:
             # without autograd: f decoded and h added a chunk of trajectories at a time, in the cache
             batch = V.broadcast_shapes(self.batch_shape, z.shape[:-1])
             (m, d), n_z, n = knot_y.shape[-2:], z.shape[-1], batch.numel()
-            flat_knot_z = knot_z.expand(*batch, m).reshape(n, m)
-            flat_knot_y = knot_y.expand(*batch, m, d).reshape(n, m, d)
-            flat_z = z if z.dim() == 1 else z.expand(*batch, n_z).reshape(n, n_z)
+            flat_knot_z = V.expand_to(knot_z, (*batch, m)).reshape(n, m)
+            flat_knot_y = V.expand_to(knot_y, (*batch, m, d)).reshape(n, m, d)
+            flat_z = z if z.dim() == 1 else V.expand_to(z, (*batch, n_z)).reshape(n, n_z)
 
             segments = _segments(flat_knot_z, flat_knot_y)
 
@@ -272,7 +272,7 @@ class VMP:
                 else:
                     _add_h_(segments, flat_z, out)
 
-            weights = mean_w.expand(*batch, *mean_w.shape[-2:])
+            weights = V.expand_to(mean_w, (*batch, *mean_w.shape[-2:]))
             out = decode_t_rows(self.shape.basis, z, weights, each=add_h)
             if out is not None:  # None: the basis needs gradients
                 return out.transpose(-1, -2)
@@ -443,7 +443,7 @@ def _merge_knots(knot_z, knot_y, z_via, y_via):
     d = knot_y.shape[-1]
 
     def ex(x, tail):
-        return x.expand(*batch, *x.shape[x.dim() - tail :])
+        return V.expand_to(x, (*batch, *x.shape[x.dim() - tail :]))
 
     # order [existing knots, new vias in their order]: a stable sort keeps that age order among equal phases,
     # so the newest knot of every group of equal phases comes last in it
