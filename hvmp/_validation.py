@@ -18,6 +18,40 @@ def needs_grad(*tensors) -> bool:
     return torch.is_grad_enabled() and any(t is not None and t.requires_grad for t in tensors)
 
 
+def batch_index(index, n_batch: int, owner: str) -> tuple:
+    """A primitive's ``__getitem__`` index as a tuple over its ``n_batch`` batch dimensions, ending in ``...``
+    so that indexing a tensor ``[*B, ...]`` with it never reaches the trailing (DoF, basis) dimensions; an
+    ``Ellipsis`` in it spans batch dimensions only. IndexError naming ``owner`` for too many indices."""
+    index = index if isinstance(index, tuple) else (index,)
+
+    def consumed(i) -> int:
+        if i is None or i is Ellipsis or isinstance(i, bool):
+            return 0
+        if isinstance(i, torch.Tensor) and i.dtype in (torch.bool, torch.uint8):
+            return i.dim()
+        return 1
+
+    used = sum(consumed(i) for i in index)
+    if used > n_batch:
+        raise IndexError(f"too many indices for this {owner}: {used} for {n_batch} batch dimension(s)")
+    if index.count(Ellipsis) > 1:
+        raise IndexError("an index can only have a single ellipsis ('...')")
+    if Ellipsis in index:
+        at = index.index(Ellipsis)
+        index = (*index[:at], *(slice(None),) * (n_batch - used), *index[at + 1 :])
+    return (*index, Ellipsis)
+
+
+def add_to_samples(deterministic: torch.Tensor, samples: torch.Tensor) -> torch.Tensor:
+    """``deterministic [*B, n_z, D] + samples [n, *B', n_z, D]`` -> ``[n, *broadcast(B, B'), n_z, D]``: the
+    sample axis kept apart from batch dimensions that only the deterministic part has (VMP's knots of ``h``,
+    ProDMP's initial state), which plain broadcasting would align with it."""
+    pad = deterministic.dim() - (samples.dim() - 1)
+    if pad > 0:
+        samples = samples.reshape(samples.shape[0], *(1,) * pad, *samples.shape[1:])
+    return deterministic + samples
+
+
 def expand_to(x: torch.Tensor, shape) -> torch.Tensor:
     """``x.expand(shape)``, or ``x`` itself where it has that shape already: a shape comparison in Python is a
     fraction of a dispatched view, and the small-batch paths make several such calls per conditioning."""
@@ -44,7 +78,9 @@ def broadcast_shapes(*shapes) -> torch.Size:
     return torch.Size(out)
 
 
-def as_tensor(value, name: str, *, like: torch.Tensor | None = None) -> torch.Tensor:
+def as_tensor(
+    value, name: str, *, like: torch.Tensor | None = None, like_name: str = "the primitive"
+) -> torch.Tensor:
     """Turn ``value`` into a floating tensor; match ``like``'s dtype/device when ``value`` is not a tensor.
 
     A tensor argument must already agree with ``like`` in dtype and device: silently moving or casting
@@ -57,12 +93,17 @@ def as_tensor(value, name: str, *, like: torch.Tensor | None = None) -> torch.Te
         if like is not None:
             if value.dtype != like.dtype:
                 raise TypeError(
-                    f"{name} has dtype {value.dtype} but the primitive uses {like.dtype}; "
-                    f"cast with .to({like.dtype}) or convert the primitive with .to(dtype=...)"
+                    f"{name} has dtype {value.dtype} but {like_name} uses {like.dtype}; "
+                    f"cast with .to({like.dtype})"
+                    + (
+                        " or convert the primitive with .to(dtype=...)"
+                        if like_name == "the primitive"
+                        else ""
+                    )
                 )
             if value.device != like.device:
                 raise TypeError(
-                    f"{name} is on {value.device} but the primitive is on {like.device}; "
+                    f"{name} is on {value.device} but {like_name} is on {like.device}; "
                     f"move one of them with .to(device)"
                 )
         return value
@@ -116,7 +157,6 @@ def check_positive(value: torch.Tensor, name: str) -> None:
 
 def promote(*named: tuple[str, object]) -> list[torch.Tensor]:
     """Convert ``(name, value)`` pairs to tensors sharing the dtype and device of the first tensor among them."""
-    like = next((v for _, v in named if isinstance(v, torch.Tensor)), None)
-    if like is None:
-        like = torch.as_tensor(0.0)
-    return [as_tensor(v, n, like=like) for n, v in named]
+    first = next(((n, v) for n, v in named if isinstance(v, torch.Tensor)), None)
+    like_name, like = first if first is not None else ("", torch.as_tensor(0.0))
+    return [as_tensor(v, n, like=like, like_name=like_name) for n, v in named]

@@ -8,7 +8,38 @@ import torch
 
 from hvmp._validation import as_tensor
 
-__all__ = ["NormalizedRBF"]
+__all__ = ["NormalizedRBF", "basis_from_state", "basis_state", "register_basis"]
+
+#: basis classes a primitive's ``state_dict`` saves by value, by class name (:func:`register_basis`)
+_SAVED_BASES: dict[str, type] = {}
+
+
+def register_basis(cls: type) -> type:
+    """Let primitives on bases of class ``cls`` be saved: ``cls`` has ``config() -> dict`` of plain numbers and
+    ``cls(**config)`` rebuilds an equal basis. A class decorator; hvmp's own bases are registered."""
+    if not callable(getattr(cls, "config", None)):
+        raise TypeError(f"register_basis: {cls.__name__} needs a config() method returning its arguments")
+    _SAVED_BASES[cls.__name__] = cls
+    return cls
+
+
+def basis_state(basis) -> dict:
+    """A registered basis as plain numbers plus its class name (what ``state_dict`` stores)."""
+    if type(basis).__name__ not in _SAVED_BASES:
+        raise TypeError(
+            f"state_dict: {type(basis).__name__} bases are not saved by value (register the class with "
+            f"hvmp.basis.register_basis, or save mean_w and cov_w and rebuild the primitive)"
+        )
+    return {"type": type(basis).__name__, **basis.config()}
+
+
+def basis_from_state(state: dict):
+    """The basis :func:`basis_state` described; a state without ``type`` (saved before it) is a NormalizedRBF."""
+    state = dict(state)
+    name = state.pop("type", "NormalizedRBF")
+    if name not in _SAVED_BASES:
+        raise KeyError(f"basis type {name!r} is not registered (known: {sorted(_SAVED_BASES)})")
+    return _SAVED_BASES[name](**state)
 
 
 def _in_unit_range(z: torch.Tensor) -> bool:
@@ -18,6 +49,7 @@ def _in_unit_range(z: torch.Tensor) -> bool:
     return not enabled() or bool(((z >= 0) & (z <= 1)).all())
 
 
+@register_basis
 class NormalizedRBF:
     """Normalized Gaussian radial basis functions over phase z in [0, 1].
 
@@ -59,6 +91,10 @@ class NormalizedRBF:
             raise ValueError(f"width must be positive, got {width!r}")
         self.width = float(width)
         self._centers: dict[tuple[torch.dtype, torch.device], torch.Tensor] = {}
+
+    def config(self) -> dict:
+        """The arguments that rebuild this basis: ``NormalizedRBF(**basis.config())``."""
+        return {"n_basis": self.n_basis, "width": self.width, "margin": self.margin}
 
     def centers(self, like: torch.Tensor) -> torch.Tensor:
         """The centers ``c_i``, shape (n_basis,), with ``like``'s dtype and device."""

@@ -22,6 +22,7 @@ import torch
 
 from hvmp import _validation as V
 from hvmp._conditioning import decode, decode_t_rows, needs_grad
+from hvmp.basis import register_basis
 from hvmp.promp import ProMP, _check_demos
 from hvmp.similarity import mahalanobis
 
@@ -36,11 +37,12 @@ def _flush_subnormal(x: torch.Tensor) -> torch.Tensor:
     if x.dtype == torch.float64:  # float64 subnormals (< 2e-308) arise nowhere here
         return x
     if not (torch.is_grad_enabled() and x.requires_grad):  # no gradient to keep: three operations, not five
-        return torch.where(x.abs() < torch.finfo(x.dtype).tiny, 0.0, x)
+        return x.masked_fill(x.abs() < torch.finfo(x.dtype).tiny, 0.0)
     # exact zeros stay out of the mask: masked_fill blocks their gradient, which need not be zero (z = 0)
     return x.masked_fill((x != 0) & (x.abs() < torch.finfo(x.dtype).tiny), 0.0)
 
 
+@register_basis
 class ProDMPBasis:
     """The position basis of a ProDMP over phase z in [0, 1]: ``[Phi_1, ..., Phi_K, G]``.
 
@@ -337,6 +339,10 @@ class ProDMPBasis:
     def _key(self) -> tuple:
         return (self.n_forcing, self.alpha, self.alpha_phase, self.bandwidth_factor, self.n_grid)
 
+    def config(self) -> dict:
+        """The arguments that rebuild this basis: ``ProDMPBasis(**basis.config())`` (saved primitives)."""
+        return dict(zip(("n_forcing", "alpha", "alpha_phase", "bandwidth_factor", "n_grid"), self._key()))
+
     def __eq__(self, other) -> bool:
         return isinstance(other, ProDMPBasis) and self._key() == other._key()
 
@@ -468,6 +474,39 @@ class ProDMP:
             self.dy0.to(device=device, dtype=dtype),
         )
 
+    def state_dict(self) -> dict:
+        """Everything that defines this ProDMP (its weights' :meth:`ProMP.state_dict <hvmp.ProMP.state_dict>`,
+        the basis included, and the initial state); load with :meth:`from_state_dict`."""
+        return {"shape": self.shape.state_dict(), "y0": self.y0, "dy0": self.dy0}
+
+    @classmethod
+    def from_state_dict(cls, state: dict) -> ProDMP:
+        """The ProDMP that :meth:`state_dict` described; a missing entry raises ``KeyError`` naming it."""
+        missing = [key for key in ("shape", "y0", "dy0") if key not in state]
+        if missing:
+            raise KeyError(f"not a ProDMP state_dict: missing {missing}")
+        return cls(ProMP.from_state_dict(state["shape"]), state["y0"], state["dy0"])
+
+    def __getitem__(self, index) -> ProDMP:
+        """Index the batch dimensions, e.g. ``prodmp[3]`` or ``prodmp[mask]``."""
+        batch = self.batch_shape
+        if not batch:
+            raise IndexError("this ProDMP has no batch dimensions to index")
+        index = V.batch_index(index, len(batch), "ProDMP")
+        shape = self.shape
+        if shape.batch_shape != batch:  # a batch from the initial state alone: the weights expanded to it
+            raw = shape._raw_downdate()
+            shape = ProMP(
+                shape.basis,
+                shape.mean_w.expand(*batch, *shape.mean_w.shape[-2:]),
+                shape.prior_cov_w,
+                shape.obs_cov,
+                None if raw is None else raw.expand(*batch, *raw.shape[-2:]),
+                prior_factor=shape._prior_factor if shape.prior_cov_w.dim() == 2 else None,
+            )
+        d = self.n_dof
+        return type(self)(shape[index], self.y0.expand(*batch, d)[index], self.dy0.expand(*batch, d)[index])
+
     # -- decoding ------------------------------------------------------------------------------------
     def offset(self, z) -> torch.Tensor:
         """The initial-state term at phases ``z [*Bz, n_z]``: [*B, n_z, n_dof]."""
@@ -527,7 +566,7 @@ class ProDMP:
 
     def sample(self, n: int, z, generator: torch.Generator | None = None) -> torch.Tensor:
         """Draw ``n`` trajectories (see :meth:`ProMP.sample <hvmp.ProMP.sample>`), shape (n, *B, n_z, n_dof)."""
-        return self.offset(z) + self.shape.sample(n, z, generator=generator)
+        return V.add_to_samples(self.offset(z), self.shape.sample(n, z, generator=generator))
 
     def mahalanobis(self, z, y, cov_extra=None) -> torch.Tensor:
         """Squared Mahalanobis distance of ``y [*B, n, n_dof]`` from the marginal at ``z [*B, n]``."""
@@ -564,8 +603,8 @@ class ProDMP:
             at_start = at_zero.to(y_via.dtype).unsqueeze(-1)  # [*B, n_via, 1]
             count = at_start.sum(-2)  # [*B, 1]
             y0 = torch.where(count > 0, (y_via * at_start).sum(-2) / count.clamp_min(1), self.y0)
-        else:
-            y0 = self.y0
+        else:  # the shape the where gives: the via points' batch and the initial state's
+            y0 = V.expand_to(self.y0, (*V.broadcast_shapes(y_via.shape[:-2], self.y0.shape[:-1]), self.n_dof))
         target = y_via - self.basis.offset(z_via, y0, self.dy0)
         return type(self)(self.shape.condition_on(z_via, target, cov_via), y0, self.dy0)
 

@@ -34,7 +34,7 @@ from hvmp._conditioning import (
     needs_grad,
     regularized,
 )
-from hvmp.basis import NormalizedRBF
+from hvmp.basis import NormalizedRBF, basis_from_state, basis_state
 from hvmp.protocols import Basis
 from hvmp.similarity import mahalanobis
 
@@ -181,9 +181,9 @@ class ProMP:
             prior_factor = (factor, float(lam))
         #: optional exact structure of the prior, ``cov_w = F F^T + lam I``; from_demos sets it (R = n_demos)
         self._prior_factor = prior_factor
-        self._sig_k: torch.Tensor | None = None
-        self._fac_k: torch.Tensor | None = None
-        self._fac_d: torch.Tensor | None = None
+        self._sig_k: tuple | None = None  # caches of _rearranged: (source, version, value)
+        self._fac_k: tuple | None = None
+        self._fac_d: tuple | None = None
         self._wide_copy: ProMP | None = None
         self._wide_key: tuple | None = None
 
@@ -293,8 +293,18 @@ class ProMP:
         fresh = torch.compiler.is_compiling() or (
             torch.is_grad_enabled() and any(t.requires_grad for t in sources)
         )
-        key = None if fresh else (wide, *(t._version for t in sources))
-        if fresh or self._wide_copy is None or self._wide_key != key:
+        # the sources themselves in the key, not only their versions: a replaced tensor starts at version 0
+        # too (writes through .data or NumPy views bump no version; rebuild the primitive after those)
+        key = None if fresh else (wide, sources, [t._version for t in sources])
+        old = self._wide_key
+        if (
+            fresh
+            or old is None
+            or old[0] != wide
+            or len(old[1]) != len(sources)
+            or any(a is not b for a, b in zip(old[1], sources))
+            or old[2] != key[2]
+        ):
 
             def up(x):
                 return None if x is None else x.to(wide)
@@ -351,13 +361,8 @@ class ProMP:
         ``ProMP.from_state_dict(torch.load(path, weights_only=True))``). Conditioned ones keep their
         posterior factor, so a loaded one decodes and conditions exactly like the original."""
         factor = self._prior_factor
-        if not isinstance(self.basis, NormalizedRBF):
-            raise TypeError(
-                f"state_dict: only NormalizedRBF bases are saved by value; this ProMP has a "
-                f"{type(self.basis).__name__} (save its weights, mean_w and cov_w, and rebuild it)"
-            )
         return {
-            "basis": {"n_basis": self.basis.n_basis, "width": self.basis.width, "margin": self.basis.margin},
+            "basis": basis_state(self.basis),  # TypeError for a basis class not registered for saving
             "mean_w": self.mean_w,
             "prior_cov_w": self.prior_cov_w,
             "obs_cov": self.obs_cov,
@@ -372,9 +377,7 @@ class ProMP:
         missing = [key for key in ("basis", "mean_w", "prior_cov_w", "obs_cov") if key not in state]
         if missing:
             raise KeyError(f"not a ProMP state_dict: missing {missing}")
-        basis = NormalizedRBF(
-            state["basis"]["n_basis"], width=state["basis"]["width"], margin=state["basis"]["margin"]
-        )
+        basis = basis_from_state(state["basis"])
         factor = state.get("prior_factor")
         return cls(
             basis,
@@ -390,6 +393,8 @@ class ProMP:
         batch = self.batch_shape
         if not batch:
             raise IndexError("this ProMP has no batch dimensions to index")
+
+        index = V.batch_index(index, len(batch), type(self).__name__)
 
         def take(x):
             return None if x is None else x.expand(*batch, *x.shape[-2:])[index]
@@ -683,29 +688,42 @@ class ProMP:
             z_via, z_via.shape[:-1].numel(), self.mean_w, self.prior_cov_w, factor, limit=DENSE_MAX_BATCH
         )
 
+    @staticmethod
+    def _rearranged(cache, source: torch.Tensor, build):
+        """``build(source)``, kept in ``cache`` (a (source, version, value) tuple or None) while ``source`` is
+        the same tensor at the same version; returns (value, cache). Under autograd or torch.compile it is
+        rebuilt every call (a cached graph could be backpropagated only once)."""
+        if V.needs_grad(source) or torch.compiler.is_compiling():
+            return build(source), cache
+        if cache is None or cache[0] is not source or cache[1] != source._version:
+            cache = (source, source._version, build(source).contiguous())
+        return cache[2], cache
+
     def _sigma_by_basis(self) -> torch.Tensor:
         """The shared prior covariance rearranged to [K, D * DK] so that ``phi @ it`` is ``H Sigma_w``."""
-        if self._sig_k is None:
-            d, k = self.n_dof, self.basis.n_basis
-            sig_k = self.prior_cov_w.reshape(d, k, d * k).transpose(0, 1).reshape(k, d * d * k)
-            self._sig_k = sig_k.contiguous()
-        return self._sig_k
+        d, k = self.n_dof, self.basis.n_basis
+        value, self._sig_k = self._rearranged(
+            self._sig_k,
+            self.prior_cov_w,
+            lambda s: s.reshape(d, k, d * k).transpose(0, 1).reshape(k, d * d * k),
+        )
+        return value
 
     def _factor_by_dof(self) -> torch.Tensor:
         """The prior factor F [DK, R] rearranged to [D * R, K] so that ``it @ phi_t`` is ``(H F)`` batch-last."""
-        if self._fac_d is None:
-            d, k = self.n_dof, self.basis.n_basis
-            f = self._prior_factor[0]
-            self._fac_d = f.reshape(d, k, -1).transpose(1, 2).reshape(-1, k).contiguous()
-        return self._fac_d
+        d, k = self.n_dof, self.basis.n_basis
+        value, self._fac_d = self._rearranged(
+            self._fac_d, self._prior_factor[0], lambda f: f.reshape(d, k, -1).transpose(1, 2).reshape(-1, k)
+        )
+        return value
 
     def _factor_by_basis(self) -> torch.Tensor:
         """The prior factor F [DK, R] rearranged to [K, D * R] so that ``phi @ it`` is ``H F``."""
-        if self._fac_k is None:
-            d, k = self.n_dof, self.basis.n_basis
-            f = self._prior_factor[0]
-            self._fac_k = f.reshape(d, k, -1).transpose(0, 1).reshape(k, -1).contiguous()
-        return self._fac_k
+        d, k = self.n_dof, self.basis.n_basis
+        value, self._fac_k = self._rearranged(
+            self._fac_k, self._prior_factor[0], lambda f: f.reshape(d, k, -1).transpose(0, 1).reshape(k, -1)
+        )
+        return value
 
     def condition_on(self, z_via, y_via, cov_via=None, terms: Gain | FastGain | None = None) -> ProMP:
         """:meth:`condition` on checked inputs (:meth:`check_via`), reusing ``terms`` from :meth:`via_terms`

@@ -48,9 +48,13 @@ def mahalanobis(
     diff = y - mean
     batch = _validation.broadcast_shapes(diff.shape[:-1], cov.shape[:-2])
     # The arithmetic never depends on hvmp.validation (a check must only check): the few-DoF path is always
-    # the unrolled, batch-last factorization; validation adds a checked LAPACK factorization that raises for
-    # an indefinite covariance instead of returning a number.
-    if d > _linalg.UNROLL_MAX_N:
+    # the unrolled factorization (in closed form for one or two DoFs, as the planar tasks have); validation
+    # adds a checked LAPACK factorization that raises for an indefinite covariance instead of returning a number.
+    if d <= 2:
+        if _validation.enabled():
+            _linalg.jittered_cholesky(cov)  # raises when cov is not positive semi-definite
+        d2 = _linalg.squared_norm_after_solve_small(cov, diff)
+    elif d > _linalg.UNROLL_MAX_N:
         chol = _linalg.jittered_cholesky(cov)
         sol = torch.linalg.solve_triangular(
             chol.expand(*batch, d, d), diff.unsqueeze(-1).expand(*batch, d, 1), upper=False

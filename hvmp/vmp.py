@@ -48,6 +48,10 @@ class VMP:
         Set by :meth:`condition`: squared Mahalanobis distance of each via point from the distribution it
         was tested against.
 
+    The knot tensors may be replaced or changed in place (under ``torch.no_grad()``) after a first use; what is
+    derived from them is rebuilt by their version counters. Writes through ``.data`` or a NumPy view bypass
+    those counters: rebuild the VMP after such a write.
+
     Examples
     --------
     >>> import torch
@@ -191,14 +195,17 @@ class VMP:
         batch = self.batch_shape
         if not batch:
             raise IndexError("this VMP has no batch dimensions to index")
+        index = V.batch_index(index, len(batch), "VMP")
         shape = self.shape
         if shape.batch_shape != batch:
+            raw = shape._raw_downdate()  # as solved, as ProMP's own indexing keeps it
             shape = ProMP(
                 shape.basis,
                 shape.mean_w.expand(*batch, *shape.mean_w.shape[-2:]),
                 shape.prior_cov_w,
                 shape.obs_cov,
-                None if shape.downdate is None else shape.downdate.expand(*batch, *shape.downdate.shape[-2:]),
+                None if raw is None else raw.expand(*batch, *raw.shape[-2:]),
+                prior_factor=shape._prior_factor if shape.prior_cov_w.dim() == 2 else None,
             )
 
         def take(x, tail):
@@ -244,12 +251,10 @@ class VMP:
             and cache[1] is knot_y
             and cache[2] == (knot_z._version, knot_y._version)
         ):
-            cache = self._segments_cache = (
-                knot_z,
-                knot_y,
-                (knot_z._version, knot_y._version),
-                _segments(knot_z, knot_y),
-            )
+            # cloned: z0 and start are views of the knots, and a write the version counter misses (through
+            # .data or a NumPy view) must not leave the cached segments half old, half new
+            segments = tuple(x.clone() for x in _segments(knot_z, knot_y))
+            cache = self._segments_cache = (knot_z, knot_y, (knot_z._version, knot_y._version), segments)
         return cache[3]
 
     def mean(self, z) -> torch.Tensor:
@@ -281,7 +286,12 @@ class VMP:
 
     def cov(self, z, observation_noise: bool = True) -> torch.Tensor:
         """Covariance at phases ``z`` (all of it from ``f``; ``h`` is deterministic), (*B, n_z, n_dof, n_dof)."""
-        return self.shape.cov(z, observation_noise=observation_noise)
+        return self._batched(self.shape.cov(z, observation_noise=observation_noise))
+
+    def _batched(self, cov: torch.Tensor) -> torch.Tensor:
+        """``cov [*B', n_z, D, D]`` expanded (a view) to this VMP's batch shape, which batched knots of ``h`` can
+        give it beyond the shape term's."""
+        return V.expand_to(cov, (*V.broadcast_shapes(cov.shape[:-3], self.batch_shape), *cov.shape[-3:]))
 
     def time_derivative(self, z, order: int = 1, rate=1.0, rate_derivative=0.0):
         """Mean and covariance of the velocity (``order=1``) or acceleration (``order=2``) in time.
@@ -295,11 +305,11 @@ class VMP:
         z = self.shape.check_phases(z)
         slope = _slope(self.knot_z, self.knot_y, z)  # [*B', n_z, D]
         factor = V.as_tensor(rate if order == 1 else rate_derivative, "rate", like=z)
-        return mean + factor.unsqueeze(-1) * slope, cov
+        return mean + factor.unsqueeze(-1) * slope, self._batched(cov)
 
     def sample(self, n: int, z, generator: torch.Generator | None = None) -> torch.Tensor:
         """Draw ``n`` trajectories, shape (n, *B, n_z, n_dof)."""
-        return self.elementary(z) + self.shape.sample(n, z, generator=generator)
+        return V.add_to_samples(self.elementary(z), self.shape.sample(n, z, generator=generator))
 
     def mahalanobis(self, z, y, cov_extra=None) -> torch.Tensor:
         """Squared Mahalanobis distance of ``y [*B, n, n_dof]`` from the marginal at ``z [*B, n]``."""
@@ -336,11 +346,20 @@ class VMP:
             or torch.compiler.is_compiling()
             or int(same.sum()) > same.shape[:-1].numel()
         ):
-            newest = torch.where(same, torch.arange(n_via, device=z_via.device), -1).amax(-1)  # [*B, V]
-            y_via = torch.gather(y_via, -2, newest[..., None].expand(*newest.shape, y_via.shape[-1]))
+            newest = torch.where(same, torch.arange(n_via, device=z_via.device), -1).amax(-1)  # [*Bz, V]
+            # gathered over the batch all three broadcast to: y_via and cov_via may carry more of it than z_via
+            batch = V.broadcast_shapes(
+                z_via.shape[:-1], y_via.shape[:-2], () if cov_via is None else cov_via.shape[:-3]
+            )
+            newest = newest.expand(*batch, n_via)
+            y_via = torch.gather(
+                y_via.expand(*batch, *y_via.shape[-2:]),
+                -2,
+                newest[..., None].expand(*newest.shape, self.n_dof),
+            )
             if cov_via is not None:
                 index = newest[..., None, None].expand(*newest.shape, *cov_via.shape[-2:])
-                cov_via = torch.gather(cov_via.expand(*newest.shape, *cov_via.shape[-2:]), -3, index)
+                cov_via = torch.gather(cov_via.expand(*batch, *cov_via.shape[-3:]), -3, index)
         terms = self.shape.via_terms(z_via)  # in hvmp.promp.SOLVE_DTYPE; the inside test in ours
         f_mean = terms.via_mean().to(self.dtype)  # [*B, V, D]
         h_via = _interp_t(self.knot_z, self.knot_y, z_via, segments=self._segments()).transpose(-1, -2)

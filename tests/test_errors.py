@@ -269,9 +269,10 @@ def test_non_positive_alpha(name, bad):
 
 def test_phase_dtype_and_device_mix():
     relu = make_phase("relu")
-    with pytest.raises(TypeError, match=r"t0 has dtype torch.float64"):
+    # the message names the argument the others must match, not a primitive the phase knows nothing of
+    with pytest.raises(TypeError, match=r"t0 has dtype torch.float64 but t uses torch.float32"):
         relu.phase(torch.tensor([0.5]), torch.tensor(0.0, dtype=F64))
-    with pytest.raises(TypeError, match="alpha is on cpu but the primitive is on meta"):
+    with pytest.raises(TypeError, match="alpha is on cpu but t is on meta"):
         relu.phase(torch.zeros(2, device=META), 0.0, torch.tensor(1.0))
 
 
