@@ -12,6 +12,10 @@ alternate repeat by repeat, so that a shared machine's load falls on all alike; 
     .venv/bin/python benchmarks/bench_lower_layers.py --quick
     .venv/bin/python benchmarks/bench_lower_layers.py --batches 1 16 256 4096 --compile
 
+hvmp solves every conditioning in float64 (``hvmp.promp.SOLVE_DTYPE``: in float32, two via points close in
+phase miss the second one), the plain versions in float32. ``hvmp float32 solve`` is hvmp with
+``SOLVE_DTYPE = torch.float32``, like for like in dtype with the plain versions, timed in the same alternation.
+
 ``--compile`` adds hvmp's and the plain versions' calls compiled with ``torch.compile(dynamic=False)`` (inductor;
 one compilation per batch size, layout and layer, its time printed), timed in the same alternation: hvmp's
 primitives trace into one graph (tests/test_compile.py), so a user who compiles the code around them gets
@@ -40,6 +44,12 @@ except ImportError:
 
 def conditioned_mean(impl, model, name, z_via, y_via, z):
     """One unit of work: hvmp's ``condition(...).mean(z)`` or the plain torch version of it."""
+    if impl == "hvmp float32 solve":
+        default, hvmp.promp.SOLVE_DTYPE = hvmp.promp.SOLVE_DTYPE, torch.float32
+        try:
+            return model.condition(z_via, y_via).mean(z)
+        finally:
+            hvmp.promp.SOLVE_DTYPE = default
     if impl.startswith("hvmp"):
         return model.condition(z_via, y_via).mean(z)
     return plain_torch.MEANS[name](model, z_via, y_via, z)
@@ -100,7 +110,9 @@ def main() -> None:
     grid = torch.linspace(0.0, 1.0, 200)
     plain_torch.check_against_hvmp(models, grid)
     plain_torch.check_against_hvmp(models, grid.expand(64, -1))
-    impls = ("hvmp", "plain") + (("hvmp compiled", "plain compiled") if args.compile else ())
+    impls = ("hvmp", "hvmp float32 solve", "plain") + (
+        ("hvmp compiled", "plain compiled") if args.compile else ()
+    )
     compiled = Compiled()
     lines = {impl: [] for impl in impls}
     for batch in args.batches:
@@ -131,17 +143,25 @@ def main() -> None:
                             )
         for layout in layouts:
             for impl in impls:
-                # hvmp's rows against its ProMP; the plain rows against hvmp's row of the same mode
+                # hvmp's rows against its ProMP; the plain rows against hvmp's row of the same mode; the float32
+                # solve's against the plain row (> 1: hvmp faster)
                 ours = "hvmp compiled" if impl.endswith("compiled") else "hvmp"
                 base = statistics.median(times[(ours, layout, "ProMP")])
                 cells = []
                 for name in models:
                     t = statistics.median(times[(impl, layout, name)])
-                    ratio = t / base if impl == ours else t / statistics.median(times[(ours, layout, name)])
+                    if impl == "hvmp float32 solve":
+                        ratio = statistics.median(times[("plain", layout, name)]) / t
+                    else:
+                        ratio = (
+                            t / base if impl == ours else t / statistics.median(times[(ours, layout, name)])
+                        )
                     cells.append(f"{1e3 * t:.2f} ms ({ratio:.2f}x)")
                 lines[impl].append(f"| {batch} | {layout} | " + " | ".join(cells) + " |")
     titles = {
         "hvmp": "hvmp, time per call (in brackets: / hvmp ProMP's on the same layout)",
+        "hvmp float32 solve": "hvmp with SOLVE_DTYPE = float32, time per call (in brackets: plain torch's time / this; "
+        "> 1: hvmp is faster)",
         "plain": "plain batched torch, time per call (in brackets: / hvmp's for the same layer; > 1: hvmp is faster)",
         "hvmp compiled": "hvmp compiled, time per call (in brackets: / compiled hvmp ProMP's on the same layout)",
         "plain compiled": "plain batched torch compiled (in brackets: / compiled hvmp's; > 1: hvmp is faster)",

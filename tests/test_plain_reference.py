@@ -19,6 +19,17 @@ def test_hvmp_means_equal_the_plain_torch_reference(demos, layout):
     plain_torch.check_against_hvmp(models, grid if layout == "shared" else grid.expand(64, -1), atol=1e-3)
 
 
+def test_hvmp_solving_in_float32_equals_the_plain_reference(demos, monkeypatch):
+    """bench_lower_layers.py's 'hvmp float32 solve' row (SOLVE_DTYPE = float32, the plain versions' dtype)
+    computes the same means: it is like for like with the plain rows."""
+    monkeypatch.setattr(hvmp.promp, "SOLVE_DTYPE", torch.float32)
+    models = {
+        cls.__name__: cls.from_demos(demos, n_basis=12).to(dtype=torch.float32)
+        for cls in (hvmp.ProMP, hvmp.VMP, hvmp.ProDMP)
+    }
+    plain_torch.check_against_hvmp(models, torch.linspace(0.0, 1.0, 50), atol=1e-3)
+
+
 def test_the_check_catches_a_wrong_mean(demos):
     """The check must be able to fail: a plain ProMP that ignores its via points is caught."""
     models = {"ProMP": hvmp.ProMP.from_demos(demos, n_basis=12).to(dtype=torch.float32)}
