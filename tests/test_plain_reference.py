@@ -27,7 +27,9 @@ def test_hvmp_solving_in_float32_equals_the_plain_reference(demos, monkeypatch):
         cls.__name__: cls.from_demos(demos, n_basis=12).to(dtype=torch.float32)
         for cls in (hvmp.ProMP, hvmp.VMP, hvmp.ProDMP)
     }
-    plain_torch.check_against_hvmp(models, torch.linspace(0.0, 1.0, 50), atol=1e-3)
+    # 5e-3 of the standardized data's unit spread: two float32 solves in different orders part by up to
+    # ~2e-3 on ProDMP's worse-conditioned system (against float64's solve they agree within 1e-3, above)
+    plain_torch.check_against_hvmp(models, torch.linspace(0.0, 1.0, 50), atol=5e-3)
 
 
 def test_the_check_catches_a_wrong_mean(demos):
