@@ -604,7 +604,8 @@ class ProDMP:
             count = at_start.sum(-2)  # [*B, 1]
             y0 = torch.where(count > 0, (y_via * at_start).sum(-2) / count.clamp_min(1), self.y0)
         else:  # the shape the where gives: the via points' batch and the initial state's
-            y0 = V.expand_to(self.y0, (*V.broadcast_shapes(y_via.shape[:-2], self.y0.shape[:-1]), self.n_dof))
+            batch = V.broadcast_shapes(z_via.shape[:-1], y_via.shape[:-2], self.y0.shape[:-1])
+            y0 = V.expand_to(self.y0, (*batch, self.n_dof))
         target = y_via - self.basis.offset(z_via, y0, self.dy0)
         return type(self)(self.shape.condition_on(z_via, target, cov_via), y0, self.dy0)
 

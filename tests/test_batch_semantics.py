@@ -153,5 +153,9 @@ def test_prodmp_initial_state_has_one_shape_whatever_the_via_phases(prodmp):
     off_zero = prodmp.condition(torch.tensor([[0.2, 0.5]], dtype=F64), y_via)
     at_zero = prodmp.condition(torch.tensor([[0.0, 0.5]], dtype=F64), y_via)
     assert off_zero.y0.shape == at_zero.y0.shape == (1, 2)
+    # a batch from the phases alone: z_via [B, 2] against one target set [1, 2, D]
+    phases = torch.tensor([[0.2, 0.5], [0.3, 0.6], [0.0, 0.7]], dtype=F64)
+    assert prodmp.condition(phases[:2], y_via).y0.shape == (2, 2)  # none at z = 0
+    assert prodmp.condition(phases, y_via).y0.shape == (3, 2)
     torch.testing.assert_close(off_zero.y0[0], prodmp.y0, rtol=0, atol=0)
     torch.testing.assert_close(at_zero.y0[0], y_via[0, 0], rtol=0, atol=0)
