@@ -493,17 +493,7 @@ class ProDMP:
         if not batch:
             raise IndexError("this ProDMP has no batch dimensions to index")
         index = V.batch_index(index, len(batch), "ProDMP")
-        shape = self.shape
-        if shape.batch_shape != batch:  # a batch from the initial state alone: the weights expanded to it
-            raw = shape._raw_downdate()
-            shape = ProMP(
-                shape.basis,
-                shape.mean_w.expand(*batch, *shape.mean_w.shape[-2:]),
-                shape.prior_cov_w,
-                shape.obs_cov,
-                None if raw is None else raw.expand(*batch, *raw.shape[-2:]),
-                prior_factor=shape._prior_factor if shape.prior_cov_w.dim() == 2 else None,
-            )
+        shape = self.shape.expand_batch(batch)  # a batch from the initial state alone: the weights' too
         d = self.n_dof
         return type(self)(shape[index], self.y0.expand(*batch, d)[index], self.dy0.expand(*batch, d)[index])
 

@@ -388,6 +388,23 @@ class ProMP:
             prior_factor=None if factor is None else (factor, state["prior_lam"]),
         )
 
+    def expand_batch(self, batch) -> ProMP:
+        """This ProMP with its batched tensors expanded (views) to the batch shape ``batch``, which must
+        broadcast with its own; itself where it has that batch shape already. VMP and ProDMP index their shape
+        term through it when their batch comes from their other tensors."""
+        if self.batch_shape == batch:
+            return self
+        raw = self._raw_downdate()  # as solved, as indexing keeps it
+        shared_cov = self.prior_cov_w.dim() == 2
+        return type(self)(
+            self.basis,
+            self.mean_w.expand(*batch, *self.mean_w.shape[-2:]),
+            self.prior_cov_w if shared_cov else self.prior_cov_w.expand(*batch, *self.prior_cov_w.shape[-2:]),
+            self.obs_cov,
+            None if raw is None else raw.expand(*batch, *raw.shape[-2:]),
+            prior_factor=self._prior_factor if shared_cov else None,
+        )
+
     def __getitem__(self, index) -> ProMP:
         """Index the batch dimensions, e.g. ``promp[3]`` or ``promp[mask]``."""
         batch = self.batch_shape

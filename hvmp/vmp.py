@@ -196,17 +196,7 @@ class VMP:
         if not batch:
             raise IndexError("this VMP has no batch dimensions to index")
         index = V.batch_index(index, len(batch), "VMP")
-        shape = self.shape
-        if shape.batch_shape != batch:
-            raw = shape._raw_downdate()  # as solved, as ProMP's own indexing keeps it
-            shape = ProMP(
-                shape.basis,
-                shape.mean_w.expand(*batch, *shape.mean_w.shape[-2:]),
-                shape.prior_cov_w,
-                shape.obs_cov,
-                None if raw is None else raw.expand(*batch, *raw.shape[-2:]),
-                prior_factor=shape._prior_factor if shape.prior_cov_w.dim() == 2 else None,
-            )
+        shape = self.shape.expand_batch(batch)  # a batch from the knots of h alone: the shape term's too
 
         def take(x, tail):
             return None if x is None else x.expand(*batch, *x.shape[x.dim() - tail :])[index]
