@@ -170,6 +170,15 @@ def test_run_directories_are_named_after_the_cell_and_resume_reuses_its_own():
             ["network.matmul_dtype=float16"],
             r"network\.matmul_dtype \('float16'\) must be one of float32, bfloat16, auto",
         ),
+        # a string or an infinity where a number belongs: named, not a bare TypeError or a crash at step one
+        (["optim.lr=fast"], r"optim\.lr \('fast'\) must be a finite number"),
+        (["loss.gamma=abc"], r"loss\.gamma \('abc'\) must be a finite number"),
+        (["optim.utd_ratio=inf"], r"optim\.utd_ratio \(inf\) must be a finite number"),
+        (["loss.tau=0"], r"loss\.tau \(0\) must be in \(0, 1\]"),
+        (["loss.target_entropy=true"], r"loss\.target_entropy \(True\) must be a finite number or"),
+        (["checkpoint.replay_buffer=no"], r"checkpoint\.replay_buffer \('no'\) must be true or false"),
+        (["eval.test_at_end=maybe"], r"eval\.test_at_end \('maybe'\) must be true or false"),
+        (["logger.progress_bar=2"], r"logger\.progress_bar \(2\) must be true or false"),
     ],
 )
 def test_bad_values_fail_naming_the_field(overrides, field):

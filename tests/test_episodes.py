@@ -149,6 +149,8 @@ def test_accumulated_means_equal_the_means_of_the_emitted_episodes():
     episodes = {key: torch.cat([r[key] for r in records]) for key in records[0]}
     assert episodes["episode_return"].numel() > 5
     expected = episode_metrics("train", episodes)
+    # every episode that ends by itself is finished: the training rows carry no unfinished rate at all
+    assert expected.pop("train/unfinished_rate") == 0.0
     got = by_sum.drain_means("train")
     assert got.keys() == expected.keys()
     for key, value in expected.items():

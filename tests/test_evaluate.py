@@ -193,6 +193,37 @@ def test_sweep_aggregate_is_laid_out_like_the_thesis_tables(trained_run, tmp_pat
     assert {row["seeds"] for row in summary} == {"2"}
 
 
+def test_sweep_options_retest_every_run_and_mixed_scene_counts_are_named(trained_run, tmp_path, monkeypatch):
+    """episodes=, seed= or planner=false ask for another protocol than the tables the runs wrote when they
+    finished: every run is tested again with it (they were kept before, silently). A sweep whose tables cover
+    different numbers of scenes says so below the summary."""
+    import trainers.evaluate as evaluate
+
+    sweep = tmp_path / "sweep"
+    cfg = OmegaConf.load(trained_run / RUN_CONFIG)
+    for seed, episodes in ((0, 7), (1, 3)):
+        run = sweep / f"seed={seed}"
+        run.mkdir(parents=True)
+        shutil.copy(trained_run / ckpt.CHECKPOINT, run)
+        cfg.seed = seed
+        OmegaConf.save(cfg, run / RUN_CONFIG)
+        (run / TEST_CSV).write_text("metric,mean,std,episodes\n" + f"r,{seed},0.5,{episodes}\n")
+    calls = []
+    monkeypatch.setattr(
+        evaluate, "evaluate_run", lambda run_dir, **kwargs: calls.append((run_dir.name, kwargs))
+    )
+    text = aggregate_sweep(sweep)
+    assert calls == []  # tested already, with the runs' own protocol
+    assert (
+        "**The runs' tests cover different numbers of scenes** (3 scenes: seed=1; 7 scenes: seed=0)" in text
+    )
+    for option in ({"planner": False}, {"episodes": 5}, {"seed": 9}):
+        calls.clear()
+        aggregate_sweep(sweep, **{"episodes": None, "seed": None, "planner": True, **option})
+        assert [name for name, _ in calls] == ["seed=0", "seed=1"], option
+        assert all(kwargs.items() >= option.items() for _, kwargs in calls)
+
+
 def test_evaluate_help_lists_every_key(capsys):
     with pytest.raises(SystemExit) as exit_info:
         main(["--help"])

@@ -161,6 +161,15 @@ def test_runs_continued_to_different_budgets_stay_one_cell(tmp_path):
     assert {line.get_label() for line in axes[0, 0].lines} == {"VMP ReLU (2 seeds): mean ± std"}
 
 
+def test_how_a_run_was_executed_does_not_split_its_cell(tmp_path):
+    """A run trained alone (compiled) and one trained by the batched launcher (saved compile.enabled=false,
+    two threads) learned the same cell: one curve, not two."""
+    make_run(tmp_path, seed=0, **{"compile.enabled": "true", "threads": 1})
+    make_run(tmp_path, seed=1, **{"compile.enabled": "false", "threads": 2, "collector.batch_runs": "true"})
+    axes = tp.plot_learning_curves(tmp_path)
+    assert {line.get_label() for line in axes[0, 0].lines} == {"VMP ReLU (2 seeds): mean ± std"}
+
+
 def test_learning_curves_need_csv_logs(tmp_path):
     cfg = composed()
     (tmp_path / "run").mkdir()
@@ -178,6 +187,13 @@ def test_command_writes_the_curves_of_a_sweep(sweep, capsys):
     out = capsys.readouterr().out
     assert "learning_curves.png" in out and "eval_curves.png" in out
     assert not list(sweep.rglob("episode.*"))
+
+
+def test_command_refuses_curves_no_run_logged(sweep):
+    with pytest.raises(
+        SystemExit, match=r"curves=episode_return,bogus: no run logged bogus \(logged: .*episode_return"
+    ):
+        tp.main([f"dir={sweep}", "episodes=false", "curves=episode_return,bogus"])
 
 
 def test_command_draws_an_episode_of_each_checkpointed_run(tmp_path, capsys):

@@ -141,6 +141,13 @@ def test_cli_sweep_trains_every_mp_phase_cell_and_logs_the_documented_metrics(tm
                     rows = read_csv(scalars / prefix / f"{name}.csv")
                     assert rows, f"{run.name}: {prefix}/{name} is empty"
                     assert all(torch.isfinite(torch.tensor(v)) for _, v in rows), f"{prefix}/{name}"
+            # and the other way round: every logged train/ and eval/ curve is in the table (test/ rows are
+            # the test table's, documented below it)
+            for prefix in ("train", "eval"):
+                logged = {path.stem for path in (scalars / prefix).glob("*.csv")}
+                assert logged <= set(metrics[prefix]), (
+                    f"{prefix}/ undocumented: {logged - set(metrics[prefix])}"
+                )
             assert [s for s, _ in read_csv(scalars / "train" / "updates_per_s.csv")] == [20, 40, 60]
             if phase == "linear":  # the linear phase ignores the speed action: no speed penalty, ever
                 assert all(v == 0.0 for _, v in read_csv(scalars / "eval" / "r_speed.csv"))
@@ -403,6 +410,22 @@ def test_cli_resumes_a_sweep_run_directory_typed_as_is(tmp_path):
     result = cli(f"resume={run}", "collector.total_frames=20")
     assert result.returncode == 0, result.stderr[-3000:]
     assert f"{run} had already finished at step 20" in result.stdout
+
+
+def test_a_resume_below_the_checkpointed_step_is_refused_and_changes_nothing(tmp_path):
+    """Resuming a run checkpointed at step 20 with a budget of 10 would rewrite its config.yaml with a budget
+    it never had and train nothing: refused, naming the field and the checkpoint's step."""
+    from trainers.train import _resume_config
+
+    run = tmp_path / "run"
+    train(
+        compose_tiny(**{"collector.total_frames": 20, "eval.interval": 0, "eval.test_at_end": "false"}), run
+    )
+    before = {path: path.read_bytes() for path in run.rglob("*") if path.is_file()}
+    with pytest.raises(ValueError, match=r"collector\.total_frames \(10\) must be >= 20: .* env step 20"):
+        _resume_config(None, run, ["collector.total_frames=10"])
+    assert {path: path.read_bytes() for path in run.rglob("*") if path.is_file()} == before
+    assert _resume_config(None, run, ["collector.total_frames=20"]).collector.total_frames == 20
 
 
 def test_a_fresh_launch_into_a_run_directory_is_refused_and_changes_nothing(tmp_path):

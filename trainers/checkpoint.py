@@ -72,6 +72,21 @@ def load_checkpoint(path: str | Path) -> dict:
     return state
 
 
+def checkpoint_frames(path: str | Path) -> int:
+    """The env step a checkpoint was written at, read without loading its tensors (memory-mapped): what
+    resuming and continuing sweeps check before they build anything."""
+    path = Path(path)
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True, mmap=True)
+    except FileNotFoundError:
+        raise CheckpointError(f"{path}: no checkpoint there") from None
+    except Exception as err:
+        raise CheckpointError(f"{path}: not a readable checkpoint ({type(err).__name__}: {err})") from err
+    if not isinstance(state, dict) or "frames" not in state:
+        raise CheckpointError(f"{path}: not a checkpoint of this trainer (no 'frames')")
+    return int(state["frames"])
+
+
 # -- RNG ---------------------------------------------------------------------------------------------------
 def get_rng_state() -> dict:
     """torch (CPU and CUDA), numpy and python RNG states, as tensors and plain values ``weights_only`` accepts."""

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import importlib
 import importlib.util
+import math
 import os
 from pathlib import Path
 
@@ -92,6 +93,29 @@ def _check_int(cfg: DictConfig, field: str, minimum: int) -> int:
     return value
 
 
+def _check_number(
+    cfg: DictConfig,
+    field: str,
+    low: float,
+    high: float = math.inf,
+    *,
+    low_open: bool = False,
+    high_open: bool = False,
+) -> float:
+    """A finite real number (not a bool, not a string) in the interval from ``low`` to ``high``, each end
+    closed unless ``*_open``; ValueError naming ``field`` otherwise, before any comparison could raise a bare
+    TypeError or an infinity pass a one-sided bound."""
+    value = OmegaConf.select(cfg, field)
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        _fail(field, value, "a finite number")
+    if value < low or (low_open and value == low) or value > high or (high_open and value == high):
+        interval = (
+            f"{'(' if low_open else '['}{low:g}, {high:g}{')' if high_open or high == math.inf else ']'}"
+        )
+        _fail(field, value, f"in {interval}")
+    return value
+
+
 def _check_choice(cfg: DictConfig, field: str, choices: tuple[str, ...]) -> None:
     value = OmegaConf.select(cfg, field)
     if value not in choices:
@@ -171,25 +195,22 @@ def validate_config(cfg: DictConfig) -> None:
         _fail(
             "network.hidden_sizes", list(cfg.network.hidden_sizes), "of equal widths with critic_layer_norm"
         )
-    if not cfg.network.scale_lb > 0:
-        _fail("network.scale_lb", cfg.network.scale_lb, "> 0")
+    _check_number(cfg, "network.scale_lb", 0, low_open=True)
     if "matmul_dtype" in cfg.network:
         _check_choice(cfg, "network.matmul_dtype", (*MATMUL_DTYPES, "auto"))
 
-    if not cfg.optim.lr > 0:
-        _fail("optim.lr", cfg.optim.lr, "> 0")
+    _check_number(cfg, "optim.lr", 0, low_open=True)
     _check_int(cfg, "optim.batch_size", 1)
-    if not cfg.optim.utd_ratio > 0:
-        _fail("optim.utd_ratio", cfg.optim.utd_ratio, "> 0")
+    _check_number(cfg, "optim.utd_ratio", 0, low_open=True)
 
-    if not 0 <= cfg.loss.gamma <= 1:
-        _fail("loss.gamma", cfg.loss.gamma, "in [0, 1]")
-    if not 0 < cfg.loss.tau <= 1:
-        _fail("loss.tau", cfg.loss.tau, "in (0, 1]")
-    if not cfg.loss.alpha_init > 0:
-        _fail("loss.alpha_init", cfg.loss.alpha_init, "> 0")
-    if cfg.loss.target_entropy != "auto" and not isinstance(cfg.loss.target_entropy, (int, float)):
-        _fail("loss.target_entropy", cfg.loss.target_entropy, 'a number or "auto"')
+    _check_number(cfg, "loss.gamma", 0, 1)
+    _check_number(cfg, "loss.tau", 0, 1, low_open=True)
+    _check_number(cfg, "loss.alpha_init", 0, low_open=True)
+    entropy = cfg.loss.target_entropy
+    if entropy != "auto" and (
+        isinstance(entropy, bool) or not isinstance(entropy, (int, float)) or not math.isfinite(entropy)
+    ):
+        _fail("loss.target_entropy", entropy, 'a finite number or "auto"')
     _check_choice(cfg, "loss.loss_function", LOSS_FUNCTIONS)
     if "discount" in cfg.loss:
         _check_choice(cfg, "loss.discount", ("step", "time"))
@@ -202,6 +223,9 @@ def validate_config(cfg: DictConfig) -> None:
         "compile.recompute",
         "compile.env",
         "compile.policy",
+        "checkpoint.replay_buffer",
+        "eval.test_at_end",
+        "logger.progress_bar",
     ):
         if not isinstance(OmegaConf.select(cfg, key, default=False), bool):
             _fail(key, OmegaConf.select(cfg, key), "true or false")
@@ -243,10 +267,8 @@ def validate_config(cfg: DictConfig) -> None:
     if "planner_data" in cfg:
         _check_int(cfg, "planner_data.scenes", 0)
         _check_int(cfg, "planner_data.seed_offset", 0)
-        if not 0 <= cfg.planner_data.ratio <= 1:
-            _fail("planner_data.ratio", cfg.planner_data.ratio, "in [0, 1]")
-        if not cfg.planner_data.bc_weight >= 0:
-            _fail("planner_data.bc_weight", cfg.planner_data.bc_weight, ">= 0")
+        _check_number(cfg, "planner_data.ratio", 0, 1)
+        _check_number(cfg, "planner_data.bc_weight", 0)
         if "pretrain_steps" in cfg.planner_data:
             _check_int(cfg, "planner_data.pretrain_steps", 0)
             if cfg.planner_data.pretrain_steps > 0 and cfg.planner_data.scenes == 0:
@@ -255,8 +277,7 @@ def validate_config(cfg: DictConfig) -> None:
                     cfg.planner_data.pretrain_steps,
                     "0 unless planner_data.scenes > 0 (there is nothing to pretrain on)",
                 )
-            if not cfg.planner_data.pretrain_bc_weight >= 0:
-                _fail("planner_data.pretrain_bc_weight", cfg.planner_data.pretrain_bc_weight, ">= 0")
+            _check_number(cfg, "planner_data.pretrain_bc_weight", 0)
     _check_int(cfg, "eval.test_episodes", 1)
     _check_int(cfg, "eval.test_seed", 0)
     if "planner" in cfg:

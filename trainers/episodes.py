@@ -215,7 +215,12 @@ class EpisodeTracker:
         self.count.zero_()
         if count == 0:
             return {}
-        metrics = {f"{prefix}/{_RENAMED.get(name, name)}": value for name, value in zip(self.fields, means)}
+        # every accumulated episode ended by itself (accumulate counts done rows only): no unfinished rate
+        metrics = {
+            f"{prefix}/{_RENAMED.get(name, name)}": value
+            for name, value in zip(self.fields, means)
+            if name != "unfinished"
+        }
         metrics[f"{prefix}/episodes"] = float(count)
         return metrics
 

@@ -256,6 +256,12 @@ def _read_test(run_dir: Path) -> dict[str, float]:
         return {row["metric"]: float(row["mean"]) for row in csv.DictReader(file)}
 
 
+def _test_episodes(run_dir: Path) -> int:
+    """How many scenes a run's ``test.csv`` covers (its ``episodes`` column)."""
+    with open(run_dir / TEST_CSV, newline="") as file:
+        return int(next(csv.DictReader(file))["episodes"])
+
+
 def _read_cost(run_dir: Path, cfg: DictConfig) -> dict[str, float]:
     """What the tested policy cost: env steps and wall-clock minutes at its checkpoint, the one the test loads
     (a run stopped before its budget reports where it stopped). What an older or unreadable checkpoint lacks
@@ -277,6 +283,10 @@ def _read_cost(run_dir: Path, cfg: DictConfig) -> dict[str, float]:
 def aggregate_sweep(sweep_dir: str | Path, *, retest: bool = False, **test_kwargs) -> str:
     """Test every run under ``sweep_dir`` (unless tested already) and write the thesis-style summary tables.
 
+    A test protocol other than the runs' own (``episodes``, ``seed`` or ``planner=False`` given) retests every
+    run, since the tables the runs wrote when they finished were made with theirs. Runs whose tables cover
+    different numbers of scenes are named below the summary.
+
     Returns
     -------
     str
@@ -290,6 +300,11 @@ def aggregate_sweep(sweep_dir: str | Path, *, retest: bool = False, **test_kwarg
         raise FileNotFoundError(f"{sweep_dir}: no run directories (with {RUN_CONFIG} and {ckpt.CHECKPOINT})")
     # dataset -> (mp, phase) -> per-seed means of every row
     cells: dict[str, dict[tuple[str, str], list[dict[str, float]]]] = defaultdict(lambda: defaultdict(list))
+    if test_kwargs.get("episodes") is not None or test_kwargs.get("seed") is not None:
+        retest = True
+    if test_kwargs.get("planner", True) is False:
+        retest = True
+    scenes: dict[int, list[str]] = defaultdict(list)  # test episodes -> the runs tested on that many
     for run_dir in run_dirs:
         if retest or not (run_dir / TEST_CSV).exists():
             evaluate_run(run_dir, **test_kwargs)
@@ -297,6 +312,7 @@ def aggregate_sweep(sweep_dir: str | Path, *, retest: bool = False, **test_kwarg
         cells[cfg.dataset.name][(cfg.mp.name, cfg.phase.name)].append(
             {**_read_test(run_dir), **_read_cost(run_dir, cfg)}
         )
+        scenes[_test_episodes(run_dir)].append(str(run_dir.relative_to(sweep_dir)))
 
     # the terms registered now, and after them those of test tables written where other terms were registered
     term_rows = list(table_rows())
@@ -335,6 +351,12 @@ def aggregate_sweep(sweep_dir: str | Path, *, retest: bool = False, **test_kwarg
         writer = csv.writer(file)
         writer.writerow(["dataset", "mp", "phase", "metric", "mean", "std", "seeds"])
         writer.writerows(csv_rows)
+    if len(scenes) > 1:  # e.g. one run retested alone on other scenes: its column would mix protocols
+        listed = "; ".join(f"{n} scenes: {', '.join(runs)}" for n, runs in sorted(scenes.items()))
+        markdown.append(
+            f"**The runs' tests cover different numbers of scenes** ({listed}); test them alike with "
+            "`retest=true` (and the same `episodes=` / `seed=`).\n"
+        )
     text = "\n".join(markdown)
     (sweep_dir / SUMMARY_MD).write_text(text)
     return text

@@ -88,8 +88,20 @@ LEARNING_CURVES, EVAL_CURVES, CELL_EPISODES, EPISODE_PNG, EPISODE_GIF = (
 #: matplotlib's tab10 reordered so that two cells (ProMP, VMP) come out green and blue, as in the thesis
 _PALETTE = [plt.get_cmap("tab10")(i) for i in (2, 0, 1, 4, 3, 5, 6, 7, 8, 9)]
 #: config keys that never tell cells apart: the seed is what a cell averages over, resume is a path, and a
-#: budget shows as the length of a cell's curves (cells continued to different budgets stay one table)
-_NOT_A_CELL = ("seed", "resume", "collector.total_frames")
+#: budget shows as the length of a cell's curves (cells continued to different budgets stay one table); and
+#: how a run was executed, not what it learned (compiled or not, threads, memory, progress output, whether
+#: it collected together with other runs: runs trained alone and by the batched launcher, which saves
+#: compile.enabled=false, are one cell)
+_NOT_A_CELL = (
+    "seed",
+    "resume",
+    "collector.total_frames",
+    "threads",
+    "keep_freed_memory",
+    "collector.batch_runs",
+    "logger.progress_bar",
+)
+_NOT_A_CELL_PREFIXES = ("compile.",)
 _FIGURE_DPI = 110
 #: figure titles by log prefix: whose episodes the rows average
 _SOURCES = {
@@ -206,6 +218,7 @@ def _cells(runs: Sequence[Path]) -> dict[str, dict[str, list[Path]]]:
         for key in keys
         if len({flat.get(key) for flat in flats.values()}) > 1
         and key not in _NOT_A_CELL
+        and not key.startswith(_NOT_A_CELL_PREFIXES)
         and key.split(".")[0] not in ("dataset", "mp", "phase")
     )
     grouped: dict[str, dict[tuple, list[Path]]] = defaultdict(lambda: defaultdict(list))
@@ -301,6 +314,9 @@ def plot_learning_curves(
                 seeds = f"{len(curves)} seed{'s' * (len(curves) != 1)}"
                 hp.line_band(steps, mean, std, ax, color=colors[label],
                              label=f"{label} ({seeds}): mean ± std")  # fmt: skip
+                if len(steps) == 1:  # a line of one point draws nothing: mark it
+                    ax.errorbar(steps, mean, yerr=std, color=colors[label], marker="o", capsize=3,
+                                label=f"{label} ({seeds}): mean ± std")  # fmt: skip
                 reference = planner_reference(cell_runs) if metric == "episode_return" else None
                 if reference is not None:
                     ax.axhline(reference, color=colors[label], linestyle="--", linewidth=1.0,
@@ -316,6 +332,8 @@ def plot_learning_curves(
     fig.suptitle(_SOURCES.get(prefix, f"{prefix}/ rows"))
     # a single column of panels is too narrow for three legend entries side by side
     ncols = min(len(labels), 3 if axes.shape[1] > 1 else 2)
+    if max(map(len, labels), default=0) > 40:  # cells told apart by several keys: one entry per line fits
+        ncols = 1
     hp.legend(fig, list(axes.flat), loc="outside lower center", ncols=ncols)
     return axes
 
@@ -480,6 +498,14 @@ def main(argv: list[str] | None = None) -> None:
     curves = (
         None if args.curves is None else [name.strip() for name in args.curves.split(",") if name.strip()]
     )
+    if curves is not None:  # a misspelt name would draw an empty panel
+        logged = {name for run in runs for prefix in ("train", "eval") for name in read_scalars(run, prefix)}
+        missing = [name for name in curves if name not in logged]
+        if missing:
+            raise SystemExit(
+                f"{prog}: curves={args.curves}: no run logged {', '.join(missing)} "
+                f"(logged: {', '.join(sorted(logged)) or 'nothing'})"
+            )
     out.mkdir(parents=True, exist_ok=True)
     plt.switch_backend("Agg")  # files only: no window is ever opened
     # a context, not torch.set_grad_enabled(False): main() also runs in-process (tests, notebooks)

@@ -633,6 +633,13 @@ def _resume_config(cfg: DictConfig, run_dir: Path, overrides: list[str] | None =
                 f"plain values such as collector.total_frames can be overridden, got {item!r}"
             )
         saved = OmegaConf.merge(saved, OmegaConf.from_dotlist([item]))
+    path = run_dir / ckpt.CHECKPOINT
+    if path.exists() and (frames := ckpt.checkpoint_frames(path)) > saved.collector.total_frames:
+        # refused before the saved config.yaml is rewritten with a budget the run never had
+        raise ValueError(
+            f"collector.total_frames ({saved.collector.total_frames}) must be >= {frames}: {run_dir} is "
+            f"checkpointed at env step {frames}, and a resumed run continues from there. Nothing was changed."
+        )
     saved.resume = str(run_dir)
     return saved
 
@@ -668,7 +675,7 @@ def unfinished_runs(sweep_dir: Path, budget: int | None = None) -> list[Path]:
             continue
         path = run / ckpt.CHECKPOINT
         target = load_run_config(run).collector.total_frames if budget is None else budget
-        if not path.exists() or ckpt.load_checkpoint(path)["frames"] < target:
+        if not path.exists() or ckpt.checkpoint_frames(path) < target:
             runs.append(run)
     return runs
 
@@ -699,9 +706,7 @@ def _resume_sweep(sweep_dir: Path, overrides: list[str]) -> None:
             cfg = _resume_config(None, run, plain)
             validate_config(cfg)
             path = run / ckpt.CHECKPOINT
-            by_step.setdefault(ckpt.load_checkpoint(path)["frames"] if path.exists() else 0, []).append(
-                (cfg, run)
-            )
+            by_step.setdefault(ckpt.checkpoint_frames(path) if path.exists() else 0, []).append((cfg, run))
         groups = [jobs[i : i + k] for jobs in by_step.values() for i in range(0, len(jobs), k)]
         for group in groups:
             if len(group) > 1:
