@@ -136,6 +136,7 @@ def test_run_directories_are_named_after_the_cell_and_resume_reuses_its_own():
         (["network.hidden_sizes=[]"], r"network\.hidden_sizes"),
         (["replay_buffer.storage=disk"], r"replay_buffer\.storage"),
         (["device=tpu"], r"device"),
+        (["env.device=meta"], r"env\.device \('meta'\) must be cpu, cuda, cuda:N or auto"),
         (["seed=-1"], r"seed"),
         (["+env.overrides.k_nope=1"], r"env\.overrides: unknown ViaPointConfig field\(s\) \['k_nope'\]"),
         (["+env.overrides.k_col=-inf"], r"env\.overrides: k_col must be a finite number"),

@@ -174,7 +174,7 @@ def validate_config(cfg: DictConfig) -> None:
             _fail("threads", cfg.threads, "an integer >= 1, auto or null")
 
     _check_int(cfg, "env.num_envs", 1)
-    resolve_device(cfg.env.device)
+    resolve_device(cfg.env.device, "env.device")
     try:
         envs.ViaPointConfig.from_overrides(**OmegaConf.to_container(cfg.env.overrides, resolve=True))
     except (ValueError, TypeError) as err:
@@ -327,16 +327,19 @@ def apply_process_settings(cfg: DictConfig, *, runs: int = 1, processes: int = 1
         keep_freed_memory()
 
 
-def resolve_device(name: str) -> torch.device:
-    """``"auto"`` -> cuda when available, else cpu; anything else as torch spells it."""
+def resolve_device(name: str, field: str = "device") -> torch.device:
+    """``"auto"`` -> cuda when available, else cpu; anything else as torch spells it, a CPU or CUDA device
+    (``ValueError`` naming ``field`` otherwise: ``meta`` would parse, and fail only at the first step)."""
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     try:
         device = torch.device(name)
     except (RuntimeError, TypeError):
-        raise ValueError(f"device ({name!r}) must be cpu, cuda, cuda:N or auto") from None
+        device = None
+    if device is None or device.type not in ("cpu", "cuda"):
+        raise ValueError(f"{field} ({name!r}) must be cpu, cuda, cuda:N or auto")
     if device.type == "cuda" and not torch.cuda.is_available():
-        raise ValueError(f"device ({name!r}) asks for cuda, but torch sees no CUDA device")
+        raise ValueError(f"{field} ({name!r}) asks for cuda, but torch sees no CUDA device")
     return device
 
 
