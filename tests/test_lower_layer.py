@@ -128,6 +128,22 @@ def test_a_custom_lower_layer_satisfies_the_protocol_and_drives_the_env(polyline
     torch.testing.assert_close(td["next", "observation"][0, :2], nominal.float(), atol=1e-5, rtol=0)
 
 
+@pytest.mark.parametrize("mp", ["polyline", "prodmp"])
+def test_any_lower_layer_renders_after_a_step(polyline, mp):
+    """env.render() draws the conditioned lower layer of the step: a custom one (no indexing, no
+    mahalanobis) and ProDMP alike, not only ProMP and VMP."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    env = envs.make_env("angle", mp=mp, phase="relu", num_envs=2, seed=0)
+    td = env.reset()
+    env.render()
+    env.step(td.set("action", torch.zeros(2, 4)))
+    ax = env.render()
+    assert ax.lines  # the particle, the demonstrations and the conditioned mean at least
+    matplotlib.pyplot.close("all")
+
+
 def test_a_custom_lower_layer_trains_tests_and_labels_its_tables(polyline, tmp_path):
     cfg = tiny_training(**{"mp.name": "polyline"})
     episodes = train(cfg, tmp_path / "run")

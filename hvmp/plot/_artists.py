@@ -42,7 +42,7 @@ from hvmp.plot._style import (
     _task_legend,
 )
 from hvmp.promp import ProMP
-from hvmp.similarity import chi2_quantile
+from hvmp.similarity import chi2_quantile, mahalanobis
 from hvmp.vmp import VMP
 
 __all__ = [
@@ -334,7 +334,7 @@ def plot_mp(
 
     Parameters
     ----------
-    mp : ProMP or VMP, unbatched (or a batch of one)
+    mp : ProMP, VMP, ProDMP or any hvmp.LowerLayer, unbatched (or a batch of one)
         Index a batch first, ``mp[i]``. For a VMP's shape term alone pass ``vmp.shape``.
     z : tensor, shape (n_z,), optional
         Phases to draw (default: 200 over [0, 1]); a sub-range draws part of the motion.
@@ -388,7 +388,7 @@ def plot_via(
     y_via : array-like, shape (n_via, 2)
     z_via : array-like, shape (n_via,), optional
         Their phases (needed for the ellipses).
-    nominal : ProMP or VMP, optional
+    nominal : ProMP, VMP, ProDMP or any hvmp.LowerLayer, optional
         The unconditioned primitive the via points are judged against.
     """
     ax = _new_axes(ax)
@@ -400,9 +400,12 @@ def plot_via(
             raise ValueError("z_via is needed to draw the confidence ellipses of nominal")
         nominal = _single(nominal)
         z, y_t = _via_arrays(nominal, z_via, y_via)
-        mean, cov = _moments(nominal, z)
-        with torch.no_grad():
-            d2 = _numpy(nominal.mahalanobis(z, y_t))
+        with (
+            torch.no_grad()
+        ):  # from the moments: any lower layer has them (the primitives' own method agrees)
+            mean_t, cov_t = nominal.mean(z), nominal.cov(z)
+            d2 = _numpy(mahalanobis(y_t, mean_t, cov_t, squared=True))
+        mean, cov = _numpy(mean_t), _numpy(cov_t)
         outside = list(d2 > chi2_quantile(confidence, 2))
         labels = [
             f"via point (d² = {d:.1f}, {'outside' if out else 'inside'})" for d, out in zip(d2, outside)

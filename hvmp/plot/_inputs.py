@@ -13,6 +13,7 @@ import torch
 
 from hvmp.data import Demonstrations
 from hvmp.promp import ProMP
+from hvmp.protocols import LowerLayer
 from hvmp.vmp import VMP
 
 
@@ -43,16 +44,39 @@ def _thin(n: int, at_most: int) -> np.ndarray:
     return np.unique(np.linspace(0, n - 1, min(n, at_most)).round().astype(int))
 
 
-def _single(mp: ProMP | VMP) -> ProMP | VMP:
-    """An unbatched primitive: a batch of one is squeezed, a larger batch is refused."""
-    if not isinstance(mp, (ProMP, VMP)):
-        raise TypeError(f"mp must be a hvmp.ProMP or hvmp.VMP, got {type(mp).__name__}")
+def _single(mp: LowerLayer) -> LowerLayer:
+    """An unbatched lower layer (ProMP, VMP, ProDMP or any with the :class:`hvmp.LowerLayer` protocol): a
+    batch of one is squeezed (by indexing, where the class can be indexed), a larger batch is refused."""
+    if not isinstance(mp, LowerLayer):
+        raise TypeError(
+            f"mp must be a lower layer (hvmp.ProMP, VMP, ProDMP or one with the hvmp.LowerLayer protocol), "
+            f"got {type(mp).__name__}"
+        )
     batch = mp.batch_shape
     if len(batch) == 0:
         return mp
     if batch.numel() != 1:
         raise ValueError(f"mp has batch shape {tuple(batch)}; plot one primitive at a time, e.g. mp[0]")
+    if not hasattr(mp, "__getitem__"):
+        return _Squeezed(mp)
     return mp[(0,) * len(batch)]
+
+
+class _Squeezed:
+    """A batch of one of a lower layer that cannot be indexed, seen as unbatched (what the drawing reads)."""
+
+    def __init__(self, mp):
+        self._mp, self._dims = mp, len(mp.batch_shape)
+        self.n_dof, self.dtype, self.device = mp.n_dof, mp.dtype, mp.device
+        self.batch_shape = torch.Size([])
+
+    def mean(self, z):
+        mean = self._mp.mean(z)
+        return mean.reshape(*mean.shape[self._dims :])
+
+    def cov(self, z):
+        cov = self._mp.cov(z)
+        return cov.reshape(*cov.shape[self._dims :])
 
 
 def _grid(mp: ProMP | VMP, n_z: int) -> torch.Tensor:
@@ -65,8 +89,13 @@ def _moments(mp: ProMP | VMP, z: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
         return _numpy(mp.mean(z)), _numpy(mp.cov(z))
 
 
-def _is_conditioned(mp: ProMP | VMP) -> bool:
-    return mp.inside is not None if isinstance(mp, VMP) else mp.downdate is not None
+def _is_conditioned(mp) -> bool:
+    """Whether to draw ``mp`` as conditioned: a VMP that ran its inside test, a ProMP (or a ProDMP's weights)
+    with a posterior factor; a lower layer of another kind is drawn as it is, nominal."""
+    if isinstance(mp, VMP):
+        return mp.inside is not None
+    weights = mp if isinstance(mp, ProMP) else getattr(mp, "shape", None)
+    return isinstance(weights, ProMP) and weights.downdate is not None
 
 
 def _via_arrays(mp: ProMP | VMP, z_via, y_via) -> tuple[torch.Tensor, torch.Tensor]:
