@@ -42,9 +42,12 @@ class ViaPointGymEnv(gymnasium.Env):
     ----------
     dataset, mp, phase, device, seed, n_basis, **overrides
         As in :func:`envs.make_env`. ``seed`` seeds the first episode; ``reset(seed=...)`` reseeds.
+    render_mode : {None, "rgb_array"}
+        gymnasium's: ``"rgb_array"`` makes :meth:`render` return the current state as drawn by
+        :meth:`envs.ViaPointEnv.render`, an ``(H, W, 3)`` uint8 array.
     """
 
-    metadata: ClassVar[dict] = {"render_modes": []}
+    metadata: ClassVar[dict] = {"render_modes": ["rgb_array"], "render_fps": 4}
 
     def __init__(
         self,
@@ -54,8 +57,13 @@ class ViaPointGymEnv(gymnasium.Env):
         device="cpu",
         seed: int | None = None,
         n_basis: int = 20,
+        render_mode: str | None = None,
         **overrides,
     ):
+        if render_mode not in (None, *self.metadata["render_modes"]):
+            raise ValueError(
+                f"render_mode must be None or one of {self.metadata['render_modes']}, got {render_mode!r}"
+            )
         if "num_envs" in overrides:
             raise ValueError(
                 "ViaPointGymEnv runs one episode at a time; use envs.make_env(num_envs=N) for batches"
@@ -63,7 +71,7 @@ class ViaPointGymEnv(gymnasium.Env):
         self.env = make_env(
             dataset, mp, phase, num_envs=1, device=device, seed=seed, n_basis=n_basis, **overrides
         )
-        self.render_mode = None
+        self.render_mode = render_mode
         self.action_space = spaces.Box(-1.0, 1.0, shape=(4,), dtype=np.float32)
         # positions can leave the arena by the step that ends the episode, and times are unbounded for slow
         # speeds, so only the phase has natural bounds
@@ -93,6 +101,19 @@ class ViaPointGymEnv(gymnasium.Env):
         info = dict(zip(terms, term_values))
         info.update(success=bool(success), collision=bool(collision), n_via=int(n_via), dt=dt)
         return self._numpy(out["observation"]), reward, bool(terminated), bool(truncated), info
+
+    def render(self):
+        """The current state as an RGB array (``render_mode="rgb_array"``), else None (gymnasium's contract)."""
+        if self.render_mode != "rgb_array":
+            return None
+        import matplotlib.pyplot as plt
+        from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+        fig = plt.Figure(figsize=(5.0, 4.0), dpi=100)
+        FigureCanvasAgg(fig)
+        self.env.render(0, ax=fig.add_subplot())
+        fig.canvas.draw()
+        return np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()
 
     @staticmethod
     def _numpy(observation: torch.Tensor) -> np.ndarray:

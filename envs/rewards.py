@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import numbers
 from collections.abc import Callable, Mapping
 from typing import TYPE_CHECKING
 
@@ -197,7 +198,7 @@ REWARD_TERMS: dict[str, RewardTerm] = {
 
 
 def _real(value, name: str, *, finite: bool) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or math.isnan(value):
+    if isinstance(value, bool) or not isinstance(value, numbers.Real) or math.isnan(value):
         raise ValueError(f"{name} must be a real number, got {value!r}")
     if finite and not math.isfinite(value):
         raise ValueError(f"{name} must be finite, got {value!r}")
@@ -302,7 +303,7 @@ def check_reward_weights(
             raise ValueError(f"{field}: {key!r} is a built-in term, weighted by {term.weight_field}")
         if term is None:
             raise ValueError(f"{field}: unknown reward term {key!r}; registered terms: {registered}")
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        if isinstance(value, bool) or not isinstance(value, numbers.Real) or not math.isfinite(value):
             raise ValueError(f"{field}: the weight of {key!r} must be a finite number, got {value!r}")
         checked[key] = float(value)
     return tuple(sorted(checked.items()))

@@ -20,6 +20,7 @@ from __future__ import annotations
 import dataclasses
 import inspect
 import math
+import numbers
 from collections.abc import Mapping, Sequence
 from types import MappingProxyType
 
@@ -74,7 +75,15 @@ PATH_KEYS = ("path_inside", "path_mahalanobis", "path_points")
 SCENE_KEYS = ("position", "t", "t0", "z", "alpha", "obstacle_start", "obstacle_velocity", "n_via")
 
 
+def _is_real(value) -> bool:
+    """A real number (Python's or NumPy's), not a bool: True would pass as 1.0 where a length belongs."""
+    return isinstance(value, numbers.Real) and not isinstance(value, bool)
+
+
 def _pair(value, name: str) -> tuple[float, float]:
+    # a string is a sequence too: "12" would become (1.0, 2.0)
+    if isinstance(value, (str, bytes)) or not all(_is_real(v) for v in _iterable(value)):
+        raise ValueError(f"{name} must be a pair of numbers, got {value!r}")
     try:
         lo, hi = (float(v) for v in value)
     except (TypeError, ValueError):
@@ -82,6 +91,30 @@ def _pair(value, name: str) -> tuple[float, float]:
     if not (math.isfinite(lo) and math.isfinite(hi)):
         raise ValueError(f"{name} must be finite, got {value!r}")
     return lo, hi
+
+
+def _is_integer(value) -> bool:
+    """An integer (Python's, NumPy's or a 0-d integer tensor), not a bool."""
+    if isinstance(value, torch.Tensor):
+        return value.dim() == 0 and not value.is_floating_point() and value.dtype != torch.bool
+    return isinstance(value, numbers.Integral) and not isinstance(value, bool)
+
+
+def _seeds(seed) -> list[int | None]:
+    """``seed`` (None, an integer or a sequence of integers) as a list; ValueError naming it otherwise (a
+    string would be a sequence of its characters, a float silently truncated)."""
+    if seed is None or _is_integer(seed):
+        return [None if seed is None else int(seed)]
+    if isinstance(seed, (str, bytes)) or not all(_is_integer(value) for value in _iterable(seed)):
+        raise ValueError(f"seed must be an integer or a sequence of integers, got {seed!r}")
+    return [int(value) for value in seed]
+
+
+def _iterable(value):
+    try:
+        return list(value)
+    except TypeError:
+        return [None]  # not a sequence: refused by the caller
 
 
 @dataclasses.dataclass(frozen=True)
@@ -150,23 +183,24 @@ class ViaPointConfig:
     sim_length_scale: float = 0.5
 
     # -- input checks --------------------------------------------------------------------------------
-    #: reject NaN/inf actions (one host-device sync per step on a GPU); shape checks always run
+    #: reject NaN/inf actions, and non-finite values of registered reward terms (one host-device sync per step
+    #: on a GPU each; the terms' only where some are registered); shape checks always run
     check_actions: bool = True
 
     def __post_init__(self):
         def positive(name):
             value = getattr(self, name)
-            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+            if not (_is_real(value) and math.isfinite(value) and value > 0):
                 raise ValueError(f"{name} must be positive and finite, got {value!r}")
 
         def non_negative(name):
             value = getattr(self, name)
-            if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
+            if not (_is_real(value) and math.isfinite(value) and value >= 0):
                 raise ValueError(f"{name} must be non-negative and finite, got {value!r}")
 
         def finite(name):
             value = getattr(self, name)
-            if not (isinstance(value, (int, float)) and math.isfinite(value)):
+            if not (_is_real(value) and math.isfinite(value)):
                 raise ValueError(f"{name} must be a finite number, got {value!r}")
 
         if self.dp_units not in ("canonical", "covariance"):
@@ -207,9 +241,9 @@ class ViaPointConfig:
             isinstance(self.n_samples, int) and not isinstance(self.n_samples, bool) and self.n_samples >= 1
         ):
             raise ValueError(f"n_samples must be a positive integer, got {self.n_samples!r}")
-        if not (isinstance(self.goal_phase, (int, float)) and 0.0 < self.goal_phase <= 1.0):
+        if not (_is_real(self.goal_phase) and 0.0 < self.goal_phase <= 1.0):
             raise ValueError(f"goal_phase must lie in (0, 1], got {self.goal_phase!r}")
-        if not (isinstance(self.confidence, (int, float)) and 0.0 < self.confidence < 1.0):
+        if not (_is_real(self.confidence) and 0.0 < self.confidence < 1.0):
             raise ValueError(f"confidence must lie in (0, 1), got {self.confidence!r}")
         if not isinstance(self.check_actions, bool):
             raise ValueError(f"check_actions must be a bool, got {self.check_actions!r}")
@@ -310,7 +344,7 @@ class ViaPointEnv(EnvBase):
         batch_size = torch.Size(batch_size)
         if len(batch_size) != 1 or batch_size[0] < 1:
             raise ValueError(f"batch_size must be [N] with N >= 1, got {list(batch_size)}")
-        seeds = [seed] if seed is None or isinstance(seed, int) else [int(value) for value in seed]
+        seeds = _seeds(seed)
         if not seeds or batch_size[0] % len(seeds):
             raise ValueError(f"seed: {len(seeds)} seeds cannot split {batch_size[0]} rows into equal blocks")
         device = mp.device if device is None else torch.device(device)
@@ -479,6 +513,10 @@ class ViaPointEnv(EnvBase):
         s, cfg, n = self._s, self.config, self.batch_size[0]
         dtype, dev, rngs = self.mp.dtype, self.device, self._rngs
         rows = n // len(rngs)
+        # nothing to start: no draw either, so that one generator advances as each block's does below (a host
+        # read, only on partial resets, which TorchRL makes only once it has read that some episode ended)
+        if mask is not None and len(rngs) == 1 and not bool(mask.any()):
+            return
         # A block's generator advances only when one of its rows starts an episode, as the generator of an
         # environment of its own would (one host read per reset, and only with several blocks).
         drawing = (
@@ -580,6 +618,18 @@ class ViaPointEnv(EnvBase):
     def _advance(self, action: torch.Tensor) -> None:
         """One macro step for every episode, from an already validated ``action [N, 4]`` in the MP's dtype."""
         self._s = self._dynamics(self, self._s, action, path_metrics=True)
+        self._check_terms(self._s, len(action))
+
+    def _check_terms(self, out: dict, m: int) -> None:
+        """ValueError naming the registered reward terms that returned NaN or inf (they would enter the reward
+        unnoticed); the built-in terms are finite by construction."""
+        if not (self._extra_terms and self.config.check_actions):
+            return
+        names = [name for name, _, _ in self._extra_terms]
+        finite = torch.stack([torch.isfinite(out[name]).all() for name in names]).tolist()  # one host read
+        bad = [name for name, ok in zip(names, finite) if not ok]
+        if bad:
+            raise ValueError(f"reward term(s) {bad} returned NaN or inf for some of the {m} rows")
 
     def compile(self, **options) -> ViaPointEnv:
         """Compile the dynamics of this environment's own steps with ``torch.compile(**options)``, in place.
@@ -886,6 +936,13 @@ class ViaPointEnv(EnvBase):
         ):
             shape = tuple(actions.shape) if isinstance(actions, torch.Tensor) else type(actions).__name__
             raise ValueError(f"actions must be a tensor of shape [{m}, H, 4], got {shape}")
+        # what a step checks of its action (docs/environment.md): the planner's sequences alike
+        if not actions.is_floating_point():
+            raise ValueError(f"actions must be a floating-point tensor, got dtype {actions.dtype}")
+        if self.config.check_actions and not bool(torch.isfinite(actions).all()):
+            raise ValueError(
+                "actions contain NaN or inf (values outside [-1, 1] are clipped, non-finite ones are rejected)"
+            )
         actions = actions.to(device=self.device, dtype=self.mp.dtype)
         dtype, dev = self.mp.dtype, self.device
         keys = self.term_keys
@@ -896,6 +953,7 @@ class ViaPointEnv(EnvBase):
         current = scene
         for h in range(actions.shape[1]):
             out = self._transition(current, actions[rows, h], path_metrics=False)
+            self._check_terms(out, rows.numel())
             sums.index_add_(0, rows, torch.stack([out["reward"], *(out[key] for key in keys)], -1))
             steps[rows] += 1
             done = out["terminated"] | out["truncated"]
@@ -1075,10 +1133,16 @@ def make_env(
         Fields of :class:`ViaPointConfig`; an unknown field raises ``ValueError``.
     """
     config = ViaPointConfig.from_overrides(**overrides)
+    # what the environment checks too, checked before a lower layer is fitted and named as passed here
+    if not _is_integer(num_envs) or int(num_envs) < 1:
+        raise ValueError(f"num_envs must be an integer >= 1, got {num_envs!r}")
+    _seeds(seed)
     if isinstance(dataset, Demonstrations):
         demos = dataset
     else:
         demos = hvmp.data.load_dataset(dataset).standardize()
+    if demos.n_dof != 2:
+        raise ValueError(f"the via-point task is planar: dataset must have 2 dof, got {demos.n_dof}")
     if isinstance(mp, str):
         if mp.lower() not in LOWER_LAYERS:
             raise ValueError(f"unknown mp {mp!r}; choose one of {sorted(LOWER_LAYERS)}")
@@ -1086,4 +1150,4 @@ def make_env(
         takes_confidence = "confidence" in inspect.signature(cls.from_demos).parameters
         kwargs = {"confidence": config.confidence} if takes_confidence else {}
         mp = cls.from_demos(demos, n_basis=n_basis, **kwargs)
-    return ViaPointEnv(mp, phase, demos, config=config, batch_size=num_envs, device=device, seed=seed)
+    return ViaPointEnv(mp, phase, demos, config=config, batch_size=int(num_envs), device=device, seed=seed)

@@ -16,6 +16,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import io
+import numbers
 from collections.abc import Callable, Sequence
 
 import numpy as np
@@ -57,6 +58,8 @@ class Demonstrations:
         if not isinstance(pos, torch.Tensor):
             pos = torch.as_tensor(np.asarray(pos), dtype=torch.get_default_dtype())
             object.__setattr__(self, "positions", pos)
+        if not pos.is_floating_point():  # integer positions would give integer phases and statistics
+            raise TypeError(f"positions must be floating-point, got dtype {pos.dtype}")
         if pos.dim() != 3:
             raise ValueError(f"positions must have shape [n_demos, n_steps, n_dof], got {tuple(pos.shape)}")
         if pos.shape[1] < 2:
@@ -68,6 +71,11 @@ class Demonstrations:
             object.__setattr__(self, "offset", torch.zeros(n_dof, dtype=pos.dtype, device=pos.device))
         if self.scale is None:
             object.__setattr__(self, "scale", torch.ones(n_dof, dtype=pos.dtype, device=pos.device))
+        for field in ("offset", "scale"):
+            value = getattr(self, field)
+            if not isinstance(value, torch.Tensor) or value.shape != (n_dof,):
+                shape = tuple(value.shape) if isinstance(value, torch.Tensor) else type(value).__name__
+                raise ValueError(f"{field} must be a tensor of shape ({n_dof},) (one per DoF), got {shape}")
 
     # -- shape -----------------------------------------------------------------------------------------
     @property
@@ -105,7 +113,9 @@ class Demonstrations:
         dofs = {a.shape[-1] if a.ndim == 2 else None for a in arrays}
         if len(dofs) != 1 or None in dofs:
             raise ValueError(f"every demo must have shape (n_steps_i, n_dof) with one n_dof, got {dofs}")
-        n_steps = n_steps or max(len(a) for a in arrays)
+        if n_steps is None:
+            n_steps = max(len(a) for a in arrays)
+        _check_n_steps(n_steps)
         grid = np.linspace(0.0, 1.0, n_steps)
         out = np.stack(
             [
@@ -119,8 +129,7 @@ class Demonstrations:
 
     def resample(self, n_steps: int) -> Demonstrations:
         """The same demonstrations on a grid of ``n_steps`` phases (linear interpolation)."""
-        if not isinstance(n_steps, int) or n_steps < 2:
-            raise ValueError(f"n_steps must be an integer >= 2, got {n_steps!r}")
+        n_steps = _check_n_steps(n_steps)
         pos = self.positions
         x = pos.transpose(1, 2)  # [N, D, T]
         out = torch.nn.functional.interpolate(x, size=n_steps, mode="linear", align_corners=True)
@@ -181,6 +190,13 @@ def lasa_names() -> list[str]:
     return sorted(_lasa_module().dataset.NAMES_)
 
 
+def _check_n_steps(n_steps) -> int:
+    """``n_steps`` as an int (NumPy's integers too), or ValueError: a grid needs two phases at least."""
+    if isinstance(n_steps, bool) or not isinstance(n_steps, numbers.Integral) or n_steps < 2:
+        raise ValueError(f"n_steps must be an integer >= 2, got {n_steps!r}")
+    return int(n_steps)
+
+
 def load_lasa(name: str, n_steps: int | None = None) -> Demonstrations:
     """The 7 demonstrations of one LASA handwriting shape, positions in millimetres, ``[7, 1000, 2]``.
 
@@ -199,7 +215,7 @@ def load_lasa(name: str, n_steps: int | None = None) -> Demonstrations:
     data = getattr(_lasa_module().DataSet, match)
     pos = np.stack([np.asarray(d.pos, dtype=np.float64).T for d in data.demos])
     demos = Demonstrations(torch.as_tensor(pos, dtype=torch.get_default_dtype()), name=f"LASA/{match}")
-    return demos.resample(n_steps) if n_steps else demos
+    return demos if n_steps is None else demos.resample(n_steps)
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -268,6 +284,8 @@ def make_lshape(n_demos: int = 20, seed: int = 0, n_steps: int = 200, spread: fl
 #: the thesis's four datasets under their config names, and every dataset registered with
 #: :func:`register_dataset`: config name -> label
 DATASETS = {"lshape": "l-shape", "angle": "Angle", "sine": "Sine", "bendedline": "BendedLine"}
+#: the labels above that are hvmp's own (unregister_dataset leaves them)
+_BUILTIN_LABELS = dict(DATASETS)
 #: loaders of the registered datasets: config name -> callable(**kwargs) -> Demonstrations
 _LOADERS: dict[str, Callable[..., Demonstrations]] = {}
 
@@ -287,9 +305,13 @@ def register_dataset(name: str, loader: Callable[..., Demonstrations], *, label:
 
 
 def unregister_dataset(name: str) -> None:
-    """Undo :func:`register_dataset` (tests, notebooks)."""
-    _LOADERS.pop(name, None)
-    DATASETS.pop(name, None)
+    """Undo :func:`register_dataset` (tests, notebooks); a built-in name gets its own label back."""
+    if _LOADERS.pop(name, None) is None:
+        return
+    if name in _BUILTIN_LABELS:
+        DATASETS[name] = _BUILTIN_LABELS[name]
+    else:
+        DATASETS.pop(name, None)
 
 
 def load_dataset(name: str, **kwargs) -> Demonstrations:
@@ -314,4 +336,7 @@ def load_dataset(name: str, **kwargs) -> Demonstrations:
         return make_lshape(**kwargs)
     if key in lasa:
         return load_lasa(lasa[key], **kwargs)
-    raise ValueError(f"unknown dataset {name!r}; choose 'lshape' or a LASA shape: {', '.join(lasa_names())}")
+    registered = f"a registered one ({', '.join(sorted(_LOADERS))}, matched exactly), " if _LOADERS else ""
+    raise ValueError(
+        f"unknown dataset {name!r}; choose {registered}'lshape' or a LASA shape: {', '.join(lasa_names())}"
+    )

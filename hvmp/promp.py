@@ -83,7 +83,8 @@ def _check_demos(demos) -> torch.Tensor:
     if n_demos < 2:
         raise ValueError(
             "demos holds a single demonstration; the weight covariance needs at least two "
-            "(add demonstrations, or build ProMP(basis, mean_w, cov_w) with a covariance of your choice)"
+            "(add demonstrations, or build the primitive from a ProMP(basis, mean_w, cov_w) with a covariance "
+            "of your choice: VMP(shape, knot_z, knot_y), ProDMP(shape, y0, dy0))"
         )
     if not bool(torch.isfinite(demos).all()):
         raise ValueError("demos contains NaN or inf")

@@ -26,7 +26,9 @@ class LowerLayer(Protocol):
 
     @classmethod
     def from_demos(cls, demos, n_basis: int = 20) -> LowerLayer:
-        """Learn the nominal lower layer from demonstrations ``[n_demos, n_steps, n_dof]``."""
+        """Learn the nominal lower layer from demonstrations: the environment passes an
+        :class:`hvmp.data.Demonstrations` (its ``positions`` are the tensor ``[n_demos, n_steps, n_dof]``;
+        hvmp's own layers also take that tensor directly)."""
 
     def mean(self, z) -> torch.Tensor:
         """Mean positions at phases ``z``: ``[*B, n_z, n_dof]``."""

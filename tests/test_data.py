@@ -154,3 +154,43 @@ def test_numpy_positions_are_accepted():
     demos = Demonstrations(np.zeros((2, 5, 3)))
     assert isinstance(demos.positions, torch.Tensor) and demos.n_dof == 3
     assert torch.equal(demos.scale, torch.ones(3)) and torch.equal(demos.offset, torch.zeros(3))
+
+
+# -- inputs a user passes by hand (a review's findings) ----------------------------------------------------
+def test_integer_positions_and_misshapen_offsets_are_refused_at_construction():
+    with pytest.raises(TypeError, match=r"positions must be floating-point, got dtype torch\.int64"):
+        Demonstrations(torch.zeros(2, 3, 2, dtype=torch.long))
+    with pytest.raises(
+        ValueError, match=r"offset must be a tensor of shape \(2,\) \(one per DoF\), got \(3,\)"
+    ):
+        Demonstrations(torch.zeros(2, 3, 2), offset=torch.zeros(3))
+
+
+@pytest.mark.parametrize("n_steps", [0, 1, 2.5, True])
+def test_a_grid_of_fewer_than_two_steps_is_refused_everywhere(n_steps):
+    for call in (
+        lambda: load_lasa("Angle", n_steps=n_steps),
+        lambda: Demonstrations.from_ragged([np.zeros((5, 2)), np.ones((7, 2))], n_steps=n_steps),
+        lambda: make_lshape(n_demos=2, n_steps=20).resample(n_steps),
+    ):
+        with pytest.raises(ValueError, match="n_steps must be an integer >= 2"):
+            call()
+
+
+def test_numpy_integers_are_integers():
+    assert make_lshape(n_demos=2, n_steps=20).resample(np.int64(7)).n_steps == 7
+
+
+def test_unknown_names_list_the_registered_datasets_and_unregistering_keeps_builtin_labels():
+    from hvmp.data import register_dataset, unregister_dataset
+
+    register_dataset("mine", lambda **kw: make_lshape(n_demos=2, n_steps=10))
+    try:
+        with pytest.raises(ValueError, match=r"choose a registered one \(mine, matched exactly\), 'lshape'"):
+            load_dataset("Mine")
+    finally:
+        unregister_dataset("mine")
+    register_dataset("angle", lambda **kw: make_lshape(n_demos=2, n_steps=10), label="my angle")
+    unregister_dataset("angle")
+    assert DATASETS["angle"] == "Angle"
+    assert "mine" not in DATASETS

@@ -519,3 +519,102 @@ def test_reward_terms_are_reward_keys_so_torchrl_transforms_sum_them():
                 torch.testing.assert_close(
                     rollout["next", f"sum_{key}"][env_i, : first + 1], running[env_i, : first + 1]
                 )
+
+
+# -- inputs a user passes by hand (a review's findings) ----------------------------------------------------
+@pytest.mark.parametrize(
+    ("overrides", "message"),
+    [
+        ({"obstacle_radii": "12"}, r"obstacle_radii must be a pair of numbers, got '12'"),  # not (1.0, 2.0)
+        ({"alpha_range": "12"}, r"alpha_range must be a pair of numbers"),
+        ({"k_sim": True}, r"k_sim must be a finite number, got True"),
+        ({"dt_max": True}, r"dt_max must be positive and finite, got True"),
+    ],
+)
+def test_config_refuses_strings_for_pairs_and_bools_for_numbers(overrides, message):
+    with pytest.raises(ValueError, match=message):
+        ViaPointConfig.from_overrides(**overrides)
+
+
+def test_config_takes_numpy_numbers():
+    import numpy as np
+
+    assert ViaPointConfig.from_overrides(dt_min=np.float32(0.1)).dt_min == pytest.approx(0.1)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"seed": "12"}, r"seed must be an integer or a sequence of integers, got '12'"),
+        ({"seed": [1.7, 2.2]}, r"seed must be an integer or a sequence of integers"),
+        ({"num_envs": 0}, r"num_envs must be an integer >= 1, got 0"),
+        ({"num_envs": 2.0}, r"num_envs must be an integer >= 1, got 2.0"),
+    ],
+)
+def test_make_env_names_a_bad_seed_or_batch_before_fitting_anything(kwargs, message, monkeypatch):
+    # before any work: the lower layer is never fitted
+    monkeypatch.setattr(hvmp.VMP, "from_demos", lambda *a, **k: pytest.fail("fitted before checking"))
+    with pytest.raises(ValueError, match=message):
+        make_env("lshape", **{"num_envs": 2, **kwargs})
+
+
+def test_make_env_takes_numpy_and_tensor_integers():
+    import numpy as np
+
+    a = make_env("lshape", num_envs=np.int64(2), seed=np.int64(3), n_basis=10)
+    b = make_env("lshape", num_envs=2, seed=torch.tensor(3), n_basis=10)
+    torch.testing.assert_close(a.reset()["observation"], b.reset()["observation"], rtol=0, atol=0)
+
+
+def test_make_env_refuses_demonstrations_of_other_than_two_dof_before_fitting(monkeypatch):
+    monkeypatch.setattr(hvmp.VMP, "from_demos", lambda *a, **k: pytest.fail("fitted before checking"))
+    demos = hvmp.data.Demonstrations(torch.randn(3, 50, 3))
+    with pytest.raises(ValueError, match=r"planar: dataset must have 2 dof, got 3"):
+        make_env(demos)
+
+
+@pytest.mark.parametrize(
+    ("actions", "message"),
+    [
+        (torch.full((2, 3, 4), float("nan")), r"actions contain NaN or inf"),
+        (
+            torch.zeros(2, 3, 4, dtype=torch.long),
+            r"actions must be a floating-point tensor, got dtype torch.int64",
+        ),
+    ],
+)
+def test_simulate_checks_its_actions_as_a_step_does(lshape, nominal, actions, message):
+    env = build(lshape, nominal, n=2)
+    env.reset()
+    with pytest.raises(ValueError, match=message):
+        env.simulate(env.get_state(), actions)
+
+
+def test_a_reset_that_starts_nothing_draws_nothing_in_one_block_or_several(lshape, nominal):
+    """A single-seed environment and a block of a multi-seed one advance their generators alike: only when
+    one of their rows starts an episode (an all-False _reset advanced the single one before)."""
+    alone = build(lshape, nominal, n=2, seed=7)
+    pair = build(lshape, nominal, n=4, seed=[5, 7])
+    alone.reset(), pair.reset()
+    before = alone.rng_state()
+    alone.reset(TensorDict({"_reset": torch.zeros(2, 1, dtype=torch.bool)}, batch_size=[2]))
+    pair.reset(TensorDict({"_reset": torch.zeros(4, 1, dtype=torch.bool)}, batch_size=[4]))
+    assert torch.equal(alone.rng_state(), before)
+    a = alone.reset()["observation"]
+    b = pair.reset()["observation"][2:]
+    torch.testing.assert_close(a, b, rtol=0, atol=0)
+
+
+def test_the_gymnasium_view_renders_rgb_arrays():
+    import gymnasium
+
+    import envs
+
+    view = gymnasium.make("hvmp/ViaPoint-v0", dataset="lshape", render_mode="rgb_array", n_basis=10)
+    view.reset(seed=0)
+    view.step(view.action_space.sample())
+    frame = view.render()
+    assert frame.dtype.name == "uint8"
+    assert frame.ndim == 3 and frame.shape[2] == 3 and frame.shape[0] > 100
+    with pytest.raises(ValueError, match=r"render_mode must be None or one of \['rgb_array'\], got 'human'"):
+        envs.ViaPointGymEnv(dataset="lshape", render_mode="human", n_basis=10)

@@ -194,7 +194,7 @@ def test_plot_mp_accepts_a_batch_of_one_and_refuses_larger(promp, via):
     assert len(ax.lines) == 1
     with pytest.raises(ValueError, match="role must be one of"):
         hp.plot_mp(promp, role="future")
-    with pytest.raises(TypeError, match=r"must be a hvmp\.ProMP or hvmp\.VMP"):
+    with pytest.raises(TypeError, match=r"mp must be a lower layer \(hvmp\.ProMP, VMP, ProDMP or one with"):
         hp.plot_mp(np.zeros((10, 2)))
 
 

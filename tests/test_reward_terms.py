@@ -357,3 +357,19 @@ def test_the_command_line_imports_plugins_that_register_terms(tmp_path):
     bad = cli(*overrides(), "imports=[no_such_module_here]", f"hydra.run.dir={tmp_path / 'bad'}", env=env)
     assert bad.returncode != 0 and "imports: cannot import 'no_such_module_here'" in bad.stderr
     assert not (tmp_path / "bad" / "checkpoint.pt").exists()
+
+
+def test_a_non_finite_term_is_refused_naming_it_in_steps_and_simulations(register):
+    """A registered term returning NaN would enter the reward unnoticed: a step and a simulation both refuse
+    it, naming the term; check_actions=false (the documented switch for input checks) lets it through."""
+    register("r_nan", lambda step: torch.where(step.t >= 0, float("nan"), step.t))
+    env = make(4)
+    td = env.reset()
+    state = env.get_state()
+    with pytest.raises(ValueError, match=r"reward term\(s\) \['r_nan'\] returned NaN or inf"):
+        env.step(td.set("action", torch.zeros(4, 4)))
+    with pytest.raises(ValueError, match=r"\['r_nan'\] returned NaN or inf"):
+        env.simulate(state, torch.zeros(4, 3, 4))
+    unchecked = make(4, check_actions=False)
+    out = unchecked.simulate(unchecked.get_state(), torch.zeros(4, 3, 4))
+    assert not bool(torch.isfinite(out["return"]).all())
