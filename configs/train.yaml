@@ -98,7 +98,7 @@ eval:
   episodes: 100         # episodes per evaluation, in parallel, from the same seeded start states every time
   seed: 12_345          # seed of the evaluation scenes, independent of the training seed
   max_episode_steps: 50 # macro steps after which an unfinished episode is cut off (and counts as a failure)
-  test_episodes: 300    # scenes of the final test, one episode each (thesis 4.1: 1000 macro steps, ~300 episodes)
+  test_episodes: 300    # scenes of the final test, one episode each (thesis 4.1: 1000 macro steps, ~450-625 episodes)
   test_seed: 2_024      # seed of the test scenes: not the evaluation seed, whose curves chose the budgets
   test_at_end: true     # run the final test when training ends and write test.csv / test.md
 

@@ -70,7 +70,8 @@ class Phase(abc.ABC):
 
     #: short name used by configs and :func:`make_phase`
     name: str = ""
-    #: the speed that finishes the nominal motion (phase 0.99) at t = 1 (thesis section 3.2)
+    #: the speed that finishes the nominal motion at t = 1 (thesis section 3.2): phase 1 for the linear and ReLU
+    #: phases, 0.99 for the sigmoid and exponential ones, which reach 1 only asymptotically
     alpha_standard: float = 1.0
     #: False for :class:`LinearPhase`, whose speed is fixed; environments skip the speed reward then
     uses_alpha: bool = True

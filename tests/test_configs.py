@@ -148,6 +148,15 @@ def test_run_directories_are_named_after_the_cell_and_resume_reuses_its_own():
         (["planner_data.ratio=1.5"], r"planner_data\.ratio"),
         (["planner_data.bc_weight=-1"], r"planner_data\.bc_weight"),
         (
+            ["planner_data.bc_weight=1"],
+            r"planner_data\.bc_weight \(1\) must be 0 unless planner_data\.scenes > 0",
+        ),
+        (
+            ["planner_data.scenes=4", "planner_data.ratio=0.001"],
+            r"planner_data\.ratio \(0\.001\) must be 0 or large enough for one planner row",
+        ),
+        (["+planner_data.bogus=1"], r"unknown planner_data field\(s\) \['bogus'\]"),
+        (
             ["planner_data.pretrain_steps=5"],
             r"planner_data\.pretrain_steps \(5\) must be 0 unless planner_data\.scenes",
         ),

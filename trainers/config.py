@@ -265,10 +265,28 @@ def validate_config(cfg: DictConfig) -> None:
     _check_int(cfg, "eval.seed", 0)
     _check_int(cfg, "eval.max_episode_steps", 1)
     if "planner_data" in cfg:
+        known = {"scenes", "ratio", "bc_weight", "pretrain_steps", "pretrain_bc_weight", "seed_offset"}
+        unknown = sorted(set(cfg.planner_data) - known)
+        if unknown:
+            raise ValueError(f"unknown planner_data field(s) {unknown}; known: {sorted(known)}")
         _check_int(cfg, "planner_data.scenes", 0)
         _check_int(cfg, "planner_data.seed_offset", 0)
         _check_number(cfg, "planner_data.ratio", 0, 1)
         _check_number(cfg, "planner_data.bc_weight", 0)
+        # without planner rows in the batches both would be silent no-ops in an ablation
+        if cfg.planner_data.bc_weight > 0 and cfg.planner_data.scenes == 0:
+            _fail(
+                "planner_data.bc_weight",
+                cfg.planner_data.bc_weight,
+                "0 unless planner_data.scenes > 0 (there are no planner rows to clone)",
+            )
+        rows = round(cfg.planner_data.ratio * cfg.optim.batch_size)
+        if cfg.planner_data.scenes > 0 and cfg.planner_data.ratio > 0 and rows == 0:
+            _fail(
+                "planner_data.ratio",
+                cfg.planner_data.ratio,
+                f"0 or large enough for one planner row of optim.batch_size ({cfg.optim.batch_size})",
+            )
         if "pretrain_steps" in cfg.planner_data:
             _check_int(cfg, "planner_data.pretrain_steps", 0)
             if cfg.planner_data.pretrain_steps > 0 and cfg.planner_data.scenes == 0:
