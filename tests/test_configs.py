@@ -145,6 +145,15 @@ def test_run_directories_are_named_after_the_cell_and_resume_reuses_its_own():
         (["planner.candidates=0"], r"planner\.candidates \(0\) must be an integer >= 1"),
         (["planner.elites=200"], r"planner\.elites \(200\) must be <= planner\.candidates \(128\)"),
         (["+planner.horizn=3"], r"unknown planner field\(s\) \['horizn'\]"),
+        (["planner.init_std=true"], r"planner\.init_std \(True\) must be a positive number"),
+        (
+            ["planner.min_std=2", "planner.init_std=0.1"],
+            r"planner\.min_std \(2\) must be <= planner\.init_std",
+        ),
+        (
+            ["planner.dt_starts=[true]"],
+            r"planner\.dt_starts \(\[True\]\) must be a non-empty list of numbers",
+        ),
         (["planner_data.ratio=1.5"], r"planner_data\.ratio"),
         (["planner_data.bc_weight=-1"], r"planner_data\.bc_weight"),
         (

@@ -106,14 +106,23 @@ class PlannerConfig:
             )
         for name in ("init_std", "min_std"):
             value = getattr(self, name)
-            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+            if isinstance(value, bool) or not (
+                isinstance(value, (int, float)) and math.isfinite(value) and value > 0
+            ):
                 raise ValueError(f"planner.{name} ({value!r}) must be a positive number")
-        if not (isinstance(self.momentum, (int, float)) and 0 <= self.momentum < 1):
+        if self.min_std > self.init_std:  # the sampling spread would start below its own floor
+            raise ValueError(
+                f"planner.min_std ({self.min_std}) must be <= planner.init_std ({self.init_std})"
+            )
+        if isinstance(self.momentum, bool) or not (
+            isinstance(self.momentum, (int, float)) and 0 <= self.momentum < 1
+        ):
             raise ValueError(f"planner.momentum ({self.momentum!r}) must lie in [0, 1)")
         if not isinstance(self.receding, bool):
             raise ValueError(f"planner.receding ({self.receding!r}) must be true or false")
         try:
-            starts = tuple(float(v) for v in self.dt_starts)
+            bools = any(isinstance(v, bool) for v in self.dt_starts)
+            starts = () if bools else tuple(float(v) for v in self.dt_starts)
         except (TypeError, ValueError):
             starts = ()
         if not starts or not all(-1.0 <= v <= 1.0 for v in starts):
