@@ -25,11 +25,11 @@ export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1 MPLBACKEND=Agg OMP_WAIT_POLI
 } 2>&1 | tee "$OUT/device.txt"
 
 # 1. the GPU tests (nbmake, the CI's notebook plugin, is not in the image: plain pytest options)
-timeout 200 python3 -m pytest -q -o addopts="-ra" -p no:cacheprovider -m gpu tests/test_gpu.py tests/test_env.py \
+timeout 180 python3 -m pytest -q -o addopts="-ra" -p no:cacheprovider -m gpu tests/test_gpu.py tests/test_env.py \
     2>&1 | tee "$OUT/test_gpu.txt"
 
 # 2. one run at Table A.1's settings on the GPU, the loop part by part (compiled step, bfloat16 products)
-timeout 150 python3 benchmarks/profile_loop.py device=$DEVICE env.device=$DEVICE network.matmul_dtype=bfloat16 \
+timeout 120 python3 benchmarks/profile_loop.py device=$DEVICE env.device=$DEVICE network.matmul_dtype=bfloat16 \
     compile.enabled=true --blocks 3 2>&1 | tail -6 | tee "$OUT/profile_loop.txt"
 
 # 3. a thesis table's 12 runs (LASA Angle, 4 MP x phase cells x 3 seeds, Table A.1's settings) in one process

@@ -105,9 +105,10 @@ def _seeds(seed) -> list[int | None]:
     string would be a sequence of its characters, a float silently truncated)."""
     if seed is None or _is_integer(seed):
         return [None if seed is None else int(seed)]
-    if isinstance(seed, (str, bytes)) or not all(_is_integer(value) for value in _iterable(seed)):
+    values = [] if isinstance(seed, (str, bytes)) else _iterable(seed)  # listed once: an iterator is consumed
+    if not values or not all(_is_integer(value) for value in values):
         raise ValueError(f"seed must be an integer or a sequence of integers, got {seed!r}")
-    return [int(value) for value in seed]
+    return [int(value) for value in values]
 
 
 def _iterable(value):
@@ -617,8 +618,9 @@ class ViaPointEnv(EnvBase):
 
     def _advance(self, action: torch.Tensor) -> None:
         """One macro step for every episode, from an already validated ``action [N, 4]`` in the MP's dtype."""
-        self._s = self._dynamics(self, self._s, action, path_metrics=True)
-        self._check_terms(self._s, len(action))
+        out = self._dynamics(self, self._s, action, path_metrics=True)
+        self._check_terms(out, len(action))  # before the state moves on: a refused step changes nothing
+        self._s = out
 
     def _check_terms(self, out: dict, m: int) -> None:
         """ValueError naming the registered reward terms that returned NaN or inf (they would enter the reward
@@ -1136,7 +1138,8 @@ def make_env(
     # what the environment checks too, checked before a lower layer is fitted and named as passed here
     if not _is_integer(num_envs) or int(num_envs) < 1:
         raise ValueError(f"num_envs must be an integer >= 1, got {num_envs!r}")
-    _seeds(seed)
+    seeds = _seeds(seed)
+    seed = seeds[0] if len(seeds) == 1 else seeds  # checked and listed: the environment reads it again
     if isinstance(dataset, Demonstrations):
         demos = dataset
     else:

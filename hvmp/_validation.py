@@ -23,6 +23,8 @@ def batch_index(index, n_batch: int, owner: str) -> tuple:
     so that indexing a tensor ``[*B, ...]`` with it never reaches the trailing (DoF, basis) dimensions; an
     ``Ellipsis`` in it spans batch dimensions only. IndexError naming ``owner`` for too many indices."""
     index = index if isinstance(index, tuple) else (index,)
+    # NumPy arrays as tensors: a mask keeps its dimensions, and no == comparison meets an array below
+    index = tuple(torch.as_tensor(i) if type(i).__module__ == "numpy" else i for i in index)
 
     def consumed(i) -> int:
         if i is None or i is Ellipsis or isinstance(i, bool):
@@ -34,10 +36,11 @@ def batch_index(index, n_batch: int, owner: str) -> tuple:
     used = sum(consumed(i) for i in index)
     if used > n_batch:
         raise IndexError(f"too many indices for this {owner}: {used} for {n_batch} batch dimension(s)")
-    if index.count(Ellipsis) > 1:
+    ellipses = [at for at, i in enumerate(index) if i is Ellipsis]  # identity: == would compare tensors
+    if len(ellipses) > 1:
         raise IndexError("an index can only have a single ellipsis ('...')")
-    if Ellipsis in index:
-        at = index.index(Ellipsis)
+    if ellipses:
+        at = ellipses[0]
         index = (*index[:at], *(slice(None),) * (n_batch - used), *index[at + 1 :])
     return (*index, Ellipsis)
 

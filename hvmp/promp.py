@@ -291,8 +291,10 @@ class ProMP:
         # rebuilt when a source changed in place (an optimizer step on nn.Parameters) and, under autograd, on
         # every call, so that gradients reach the primitive's own tensors through a fresh cast; under
         # torch.compile on every call too (tensor versions cannot be guarded on, and the casts fuse)
-        fresh = torch.compiler.is_compiling() or (
-            torch.is_grad_enabled() and any(t.requires_grad for t in sources)
+        fresh = (
+            torch.compiler.is_compiling()
+            or (torch.is_grad_enabled() and any(t.requires_grad for t in sources))
+            or any(t.is_inference() for t in sources)  # made under inference_mode: no version counter
         )
         # the sources themselves in the key, not only their versions: a replaced tensor starts at version 0
         # too (writes through .data or NumPy views bump no version; rebuild the primitive after those)
@@ -711,7 +713,8 @@ class ProMP:
         """``build(source)``, kept in ``cache`` (a (source, version, value) tuple or None) while ``source`` is
         the same tensor at the same version; returns (value, cache). Under autograd or torch.compile it is
         rebuilt every call (a cached graph could be backpropagated only once)."""
-        if V.needs_grad(source) or torch.compiler.is_compiling():
+        # inference tensors have no version counter to key on
+        if V.needs_grad(source) or torch.compiler.is_compiling() or source.is_inference():
             return build(source), cache
         if cache is None or cache[0] is not source or cache[1] != source._version:
             cache = (source, source._version, build(source).contiguous())

@@ -232,7 +232,7 @@ class VMP:
         cached graph could be backpropagated only once); not cached under ``torch.compile``, which fuses the
         slicing anyway and cannot trace version counters."""
         knot_z, knot_y = self.knot_z, self.knot_y
-        if needs_grad(knot_z, knot_y) or torch.compiler.is_compiling():
+        if needs_grad(knot_z, knot_y) or torch.compiler.is_compiling() or knot_y.is_inference():
             return _segments(knot_z, knot_y)
         cache = self._segments_cache
         if not (
@@ -349,7 +349,8 @@ class VMP:
             )
             if cov_via is not None:
                 index = newest[..., None, None].expand(*newest.shape, *cov_via.shape[-2:])
-                cov_via = torch.gather(cov_via.expand(*batch, *cov_via.shape[-3:]), -3, index)
+                # a via axis of 1 (one covariance for every via point) broadcasts: expanded to n_via first
+                cov_via = torch.gather(cov_via.expand(*batch, n_via, *cov_via.shape[-2:]), -3, index)
         terms = self.shape.via_terms(z_via)  # in hvmp.promp.SOLVE_DTYPE; the inside test in ours
         f_mean = terms.via_mean().to(self.dtype)  # [*B, V, D]
         h_via = _interp_t(self.knot_z, self.knot_y, z_via, segments=self._segments()).transpose(-1, -2)

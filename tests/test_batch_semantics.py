@@ -159,3 +159,37 @@ def test_prodmp_initial_state_has_one_shape_whatever_the_via_phases(prodmp):
     assert prodmp.condition(phases, y_via).y0.shape == (3, 2)
     torch.testing.assert_close(off_zero.y0[0], prodmp.y0, rtol=0, atol=0)
     torch.testing.assert_close(at_zero.y0[0], y_via[0, 0], rtol=0, atol=0)
+
+
+def test_one_covariance_for_every_via_point_with_coinciding_phases(vmp):
+    """cov_via with a via axis of 1 broadcasts over the via points, also where two phases coincide and the
+    newest-wins gather runs (it indexed past the size-1 axis)."""
+    z_via = torch.tensor([[0.3, 0.3], [0.2, 0.6]], dtype=F64)
+    y_via = vmp.mean(torch.tensor([0.3, 0.3], dtype=F64)).expand(2, 2, 2) + 0.01
+    for cov_via in (1e-3 * torch.eye(2, dtype=F64)[None], 1e-3 * torch.eye(2, dtype=F64).expand(2, 1, 2, 2)):
+        broadcast = vmp.condition(z_via, y_via, cov_via)
+        full = vmp.condition(z_via, y_via, cov_via.expand(2, 2, 2, 2))
+        torch.testing.assert_close(broadcast.mean(Z), full.mean(Z), **TOL)
+
+
+def test_numpy_indices_index_the_batch(promp):
+    import numpy as np
+
+    c = _conditioned(promp)[0]  # batch (3,)
+    torch.testing.assert_close(c[np.array([0, 2])].mean(Z), c.mean(Z)[[0, 2]], **TOL)
+    torch.testing.assert_close(c[np.array([True, False, True])].mean(Z), c.mean(Z)[[0, 2]], **TOL)
+    torch.testing.assert_close(c[np.int64(1), ...].mean(Z), c.mean(Z)[1], **TOL)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, F64])
+@pytest.mark.parametrize("name", ["promp", "vmp", "prodmp"])
+def test_primitives_work_under_inference_mode(name, dtype, demos, promp, vmp, prodmp):
+    """Inference tensors have no version counter: the caches keyed on it step aside (they raised)."""
+    model = {"promp": promp, "vmp": vmp, "prodmp": prodmp}[name]
+    z_via = torch.tensor([[0.3, 0.7]], dtype=dtype)
+    with torch.inference_mode():
+        fresh = type(model).from_demos(demos.to(dtype=dtype), n_basis=8)
+        for m in (model.to(dtype=dtype), fresh):
+            y_via = m.mean(z_via[0])[None] + 0.05
+            mean = m.condition(z_via, y_via).mean(z_via[0])
+            torch.testing.assert_close(mean, y_via, rtol=0, atol=1e-4)

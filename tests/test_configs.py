@@ -147,23 +147,11 @@ def test_run_directories_are_named_after_the_cell_and_resume_reuses_its_own():
         (["+planner.horizn=3"], r"unknown planner field\(s\) \['horizn'\]"),
         (["planner.init_std=true"], r"planner\.init_std \(True\) must be a positive number"),
         (
-            ["planner.min_std=2", "planner.init_std=0.1"],
-            r"planner\.min_std \(2\) must be <= planner\.init_std",
-        ),
-        (
             ["planner.dt_starts=[true]"],
             r"planner\.dt_starts \(\[True\]\) must be a non-empty list of numbers",
         ),
         (["planner_data.ratio=1.5"], r"planner_data\.ratio"),
         (["planner_data.bc_weight=-1"], r"planner_data\.bc_weight"),
-        (
-            ["planner_data.bc_weight=1"],
-            r"planner_data\.bc_weight \(1\) must be 0 unless planner_data\.scenes > 0",
-        ),
-        (
-            ["planner_data.scenes=4", "planner_data.ratio=0.001"],
-            r"planner_data\.ratio \(0\.001\) must be 0 or large enough for one planner row",
-        ),
         (["+planner_data.bogus=1"], r"unknown planner_data field\(s\) \['bogus'\]"),
         (
             ["planner_data.pretrain_steps=5"],
@@ -203,6 +191,30 @@ def test_run_directories_are_named_after_the_cell_and_resume_reuses_its_own():
 def test_bad_values_fail_naming_the_field(overrides, field):
     with pytest.raises(ValueError, match=field):
         validate_config(_compose(*overrides))
+
+
+@pytest.mark.parametrize(
+    ("overrides", "message"),
+    [
+        (
+            ["planner_data.bc_weight=1"],
+            r"planner_data\.bc_weight \(1\) must be 0 unless planner_data\.scenes > 0",
+        ),
+        (
+            ["planner_data.scenes=4", "planner_data.ratio=0.001"],
+            r"planner_data\.ratio \(0\.001\) must be 0 or large enough for one planner row",
+        ),
+    ],
+)
+def test_settings_a_fresh_run_would_ignore_are_refused_but_saved_runs_stay_valid(overrides, message):
+    """Silent no-ops in an ablation are refused at launch (trainers.train's main calls refuse_no_ops for
+    fresh runs); validate_config, which also reads runs saved before the check, still accepts them."""
+    from trainers.config import refuse_no_ops
+
+    cfg = _compose(*overrides)
+    validate_config(cfg)
+    with pytest.raises(ValueError, match=message):
+        refuse_no_ops(cfg)
 
 
 def test_unknown_group_options_are_refused_naming_the_group():

@@ -618,3 +618,9 @@ def test_the_gymnasium_view_renders_rgb_arrays():
     assert frame.ndim == 3 and frame.shape[2] == 3 and frame.shape[0] > 100
     with pytest.raises(ValueError, match=r"render_mode must be None or one of \['rgb_array'\], got 'human'"):
         envs.ViaPointGymEnv(dataset="lshape", render_mode="human", n_basis=10)
+
+
+def test_seeds_given_as_a_one_shot_iterator_are_read_once():
+    a = make_env("lshape", num_envs=2, seed=(s for s in (1, 2)), n_basis=10)
+    b = make_env("lshape", num_envs=2, seed=[1, 2], n_basis=10)
+    torch.testing.assert_close(a.reset()["observation"], b.reset()["observation"], rtol=0, atol=0)

@@ -373,3 +373,14 @@ def test_a_non_finite_term_is_refused_naming_it_in_steps_and_simulations(registe
     unchecked = make(4, check_actions=False)
     out = unchecked.simulate(unchecked.get_state(), torch.zeros(4, 3, 4))
     assert not bool(torch.isfinite(out["return"]).all())
+
+
+def test_a_refused_step_leaves_the_environment_where_it_was(register):
+    register("r_nan", lambda step: torch.where(step.t >= 0, float("nan"), step.t))
+    env = make(4)
+    td = env.reset()
+    before = env.get_state()
+    with pytest.raises(ValueError, match="returned NaN or inf"):
+        env.step(td.set("action", torch.zeros(4, 4)))
+    after = env.get_state()
+    assert all(torch.equal(before[key], after[key]) for key in before.keys())

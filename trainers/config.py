@@ -273,20 +273,6 @@ def validate_config(cfg: DictConfig) -> None:
         _check_int(cfg, "planner_data.seed_offset", 0)
         _check_number(cfg, "planner_data.ratio", 0, 1)
         _check_number(cfg, "planner_data.bc_weight", 0)
-        # without planner rows in the batches both would be silent no-ops in an ablation
-        if cfg.planner_data.bc_weight > 0 and cfg.planner_data.scenes == 0:
-            _fail(
-                "planner_data.bc_weight",
-                cfg.planner_data.bc_weight,
-                "0 unless planner_data.scenes > 0 (there are no planner rows to clone)",
-            )
-        rows = round(cfg.planner_data.ratio * cfg.optim.batch_size)
-        if cfg.planner_data.scenes > 0 and cfg.planner_data.ratio > 0 and rows == 0:
-            _fail(
-                "planner_data.ratio",
-                cfg.planner_data.ratio,
-                f"0 or large enough for one planner row of optim.batch_size ({cfg.optim.batch_size})",
-            )
         if "pretrain_steps" in cfg.planner_data:
             _check_int(cfg, "planner_data.pretrain_steps", 0)
             if cfg.planner_data.pretrain_steps > 0 and cfg.planner_data.scenes == 0:
@@ -308,6 +294,27 @@ def validate_config(cfg: DictConfig) -> None:
         _check_int(cfg, "compile.min_updates", 0)
     if cfg.compile.mode is not None and cfg.compile.enabled is False:
         _fail("compile.mode", cfg.compile.mode, "null unless compile.enabled is true or auto")
+
+
+def refuse_no_ops(cfg: DictConfig) -> None:
+    """Refuse settings a fresh run would silently ignore, naming the field: in an ablation they make runs
+    that differ in name only. Not part of :func:`validate_config`, which also checks the saved configs of
+    runs trained before these checks (retests, resumes, plans), whose settings must stay loadable."""
+    data = OmegaConf.select(cfg, "planner_data", default=None)
+    if data is None:
+        return
+    if data.bc_weight > 0 and data.scenes == 0:
+        _fail(
+            "planner_data.bc_weight",
+            data.bc_weight,
+            "0 unless planner_data.scenes > 0 (no planner rows to clone)",
+        )
+    if data.scenes > 0 and data.ratio > 0 and round(data.ratio * cfg.optim.batch_size) == 0:
+        _fail(
+            "planner_data.ratio",
+            data.ratio,
+            f"0 or large enough for one planner row of optim.batch_size ({cfg.optim.batch_size})",
+        )
 
 
 def usable_cores() -> int:

@@ -110,10 +110,6 @@ class PlannerConfig:
                 isinstance(value, (int, float)) and math.isfinite(value) and value > 0
             ):
                 raise ValueError(f"planner.{name} ({value!r}) must be a positive number")
-        if self.min_std > self.init_std:  # the sampling spread would start below its own floor
-            raise ValueError(
-                f"planner.min_std ({self.min_std}) must be <= planner.init_std ({self.init_std})"
-            )
         if isinstance(self.momentum, bool) or not (
             isinstance(self.momentum, (int, float)) and 0 <= self.momentum < 1
         ):

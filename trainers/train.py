@@ -42,6 +42,7 @@ from trainers.config import (
     apply_process_settings,
     flat_items,
     load_run_config,
+    refuse_no_ops,
     resolve_device,
     validate_config,
 )
@@ -770,6 +771,8 @@ def main(cfg: DictConfig) -> None:
     if cfg.resume is not None:
         cfg = _resume_config(cfg, run_dir)
     validate_config(cfg)
+    if cfg.resume is None:
+        refuse_no_ops(cfg)
     if launcher.deferred is not None:  # hydra/launcher=batched trains the checked jobs together
         launcher.deferred.append((cfg, run_dir))
         return
