@@ -232,7 +232,12 @@ class VMP:
         cached graph could be backpropagated only once); not cached under ``torch.compile``, which fuses the
         slicing anyway and cannot trace version counters."""
         knot_z, knot_y = self.knot_z, self.knot_y
-        if needs_grad(knot_z, knot_y) or torch.compiler.is_compiling() or knot_y.is_inference():
+        if (
+            needs_grad(knot_z, knot_y)
+            or torch.compiler.is_compiling()
+            or knot_z.is_inference()
+            or knot_y.is_inference()
+        ):
             return _segments(knot_z, knot_y)
         cache = self._segments_cache
         if not (

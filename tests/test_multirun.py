@@ -339,3 +339,55 @@ def test_batched_launcher_refuses_bad_group_sizes():
         BatchedLauncher(processes=0)
     with pytest.raises(ValueError, match=r"hydra\.launcher\.runs_per_process: a positive integer, got True"):
         BatchedLauncher(runs_per_process=True)
+
+
+def test_a_failed_group_stops_the_groups_not_yet_started():
+    """At most `workers` groups run at once and, after the first failure, none starts: an executor queues one
+    item beyond its workers that cancelling no longer stops (a whole group trained after a failure)."""
+    import concurrent.futures
+    import threading
+    import time
+
+    from trainers.launcher import run_at_most
+
+    started, lock = [], threading.Lock()
+
+    def group_fn(group, workers):
+        with lock:
+            started.append(group)
+        time.sleep(0.05 if group != "b" else 0.01)
+        if group == "b":
+            raise RuntimeError("group b failed")
+
+    items = [(0, "a"), (1, "b"), (2, "c"), (3, "d")]
+    with concurrent.futures.ThreadPoolExecutor(2) as pool:
+        with pytest.raises(RuntimeError, match="group b failed"):
+            run_at_most(pool, 2, items, group_fn)
+    assert started == ["a", "b"]
+    # without failures every group runs
+    started.clear()
+    with concurrent.futures.ThreadPoolExecutor(2) as pool:
+        run_at_most(pool, 2, [(0, "a"), (1, "c"), (2, "d")], group_fn)
+    assert sorted(started) == ["a", "c", "d"]
+
+
+def test_a_run_that_diverges_between_checks_is_named(tmp_path, monkeypatch):
+    """A group's run whose policy went NaN after its last log row: the environment refuses the actions
+    before any row or save would check, and its message names no run; the error names the diverged one."""
+    original, steps = trainers.multirun.StackedSAC.update, [0]
+
+    def update(self, batch):
+        out = original(self, batch)
+        steps[0] += 1
+        if steps[0] == 30:  # between the rows of steps 40 and 60: run 1's actor diverges
+            with torch.no_grad():
+                for leaf in self.params["actor_network_params"].values(True, True):
+                    leaf[1].fill_(float("nan"))
+        return out
+
+    monkeypatch.setattr(trainers.multirun.StackedSAC, "update", update)
+    jobs = [(compose_tiny(seed=i, **{"collector.total_frames": 80}), tmp_path / f"r{i}") for i in range(3)]
+    with pytest.raises(
+        FloatingPointError, match=r"r1: parameters not finite .* nothing was saved after step 40"
+    ):
+        train_many(jobs)

@@ -412,6 +412,17 @@ def test_cli_resumes_a_sweep_run_directory_typed_as_is(tmp_path):
     assert f"{run} had already finished at step 20" in result.stdout
 
 
+def test_a_run_killed_before_its_first_checkpoint_logs_every_step_once_when_continued(tmp_path):
+    """Killed before its first checkpoint, a run left CSV rows but nothing to resume from: it starts again at
+    step 0 (resume= of a sweep picks such runs up) and must not append its rows to the old ones."""
+    run = tmp_path / "run"
+    quick = {"collector.total_frames": 40, "eval.interval": 0, "eval.test_at_end": "false"}
+    train(compose_tiny(**quick), run)
+    (run / ckpt.CHECKPOINT).unlink()  # as if killed after logging steps 20 and 40, before saving
+    train(compose_tiny(**quick), run)
+    assert [s for s, _ in read_csv(run / "logs" / "scalars" / "train" / "episodes.csv")] == [20, 40]
+
+
 def test_a_resume_below_the_checkpointed_step_is_refused_and_changes_nothing(tmp_path):
     """Resuming a run checkpointed at step 20 with a budget of 10 would rewrite its config.yaml with a budget
     it never had and train nothing: refused, naming the field and the checkpoint's step."""

@@ -137,18 +137,38 @@ def train_groups(groups: list[list[tuple[DictConfig, Path]]], processes: int = 1
     # spawned, not forked: a fork would copy this process's torch thread pools and hydra's state
     context = multiprocessing.get_context("spawn")
     with concurrent.futures.ProcessPoolExecutor(workers, mp_context=context, max_tasks_per_child=1) as pool:
-        futures = {
-            pool.submit(_train_group, group, workers): (start, len(group))
-            for start, group in zip(starts, groups)
-        }
-        for future in concurrent.futures.as_completed(futures):
-            start, size = futures[future]
+        run_at_most(pool, workers, [(start, group) for start, group in zip(starts, groups)], _train_group)
+
+
+def run_at_most(pool, workers: int, items: list, fn) -> None:
+    """``fn(group, workers)`` for each ``(start, group)`` of ``items`` on ``pool``, at most ``workers`` at a time.
+
+    Submitted one at a time as others end, not all at once: an executor queues one item beyond its workers,
+    which cancelling no longer stops, so after a failure one more group would still have trained. The first
+    failure stops the submissions; its error is raised once the groups already running have ended.
+    """
+    pending, running, error = list(items), {}, None
+
+    def submit() -> None:
+        start, group = pending.pop(0)
+        running[pool.submit(fn, group, workers)] = (start, len(group))
+
+    for _ in range(min(workers, len(pending))):
+        submit()
+    while running:
+        done, _ = concurrent.futures.wait(running, return_when=concurrent.futures.FIRST_COMPLETED)
+        for future in done:
+            start, size = running.pop(future)
             try:
                 future.result()
-            except BaseException:
-                pool.shutdown(wait=True, cancel_futures=True)
-                raise
+            except BaseException as err:  # re-raised below, after the groups still running have ended
+                error = error or err
+                continue
             log.info(f"Trained jobs {start}-{start + size - 1}")
+            if error is None and pending:
+                submit()
+    if error is not None:
+        raise error
 
 
 def _train_group(group: list[tuple[DictConfig, Path]], processes: int) -> None:

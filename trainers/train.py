@@ -17,6 +17,7 @@ The loop is TorchRL's SAC reference loop: collect a batch, add it to the replay 
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
 import math
@@ -188,6 +189,9 @@ class _Run:
             self.collector.reset()
             if cfg.logger.backend == "csv":
                 ckpt.truncate_csv(run_dir / "logs", self.frames)
+        elif cfg.logger.backend == "csv":
+            # no checkpoint: a process killed before its first one left rows this run logs again from step 0
+            ckpt.truncate_csv(run_dir / "logs", 0)
         # written once the checkpoint is known to fit: resume and evaluate read the config from here
         OmegaConf.save(cfg, run_dir / RUN_CONFIG, resolve=True)
         self.logger = make_logger(cfg, run_dir, None if state is None else state.get("logger"))
@@ -338,6 +342,10 @@ class _Run:
                     f"{self.run_dir}: parameters not finite at env step {frames} ({', '.join(bad[:3])}, ...)"
                 )
         return None
+
+    def parameters_finite(self) -> bool:
+        """Whether every parameter of this run's loss (actor, critics, entropy coefficient) is finite."""
+        return bool(torch.stack([p.isfinite().all() for _, p in self.loss.named_parameters()]).all())
 
     def close(self) -> None:
         self.collector.shutdown()
@@ -544,7 +552,7 @@ def train_many(
     # compile.enabled=auto: a part that fails to compile (the step, the dynamics, or the policy, which the
     # collector compiles at its first calls inside this loop) trains eager with a warning instead of raising
     fall_back = stacked is None and cfg.compile.enabled == "auto" and compile_enabled(cfg)
-    with torch._dynamo.config.patch(suppress_errors=fall_back):
+    with torch._dynamo.config.patch(suppress_errors=fall_back), _naming_diverged(runs, stacked):
         for parts in zip(*sources):
             batches = [batch for part in parts for batch in part]
             spans = [run.collect(batch) for run, batch in zip(runs, batches)]
@@ -584,6 +592,33 @@ def train_many(
     for index, run in zip(order, runs):
         results[index] = run.test_episodes
     return results
+
+
+@contextlib.contextmanager
+def _naming_diverged(runs: list[_Run], stacked: StackedSAC | None):
+    """Name the runs whose parameters went NaN or infinite when an error ends the loop between the steps that
+    check them (a log row or a checkpoint): the environment refuses the diverged policy's actions first, and
+    its message cannot tell which of a group's runs acted. Stacked runs train the stack's parameters."""
+    try:
+        yield
+    except ValueError as err:
+        if stacked is None:
+            finite = [run.parameters_finite() for run in runs]
+        else:
+            leaves = stacked.params.values(include_nested=True, leaves_only=True)
+            finite = (
+                torch.stack([leaf.reshape(len(leaf), -1).isfinite().all(1) for leaf in leaves])
+                .all(0)
+                .tolist()
+            )
+        diverged = [str(run.run_dir) for run, ok in zip(runs, finite) if not ok]
+        if not diverged:
+            raise
+        raise FloatingPointError(
+            f"{', '.join(diverged)}: parameters not finite (the environment refused the policy's actions: "
+            f"{err}); nothing was saved after step {runs[0].saved_frames}, the last checkpoint: continue from it "
+            "(resume=<run dir>) with a change that steadies the step (e.g. a lower optim.lr), or start anew"
+        ) from err
 
 
 def _evaluate(cfg: DictConfig, eval_env, actor) -> dict[str, float]:
