@@ -5,7 +5,7 @@
 # Prepare here (the device image has CUDA torch but not torchrl, tensordict, hydra, gymnasium or the LASA
 # data; they travel as 16 MB of wheels):   make gpu-wheels
 # Then, with the device tool:   run(command="bash benchmarks/gpu_check.sh", carry=[".whl"], timeout_s=600)
-# Everything lands in $OUT (device.txt, test_gpu.txt, profile_loop.txt, table.txt); about 8 minutes.
+# Everything lands in $OUT (device.txt, test_gpu.txt, profile_loop.txt, table.txt); its steps are limited to 540 s together (not yet timed on a GPU).
 # GPU_CHECK_DEVICE=cpu GPU_CHECK_FRAMES="48 96" bash benchmarks/gpu_check.sh  dry-runs it on a CPU machine.
 set -u
 OUT=${OUT:-/tmp/gpu_check}

@@ -197,8 +197,13 @@ REWARD_TERMS: dict[str, RewardTerm] = {
 }
 
 
+def is_real(value) -> bool:
+    """A real number (Python's or NumPy's), not a bool: True would pass as 1.0 where a length or weight belongs."""
+    return isinstance(value, numbers.Real) and not isinstance(value, bool)
+
+
 def _real(value, name: str, *, finite: bool) -> float:
-    if isinstance(value, bool) or not isinstance(value, numbers.Real) or math.isnan(value):
+    if not is_real(value) or math.isnan(value):
         raise ValueError(f"{name} must be a real number, got {value!r}")
     if finite and not math.isfinite(value):
         raise ValueError(f"{name} must be finite, got {value!r}")
@@ -303,7 +308,7 @@ def check_reward_weights(
             raise ValueError(f"{field}: {key!r} is a built-in term, weighted by {term.weight_field}")
         if term is None:
             raise ValueError(f"{field}: unknown reward term {key!r}; registered terms: {registered}")
-        if isinstance(value, bool) or not isinstance(value, numbers.Real) or not math.isfinite(value):
+        if not is_real(value) or not math.isfinite(value):
             raise ValueError(f"{field}: the weight of {key!r} must be a finite number, got {value!r}")
         checked[key] = float(value)
     return tuple(sorted(checked.items()))

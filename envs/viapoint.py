@@ -31,7 +31,7 @@ from torchrl.envs import EnvBase
 
 import hvmp
 from envs import rewards
-from envs.rewards import TERM_KEYS, MacroStep
+from envs.rewards import TERM_KEYS, MacroStep, is_real
 from hvmp.data import Demonstrations
 from hvmp.phase import Phase
 
@@ -75,14 +75,9 @@ PATH_KEYS = ("path_inside", "path_mahalanobis", "path_points")
 SCENE_KEYS = ("position", "t", "t0", "z", "alpha", "obstacle_start", "obstacle_velocity", "n_via")
 
 
-def _is_real(value) -> bool:
-    """A real number (Python's or NumPy's), not a bool: True would pass as 1.0 where a length belongs."""
-    return isinstance(value, numbers.Real) and not isinstance(value, bool)
-
-
 def _pair(value, name: str) -> tuple[float, float]:
     # a string is a sequence too: "12" would become (1.0, 2.0)
-    if isinstance(value, (str, bytes)) or not all(_is_real(v) for v in _iterable(value)):
+    if isinstance(value, (str, bytes)) or not all(is_real(v) for v in _iterable(value)):
         raise ValueError(f"{name} must be a pair of numbers, got {value!r}")
     try:
         lo, hi = (float(v) for v in value)
@@ -191,17 +186,17 @@ class ViaPointConfig:
     def __post_init__(self):
         def positive(name):
             value = getattr(self, name)
-            if not (_is_real(value) and math.isfinite(value) and value > 0):
+            if not (is_real(value) and math.isfinite(value) and value > 0):
                 raise ValueError(f"{name} must be positive and finite, got {value!r}")
 
         def non_negative(name):
             value = getattr(self, name)
-            if not (_is_real(value) and math.isfinite(value) and value >= 0):
+            if not (is_real(value) and math.isfinite(value) and value >= 0):
                 raise ValueError(f"{name} must be non-negative and finite, got {value!r}")
 
         def finite(name):
             value = getattr(self, name)
-            if not (_is_real(value) and math.isfinite(value)):
+            if not (is_real(value) and math.isfinite(value)):
                 raise ValueError(f"{name} must be a finite number, got {value!r}")
 
         if self.dp_units not in ("canonical", "covariance"):
@@ -242,9 +237,9 @@ class ViaPointConfig:
             isinstance(self.n_samples, int) and not isinstance(self.n_samples, bool) and self.n_samples >= 1
         ):
             raise ValueError(f"n_samples must be a positive integer, got {self.n_samples!r}")
-        if not (_is_real(self.goal_phase) and 0.0 < self.goal_phase <= 1.0):
+        if not (is_real(self.goal_phase) and 0.0 < self.goal_phase <= 1.0):
             raise ValueError(f"goal_phase must lie in (0, 1], got {self.goal_phase!r}")
-        if not (_is_real(self.confidence) and 0.0 < self.confidence < 1.0):
+        if not (is_real(self.confidence) and 0.0 < self.confidence < 1.0):
             raise ValueError(f"confidence must lie in (0, 1), got {self.confidence!r}")
         if not isinstance(self.check_actions, bool):
             raise ValueError(f"check_actions must be a bool, got {self.check_actions!r}")

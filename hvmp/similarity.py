@@ -50,9 +50,9 @@ def mahalanobis(
     # The arithmetic never depends on hvmp.validation (a check must only check): the few-DoF path is always
     # the unrolled factorization (in closed form for one or two DoFs, as the planar tasks have); validation
     # adds a checked LAPACK factorization that raises for an indefinite covariance instead of returning a number.
+    if d <= _linalg.UNROLL_MAX_N and _validation.enabled():
+        _linalg.jittered_cholesky(cov)  # raises when cov is not positive semi-definite
     if d <= 2:
-        if _validation.enabled():
-            _linalg.jittered_cholesky(cov)  # raises when cov is not positive semi-definite
         d2 = _linalg.squared_norm_after_solve_small(cov, diff)
     elif d > _linalg.UNROLL_MAX_N:
         chol = _linalg.jittered_cholesky(cov)
@@ -61,8 +61,6 @@ def mahalanobis(
         )
         d2 = sol.squeeze(-1).square().sum(-1)
     else:
-        if _validation.enabled():
-            _linalg.jittered_cholesky(cov)  # raises when cov is not positive semi-definite
         if _linalg.lapack_pays(cov, batch.numel(), y, mean):
             chol, info = torch.linalg.cholesky_ex(cov)
             if not info.any():  # else semi-definite: the unrolled factor's clamped pivots below

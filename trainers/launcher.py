@@ -137,7 +137,7 @@ def train_groups(groups: list[list[tuple[DictConfig, Path]]], processes: int = 1
     # spawned, not forked: a fork would copy this process's torch thread pools and hydra's state
     context = multiprocessing.get_context("spawn")
     with concurrent.futures.ProcessPoolExecutor(workers, mp_context=context, max_tasks_per_child=1) as pool:
-        run_at_most(pool, workers, [(start, group) for start, group in zip(starts, groups)], _train_group)
+        run_at_most(pool, workers, list(zip(starts, groups)), _train_group)
 
 
 def run_at_most(pool, workers: int, items: list, fn) -> None:

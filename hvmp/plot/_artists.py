@@ -400,9 +400,8 @@ def plot_via(
             raise ValueError("z_via is needed to draw the confidence ellipses of nominal")
         nominal = _single(nominal)
         z, y_t = _via_arrays(nominal, z_via, y_via)
-        with (
-            torch.no_grad()
-        ):  # from the moments: any lower layer has them (the primitives' own method agrees)
+        # from the moments, which any lower layer has (the primitives' own mahalanobis agrees)
+        with torch.no_grad():
             mean_t, cov_t = nominal.mean(z), nominal.cov(z)
             d2 = _numpy(mahalanobis(y_t, mean_t, cov_t, squared=True))
         mean, cov = _numpy(mean_t), _numpy(cov_t)
