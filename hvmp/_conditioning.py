@@ -117,6 +117,11 @@ def via_noise(s: torch.Tensor, cov_via, n_via: int, d: int) -> torch.Tensor:
 
 def regularized(s: torch.Tensor, cov_via, n_via: int, d: int) -> torch.Tensor:
     """``S + jitter I + blockdiag(cov_via)``, batch-first [*B, V*D, V*D]."""
+    if cov_via is None:  # the jitter added to a copy's diagonal: the same numbers, no identity matrix built
+        out = s.clone()
+        diag = out.diagonal(dim1=-2, dim2=-1)
+        diag += jitter(s, diag.mean(-1)).unsqueeze(-1)
+        return out
     return s + via_noise(s, cov_via, n_via, d)
 
 

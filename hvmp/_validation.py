@@ -67,6 +67,11 @@ def broadcast_shapes(*shapes) -> torch.Size:
     Raises RuntimeError, as torch's does, when the shapes do not broadcast."""
     if torch.compiler.is_compiling():  # dynamo traces torch's own and folds it into guards
         return torch.broadcast_shapes(*shapes)
+    for shape in shapes:  # the common case, equal shapes: a few tuple comparisons
+        if shape != shapes[0]:
+            break
+    else:
+        return torch.Size(shapes[0] if shapes else ())
     ndim = max(map(len, shapes), default=0)
     out = [1] * ndim
     for shape in shapes:

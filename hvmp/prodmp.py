@@ -401,6 +401,16 @@ class ProDMP:
                 f"y0 {tuple(y0.shape)}, dy0 {tuple(dy0.shape)} and the shape's batch shape "
                 f"{tuple(shape.batch_shape)} do not broadcast"
             ) from None
+        self._assign(shape, y0, dy0)
+
+    @classmethod
+    def _unchecked(cls, shape, y0, dy0) -> ProDMP:
+        """A ProDMP of parts that already passed ``__init__``'s checks (a conditioning's result)."""
+        self = cls.__new__(cls)
+        self._assign(shape, y0, dy0)
+        return self
+
+    def _assign(self, shape, y0, dy0) -> None:
         self.shape = shape
         self.y0 = y0
         self.dy0 = dy0
@@ -597,7 +607,7 @@ class ProDMP:
             batch = V.broadcast_shapes(z_via.shape[:-1], y_via.shape[:-2], self.y0.shape[:-1])
             y0 = V.expand_to(self.y0, (*batch, self.n_dof))
         target = y_via - self.basis.offset(z_via, y0, self.dy0)
-        return type(self)(self.shape.condition_on(z_via, target, cov_via), y0, self.dy0)
+        return self._unchecked(self.shape.condition_on(z_via, target, cov_via), y0, self.dy0)
 
     def condition_initial(self, y0, dy0=None) -> ProDMP:
         """The same weight distribution from another initial state.

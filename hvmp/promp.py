@@ -168,18 +168,30 @@ class ProMP:
                 downdate = V.as_tensor(downdate, "downdate", like=mean_w)
             if downdate.shape[-2] != n:
                 raise ValueError(f"downdate must have shape [*B, {n}, M], got {tuple(downdate.shape)}")
-        self.basis = basis
-        self.mean_w = mean_w
-        self.prior_cov_w = cov_w
-        self.obs_cov = obs_cov
-        self._downdate = downdate
-        self._cov_w: torch.Tensor | None = None if downdate is not None else cov_w
         if prior_factor is not None:
             factor, lam = prior_factor
             factor = V.as_tensor(factor, "prior_factor", like=mean_w)
             if factor.dim() != 2 or factor.shape[0] != n or cov_w.dim() != 2:
                 raise ValueError(f"prior_factor must be ([{n}, R], lam) for an unbatched cov_w")
             prior_factor = (factor, float(lam))
+        self._assign(basis, mean_w, cov_w, obs_cov, downdate, prior_factor)
+
+    @classmethod
+    def _unchecked(cls, basis, mean_w, cov_w, obs_cov, downdate, prior_factor) -> ProMP:
+        """A ProMP of parts that already passed ``__init__``'s checks as one (a conditioning's result: a new
+        weight mean of the same shape, dtype and device, and the prior's other parts). Those checks cost as much
+        as the arithmetic of conditioning a few trajectories."""
+        self = cls.__new__(cls)
+        self._assign(basis, mean_w, cov_w, obs_cov, downdate, prior_factor)
+        return self
+
+    def _assign(self, basis, mean_w, cov_w, obs_cov, downdate, prior_factor) -> None:
+        self.basis = basis
+        self.mean_w = mean_w
+        self.prior_cov_w = cov_w
+        self.obs_cov = obs_cov
+        self._downdate = downdate
+        self._cov_w: torch.Tensor | None = None if downdate is not None else cov_w
         #: optional exact structure of the prior, ``cov_w = F F^T + lam I``; from_demos sets it (R = n_demos)
         self._prior_factor = prior_factor
         self._sig_k: tuple | None = None  # caches of _rearranged: (source, version, value)
@@ -282,53 +294,60 @@ class ProMP:
         It shares the pending conditionings, whose factors stay in the wide dtype, so a chain of conditionings
         never rounds its downdate to float32 in between.
         """
-        wide = _solve_dtype(self.dtype, self.device)
-        if wide == self.dtype:
+        mean_w, cov_w = self.mean_w, self.prior_cov_w
+        wide = _solve_dtype(mean_w.dtype, mean_w.device)
+        if wide == mean_w.dtype:
             return self
-        sources = [self.mean_w, self.prior_cov_w] + (
-            [] if self._prior_factor is None else [self._prior_factor[0]]
-        )
+        factor = None if self._prior_factor is None else self._prior_factor[0]
         # rebuilt when a source changed in place (an optimizer step on nn.Parameters) and, under autograd, on
         # every call, so that gradients reach the primitive's own tensors through a fresh cast; under
         # torch.compile on every call too (tensor versions cannot be guarded on, and the casts fuse)
         fresh = (
             torch.compiler.is_compiling()
-            or (torch.is_grad_enabled() and any(t.requires_grad for t in sources))
-            or any(t.is_inference() for t in sources)  # made under inference_mode: no version counter
+            or V.needs_grad(mean_w, cov_w, factor)
+            or mean_w.is_inference()  # made under inference_mode: no version counter
+            or cov_w.is_inference()
+            or (factor is not None and factor.is_inference())
         )
-        # the sources themselves in the key, not only their versions: a replaced tensor starts at version 0
-        # too (writes through .data or NumPy views bump no version; rebuild the primitive after those)
-        key = None if fresh else (wide, sources, [t._version for t in sources])
-        old = self._wide_key
-        if (
-            fresh
-            or old is None
-            or old[0] != wide
-            or len(old[1]) != len(sources)
-            or any(a is not b for a, b in zip(old[1], sources))
-            or old[2] != key[2]
-        ):
+        # the sources' identities in the key, not only their versions: a replaced tensor starts at version 0
+        # too (writes through .data or NumPy views bump no version; rebuild the primitive after those). The key
+        # compares ids and versions, one tuple of ints (the environment conditions the same prior every step);
+        # the sources are held beside it, so that no new tensor can take a freed one's id while it is kept.
+        key = (
+            None
+            if fresh
+            else (
+                wide,
+                id(mean_w),
+                mean_w._version,
+                id(cov_w),
+                cov_w._version,
+                id(factor),
+                -1 if factor is None else factor._version,
+            )
+        )
+        if fresh or self._wide_key is None or key != self._wide_key[0]:
 
             def up(x):
                 return None if x is None else x.to(wide)
 
             downdate = self._downdate if isinstance(self._downdate, Pending) else up(self._downdate)
-            cov, factor = up(self.prior_cov_w), None
-            if self._prior_factor is not None:
+            cov, wide_factor = up(cov_w), None
+            if factor is not None:
                 # rebuilt from the factor: the rounded float32 matrix differs from F F^T + lam I by ~1e-8, and a
                 # chained conditioning that mixes the two (prior S minus the fast path's downdate) turns indefinite
-                f, lam = up(self._prior_factor[0]), self._prior_factor[1]
+                f, lam = up(factor), self._prior_factor[1]
                 cov = f @ f.T + lam * torch.eye(f.shape[0], dtype=wide, device=f.device)
-                factor = (f, lam)
+                wide_factor = (f, lam)
             self._wide_copy = type(self)(
                 self.basis,
-                up(self.mean_w),
+                up(mean_w),
                 cov,
                 up(self.obs_cov),
                 downdate,
-                prior_factor=factor,
+                prior_factor=wide_factor,
             )
-            self._wide_key = None if fresh else key
+            self._wide_key = None if fresh else (key, (mean_w, cov_w, factor))
         return self._wide_copy
 
     @property
@@ -774,13 +793,13 @@ class ProMP:
                 c = _linalg.cholesky_solve(residual, chol)  # [*B, V*D, 1]
             # mean += U S^-1 r; the covariance downdate U S^-1 U^T stays factored until someone needs it
             mean_w = wide.mean_w + gain.delta_mean(c)
-        return type(self)(
+        return self._unchecked(
             self.basis,
             mean_w.to(self.dtype),
             self.prior_cov_w,
             self.obs_cov,
             Pending(wide._downdate, gain, chol, cov_via),
-            prior_factor=self._prior_factor,
+            self._prior_factor,
         )
 
     def __repr__(self) -> str:

@@ -84,10 +84,20 @@ class VMP:
             )
         if not 0.0 < confidence < 1.0:
             raise ValueError(f"confidence must lie in (0, 1), got {confidence!r}")
+        self._assign(shape, knot_z, knot_y, float(confidence), inside, via_d2)
+
+    @classmethod
+    def _unchecked(cls, shape, knot_z, knot_y, confidence, inside, via_d2) -> VMP:
+        """A VMP of parts that already passed ``__init__``'s checks (a conditioning's result)."""
+        self = cls.__new__(cls)
+        self._assign(shape, knot_z, knot_y, confidence, inside, via_d2)
+        return self
+
+    def _assign(self, shape, knot_z, knot_y, confidence, inside, via_d2) -> None:
         self.shape = shape
         self.knot_z = knot_z
         self.knot_y = knot_y
-        self.confidence = float(confidence)
+        self.confidence = confidence
         self.inside = inside
         self.via_d2 = via_d2
         self._segments_cache = None
@@ -370,7 +380,7 @@ class VMP:
         knot_vals = torch.where(mask, h_via, y_via - f_mean)
         shape = self.shape.condition_on(z_via, f_target, cov_via, terms=terms)
         knot_z, knot_y = _merge_knots(self.knot_z, self.knot_y, z_via, knot_vals)
-        return type(self)(shape, knot_z, knot_y, self.confidence, inside=inside, via_d2=d2)
+        return self._unchecked(shape, knot_z, knot_y, self.confidence, inside, d2)
 
     def __repr__(self) -> str:
         return (
