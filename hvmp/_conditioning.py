@@ -278,11 +278,12 @@ class Pending:
     cross-covariance against all weights nor the triangular solve.
     """
 
-    __slots__ = ("_resolved", "chol", "cov_via", "gain", "old")
+    __slots__ = ("_resolved", "_shape", "chol", "cov_via", "gain", "old")
 
     def __init__(self, old, gain: Gain, chol, cov_via=None):
         self.old, self.gain, self.chol, self.cov_via = old, gain, chol, cov_via
         self._resolved: torch.Tensor | None = None
+        self._shape: torch.Size | None = None
 
     def correct(self, dev: torch.Tensor, draws: tuple[int, ...], generator, draw_dtype) -> torch.Tensor:
         """Matheron's update of weight deviations ``dev [n, *B, DK, 1]`` drawn from the covariance before this
@@ -307,10 +308,14 @@ class Pending:
 
     @property
     def shape(self) -> torch.Size:
-        s = self.gain.s
-        m = s.shape[-1] + (0 if self.old is None else self.old.shape[-1])
-        n = self.gain.phi.shape[-1] * (s.shape[-1] // self.gain.phi.shape[-2])
-        return torch.Size([*V.broadcast_shapes(s.shape[:-2], self.chol.shape[:-2]), n, m])
+        """The resolved factor's shape, [*B, DK, M]; computed once (every ``batch_shape`` of a conditioned
+        primitive asks, and a chain of conditionings would walk the chain each time)."""
+        if self._shape is None:
+            s = self.gain.s
+            m = s.shape[-1] + (0 if self.old is None else self.old.shape[-1])
+            n = self.gain.phi.shape[-1] * (s.shape[-1] // self.gain.phi.shape[-2])
+            self._shape = torch.Size([*V.broadcast_shapes(s.shape[:-2], self.chol.shape[:-2]), n, m])
+        return self._shape
 
     def resolve(self) -> torch.Tensor:
         if self._resolved is None:

@@ -6,7 +6,7 @@ import math
 
 import torch
 
-from hvmp._validation import as_tensor
+from hvmp._validation import as_tensor, enabled
 
 __all__ = ["NormalizedRBF", "basis_from_state", "basis_state", "register_basis"]
 
@@ -44,8 +44,6 @@ def basis_from_state(state: dict):
 
 def _in_unit_range(z: torch.Tensor) -> bool:
     # only checked when value validation is on; the primitives already restrict phases to [0, 1]
-    from hvmp._validation import enabled
-
     return not enabled() or bool(((z >= 0) & (z <= 1)).all())
 
 

@@ -436,7 +436,7 @@ def _segments(knot_z: torch.Tensor, knot_y: torch.Tensor):
     value steps ``steps [*B, D, M-1]`` and the value at phase 0, ``start [*B, D, 1]``."""
     z0 = knot_z[..., :-1, None]
     inv = (knot_z[..., 1:, None] - z0).clamp_min(torch.finfo(knot_z.dtype).tiny ** 0.5).reciprocal()
-    steps = (knot_y[..., 1:, :] - knot_y[..., :-1, :]).transpose(-1, -2)
+    steps = knot_y.diff(dim=-2).transpose(-1, -2)
     return z0, inv, steps, knot_y[..., 0, :, None]
 
 
