@@ -588,6 +588,25 @@ def test_bfloat16_products_leave_the_input_and_output_layers_in_float32(monkeypa
 
 
 @pytest.mark.parametrize("native", [False, True])
+def test_bfloat16_products_asked_for_on_an_emulating_device_warn_naming_the_field(monkeypatch, native):
+    import warnings
+
+    from trainers import factory
+
+    monkeypatch.setattr(factory, "native_bfloat16", lambda device: native)
+    cfg = compose_tiny(**{"network.matmul_dtype": "bfloat16"})
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        assert factory.matmul_dtype(cfg, torch.device("cpu")) == torch.bfloat16  # asked for: kept
+    messages = [str(w.message) for w in caught if "matmul_dtype" in str(w.message)]
+    if native:
+        assert messages == []
+    else:
+        assert len(messages) == 1 and "network.matmul_dtype=bfloat16 on cpu" in messages[0]
+        assert "network.matmul_dtype=auto" in messages[0]
+
+
+@pytest.mark.parametrize("native", [False, True])
 def test_auto_matmul_dtype_is_bfloat16_only_where_the_device_multiplies_it_natively(monkeypatch, native):
     from torchrl.modules import MLP
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import contextlib
 import shutil
+import warnings
 from collections.abc import Callable
 from pathlib import Path
 
@@ -145,6 +146,14 @@ def matmul_dtype(cfg: DictConfig, device: torch.device) -> torch.dtype:
     name = OmegaConf.select(cfg, "network.matmul_dtype", default="float32")
     if name == "auto":
         return torch.bfloat16 if native_bfloat16(device) else torch.float32
+    if name == "bfloat16" and not native_bfloat16(device):
+        warnings.warn(
+            f"network.matmul_dtype=bfloat16 on {torch.device(device)}, which has no native bfloat16 products: "
+            "torch emulates them, and the gradient step is many times slower than in float32 (186 against 14.7 "
+            "ms at Table A.1's settings on an AVX2 CPU, benchmarks/README.md). network.matmul_dtype=auto picks "
+            "bfloat16 only where it is native.",
+            stacklevel=2,
+        )
     return MATMUL_DTYPES[name]
 
 
