@@ -7,6 +7,10 @@ BIN := $(VENV)/bin
 TORCH_SPEC ?= torch==2.13.0
 STAMP := $(VENV)/.installed
 PYTEST_ARGS ?=
+# make test runs the suite in this many worker processes (pytest-xdist; 0: in pytest's own process). Two on the
+# 2-core CI machine: 268 s against 383 s in one process (session 15, AVX2 EPYC); PASSIVE: a worker's idle OpenMP
+# threads sleep instead of spinning on the core the other worker needs.
+PYTEST_WORKERS ?= 2
 
 .PHONY: install train test lint format bench clean gpu-wheels
 
@@ -23,7 +27,7 @@ train: install
 	$(BIN)/python -m trainers.train
 
 test: install lint
-	MPLBACKEND=Agg $(BIN)/python -m pytest $(PYTEST_ARGS)
+	MPLBACKEND=Agg OMP_WAIT_POLICY=PASSIVE $(BIN)/python -m pytest -n $(PYTEST_WORKERS) $(PYTEST_ARGS)
 
 lint: install
 	$(BIN)/ruff check .
