@@ -69,7 +69,11 @@ def decode_t_rows(basis, z: torch.Tensor, weights: torch.Tensor, each=None) -> t
     n_z, (d, k) = z.shape[-1], weights.shape[-2:]
     batch = V.broadcast_shapes(z.shape[:-1], weights.shape[:-2])
     n = batch.numel()
-    shared = z.dim() == 1
+    # one grid, however many leading ones it has ([1, n_z]: the environment's layout at one trajectory), is a
+    # shared grid: one basis for the batch, decoded by one GEMM, without expanding the phases
+    shared = z.shape[:-1].numel() == 1
+    if shared:
+        z = z.reshape(n_z)
     rows = max(1, ROW_CHUNK // max(1, n_z * (d if shared else max(d, k))))  # the largest block of a chunk
     z = z if shared else V.expand_to(z, (*batch, n_z)).reshape(n, n_z)
     first = basis(z if shared else z[:rows])  # [n_z, K] or [rows, n_z, K]

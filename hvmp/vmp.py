@@ -272,7 +272,9 @@ class VMP:
             (m, d), n_z, n = knot_y.shape[-2:], z.shape[-1], batch.numel()
             flat_knot_z = V.expand_to(knot_z, (*batch, m)).reshape(n, m)
             flat_knot_y = V.expand_to(knot_y, (*batch, m, d)).reshape(n, m, d)
-            flat_z = z if z.dim() == 1 else V.expand_to(z, (*batch, n_z)).reshape(n, n_z)
+            flat_z = (
+                z.reshape(n_z) if z.shape[:-1].numel() == 1 else V.expand_to(z, (*batch, n_z)).reshape(n, n_z)
+            )
 
             segments = _segments(flat_knot_z, flat_knot_y)
 

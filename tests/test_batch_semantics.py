@@ -193,3 +193,22 @@ def test_primitives_work_under_inference_mode(name, dtype, demos, promp, vmp, pr
             y_via = m.mean(z_via[0])[None] + 0.05
             mean = m.condition(z_via, y_via).mean(z_via[0])
             torch.testing.assert_close(mean, y_via, rtol=0, atol=1e-4)
+
+
+@pytest.mark.parametrize("grid_batch", [(1,), (1, 1)], ids=["[1, n_z]", "[1, 1, n_z]"])
+@pytest.mark.parametrize("name", ["promp", "vmp", "prodmp"])
+def test_a_grid_with_leading_ones_decodes_as_the_shared_grid(name, grid_batch, promp, vmp, prodmp):
+    """One grid with leading ones (the environment's [1, n_z] at one trajectory) takes the shared grid's path
+    on a batch of three conditionings: the same means as the shared grid, with the grid's dimensions in the
+    batch shape, and as the grid expanded to one row per trajectory (the path it took before)."""
+    model = {"promp": promp, "vmp": vmp, "prodmp": prodmp}[name]
+    z_via = torch.tensor([[0.2, 0.6], [0.3, 0.7], [0.4, 0.8]], dtype=F64)
+    y_via = model.mean(z_via) + torch.tensor([0.05, 0.8, -0.4], dtype=F64)[:, None, None]  # both VMP branches
+    conditioned = model.condition(z_via, y_via)
+    with torch.no_grad(), hvmp.validation(False):
+        shared = conditioned.mean(Z)  # [3, n_z, D]
+        ones = conditioned.mean(Z.reshape(*grid_batch, -1))
+        per_row = conditioned.mean(Z.expand(3, -1))
+    assert ones.shape == (*grid_batch[:-1], 3, Z.numel(), model.n_dof)
+    torch.testing.assert_close(ones.reshape(shared.shape), shared, **TOL)
+    torch.testing.assert_close(per_row, shared, **TOL)
