@@ -405,7 +405,10 @@ class ProDMP:
 
     @classmethod
     def _unchecked(cls, shape, y0, dy0) -> ProDMP:
-        """A ProDMP of parts that already passed ``__init__``'s checks (a conditioning's result)."""
+        """A ProDMP of parts that already passed ``__init__``'s checks (a conditioning's result); a subclass
+        with its own ``__init__`` gets it called."""
+        if cls.__init__ is not ProDMP.__init__:
+            return cls(shape, y0, dy0)
         self = cls.__new__(cls)
         self._assign(shape, y0, dy0)
         return self

@@ -179,8 +179,11 @@ class ProMP:
     @classmethod
     def _unchecked(cls, basis, mean_w, cov_w, obs_cov, downdate, prior_factor) -> ProMP:
         """A ProMP of parts that already passed ``__init__``'s checks as one (a conditioning's result: a new
-        weight mean of the same shape, dtype and device, and the prior's other parts). Those checks cost as much
-        as the arithmetic of conditioning a few trajectories."""
+        weight mean of the prior's dtype and device, batched as the via points broadcast with it, and the
+        prior's other parts). Those checks cost as much as the arithmetic of conditioning a few trajectories. A
+        subclass with its own ``__init__`` gets it called, as before."""
+        if cls.__init__ is not ProMP.__init__:
+            return cls(basis, mean_w, cov_w, obs_cov, downdate, prior_factor=prior_factor)
         self = cls.__new__(cls)
         self._assign(basis, mean_w, cov_w, obs_cov, downdate, prior_factor)
         return self

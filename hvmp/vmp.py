@@ -88,7 +88,10 @@ class VMP:
 
     @classmethod
     def _unchecked(cls, shape, knot_z, knot_y, confidence, inside, via_d2) -> VMP:
-        """A VMP of parts that already passed ``__init__``'s checks (a conditioning's result)."""
+        """A VMP of parts that already passed ``__init__``'s checks (a conditioning's result); a subclass with
+        its own ``__init__`` gets it called."""
+        if cls.__init__ is not VMP.__init__:
+            return cls(shape, knot_z, knot_y, confidence, inside=inside, via_d2=via_d2)
         self = cls.__new__(cls)
         self._assign(shape, knot_z, knot_y, confidence, inside, via_d2)
         return self

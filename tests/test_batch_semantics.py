@@ -212,3 +212,27 @@ def test_a_grid_with_leading_ones_decodes_as_the_shared_grid(name, grid_batch, p
     assert ones.shape == (*grid_batch[:-1], 3, Z.numel(), model.n_dof)
     torch.testing.assert_close(ones.reshape(shared.shape), shared, **TOL)
     torch.testing.assert_close(per_row, shared, **TOL)
+
+
+@pytest.mark.parametrize("name", ["promp", "vmp", "prodmp"])
+def test_a_subclass_constructor_runs_on_conditioning_results(name, promp, vmp, prodmp):
+    """Conditioning skips the constructor's checks for hvmp's own classes; a subclass that defines its own
+    ``__init__`` still gets it called on every result, and keeps its type."""
+    model = {"promp": promp, "vmp": vmp, "prodmp": prodmp}[name]
+    base = type(model)
+
+    class Tagged(base):
+        def __init__(self, *args, **kwargs):
+            super().__init__(*args, **kwargs)
+            self.tag = "mine"
+
+    state = model.state_dict()
+    tagged = (
+        Tagged.from_state_dict(state) if name != "promp" else Tagged(model.basis, model.mean_w, model.cov_w)
+    )
+    z_via = torch.tensor([[0.3, 0.7]], dtype=F64)
+    conditioned = tagged.condition(z_via, model.mean(z_via) + 0.1)
+    assert type(conditioned) is Tagged and conditioned.tag == "mine"
+    torch.testing.assert_close(
+        conditioned.mean(Z), model.condition(z_via, model.mean(z_via) + 0.1).mean(Z), **TOL
+    )

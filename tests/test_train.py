@@ -604,6 +604,12 @@ def test_bfloat16_products_asked_for_on_an_emulating_device_warn_naming_the_fiel
     else:
         assert len(messages) == 1 and "network.matmul_dtype=bfloat16 on cpu" in messages[0]
         assert "network.matmul_dtype=auto" in messages[0]
+    # one hidden layer has no hidden product: nothing would run in bfloat16, so nothing to warn about
+    one_layer = compose_tiny(**{"network.matmul_dtype": "bfloat16", "network.hidden_sizes": [32]})
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        factory.matmul_dtype(one_layer, torch.device("cpu"))
+    assert not [w for w in caught if "matmul_dtype" in str(w.message)]
 
 
 @pytest.mark.parametrize("native", [False, True])

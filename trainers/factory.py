@@ -146,7 +146,14 @@ def matmul_dtype(cfg: DictConfig, device: torch.device) -> torch.dtype:
     name = OmegaConf.select(cfg, "network.matmul_dtype", default="float32")
     if name == "auto":
         return torch.bfloat16 if native_bfloat16(device) else torch.float32
-    if name == "bfloat16" and not native_bfloat16(device):
+    hidden = OmegaConf.select(cfg, "network.hidden_sizes", default=[256, 256])
+    # warned where bfloat16 products would run (one hidden layer has none) on a device native_bfloat16 probes
+    if (
+        name == "bfloat16"
+        and len(hidden) >= 2
+        and torch.device(device).type in ("cpu", "cuda")
+        and not native_bfloat16(device)
+    ):
         warnings.warn(
             f"network.matmul_dtype=bfloat16 on {torch.device(device)}, which has no native bfloat16 products: "
             "torch emulates them, and the gradient step is many times slower than in float32 (186 against 14.7 "
