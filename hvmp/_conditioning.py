@@ -166,7 +166,7 @@ class FastGain:
     # batch-first views for callers that inspect the terms (VMP's inside test, the lazy covariance)
     @property
     def phi(self) -> torch.Tensor:
-        return self.phi_t.permute(2, 1, 0).reshape(*self.batch, self.n_via, -1)
+        return self.phi_t.permute(2, 1, 0).reshape(*self.batch, self.n_via, self.phi_t.shape[0])
 
     @property
     def s(self) -> torch.Tensor:
@@ -175,7 +175,7 @@ class FastGain:
 
     def via_mean(self) -> torch.Tensor:
         """Prior mean at the via points, [*B, V, D]."""
-        return self.mean_t.permute(2, 1, 0).reshape(*self.batch, self.n_via, -1)
+        return self.mean_t.permute(2, 1, 0).reshape(*self.batch, self.n_via, self.mean_t.shape[0])
 
     def via_cov(self) -> torch.Tensor:
         """Prior covariance (no observation noise) at each via point, [*B, V, D, D]."""
@@ -265,7 +265,7 @@ class Gain:
             d = self._ut.shape[-1] // k
             if c.shape[:-2] == self._ut.shape[:-2]:  # bmm on the flattened batch, without matmul's views
                 delta = torch.bmm(c.reshape(-1, 1, c.shape[-2]), self._ut.reshape(-1, *self._ut.shape[-2:]))
-                delta = delta.view(*c.shape[:-2], -1)  # [*B, DK]
+                delta = delta.view(*c.shape[:-2], self._ut.shape[-1])  # [*B, DK]
             else:
                 delta = (c.transpose(-1, -2) @ self._ut).squeeze(-2)
             return delta.reshape(*delta.shape[:-1], d, k)

@@ -505,7 +505,7 @@ class ProMP:
         cov = torch.einsum("...zk,...dkel,...zl->...zde", phi, sig, phi)
         downdate = self.downdate
         if downdate is not None:
-            w = downdate.reshape(*downdate.shape[:-2], d, k, -1)
+            w = downdate.reshape(*downdate.shape[:-2], d, k, downdate.shape[-1])  # sizes spelled: B may be 0
             pw = torch.einsum("...zk,...dkm->...zdm", phi, w)
             cov = cov - pw @ pw.transpose(-1, -2)
         return 0.5 * (cov + cov.transpose(-1, -2))
@@ -577,7 +577,7 @@ class ProMP:
         dev = self._prior_deviation(draws, prior_cov, exact_prior=base is None, generator=generator)
         for step in reversed(steps):
             dev = step.correct(dev, draws, generator, self.dtype)  # in SOLVE_DTYPE from here on
-        w = self.mean_w.reshape(*self.mean_w.shape[:-2], -1, 1) + dev.to(self.dtype)
+        w = self.mean_w.reshape(*self.mean_w.shape[:-2], self.n_weights, 1) + dev.to(self.dtype)
         w = w.reshape(*w.shape[:-2], self.n_dof, self.basis.n_basis)
         return self._decode(phi, w)
 
@@ -702,8 +702,9 @@ class ProMP:
             ut = ut.reshape(*ut.shape[:-3], n_via * d, d * k)
         if self._downdate is not None:
             w = self.downdate  # [*B, DK, M]
-            hw = torch.einsum("...vl,...dlm->...vdm", phi, w.reshape(*w.shape[:-2], d, k, -1))
-            ut = ut - (hw.reshape(*hw.shape[:-3], n_via * d, -1) @ w.transpose(-1, -2))
+            m = w.shape[-1]
+            hw = torch.einsum("...vl,...dlm->...vdm", phi, w.reshape(*w.shape[:-2], d, k, m))
+            ut = ut - (hw.reshape(*hw.shape[:-3], n_via * d, m) @ w.transpose(-1, -2))
         # S[n, (u, e)] = sum_l U^T[n, (e, l)] phi[u, l]: a batched matmul with the via and DoF axes folded
         if ut.shape[:-2] == phi.shape[:-2]:  # bmm on the flattened batch: fewer dispatched views than matmul
             s = torch.bmm(ut.reshape(-1, n_via * d * d, k), phi.reshape(-1, n_via, k).transpose(1, 2))
@@ -713,7 +714,7 @@ class ProMP:
         s = (
             s.reshape(*s.shape[:-2], n_via * d, d, n_via)
             .transpose(-1, -2)
-            .reshape(*s.shape[:-2], n_via * d, -1)
+            .reshape(*s.shape[:-2], n_via * d, n_via * d)  # sizes spelled: -1 is ambiguous for an empty batch
         )
         if not dense:  # LAPACK reads the lower triangle only, and the dense path never differentiates
             s = 0.5 * (s + s.transpose(-1, -2))

@@ -236,3 +236,23 @@ def test_a_subclass_constructor_runs_on_conditioning_results(name, promp, vmp, p
     torch.testing.assert_close(
         conditioned.mean(Z), model.condition(z_via, model.mean(z_via) + 0.1).mean(Z), **TOL
     )
+
+
+@pytest.mark.parametrize("dense", [True, False], ids=["dense", "batch_last"])
+@pytest.mark.parametrize("name", ["promp", "vmp", "prodmp"])
+def test_an_empty_batch_conditions_decodes_and_samples(name, dense, promp, vmp, prodmp, monkeypatch):
+    """Zero trajectories (an environment step where no row needs a new segment) are a batch like any other:
+    conditioning, chained conditioning, means on both grid layouts, covariances and samples give empty results
+    of the right shapes, on the small-batch dense path and on the batch-last path (a reshape with -1 used to be
+    ambiguous there)."""
+    if not dense:
+        monkeypatch.setattr(hvmp.promp, "DENSE_MAX_BATCH", -1)
+    model = {"promp": promp, "vmp": vmp, "prodmp": prodmp}[name]
+    d, n_z = model.n_dof, Z.numel()
+    conditioned = model.condition(torch.empty(0, 2, dtype=F64), torch.empty(0, 2, d, dtype=F64))
+    again = conditioned.condition(torch.empty(0, 1, dtype=F64), torch.empty(0, 1, d, dtype=F64))
+    for m in (conditioned, again):
+        assert m.batch_shape == (0,)
+        assert m.mean(Z).shape == m.mean(Z.expand(0, -1)).shape == (0, n_z, d)
+        assert m.cov(Z).shape == (0, n_z, d, d)
+        assert m.sample(3, Z).shape == (3, 0, n_z, d)
