@@ -634,6 +634,11 @@ class ProMP:
             raise ValueError(
                 f"z_via {tuple(z_via.shape)} and y_via {tuple(y_via.shape)} disagree on [*B, n_via]"
             ) from None
+        if z_via.shape[-1] == 0 or y_via.shape[-2] == 0:
+            raise ValueError(
+                f"z_via {tuple(z_via.shape)} and y_via {tuple(y_via.shape)} hold no via point (n_via = 0); "
+                "condition on at least one, or use the primitive itself"
+            )
         V.check_phase_range(z_via, "z_via")
         V.check_finite(y_via, "y_via")
         if cov_via is not None:

@@ -171,6 +171,8 @@ def test_vmp_constructor(vmp):
             torch.zeros(3, 1, 2),
             r"z_via \(2, 1\) and y_via \(3, 1, 2\) disagree",
         ),
+        (torch.zeros(2, 0), torch.zeros(2, 0, 2), r"hold no via point \(n_via = 0\)"),
+        (torch.zeros(2, 1), torch.zeros(2, 0, 2), r"hold no via point \(n_via = 0\)"),
     ],
 )
 def test_via_point_shapes(model, z_via, y_via, match):
