@@ -161,7 +161,7 @@ hydra:
     dir: "${hvmp_resumed:${resume},${resume},'runs/${dataset.name}/${mp.name}-${phase.name}/seed=${seed}/${now:%Y-%m-%d_%H-%M-%S}'}"
   sweep:
     dir: runs/sweeps/${now:%Y-%m-%d_%H-%M-%S}
-    subdir: ${hydra.job.override_dirname}
+    subdir: ${hvmp_run_dirname:${hydra.job.override_dirname}}  # long override lists: shortened + hash
   # `resume=<run dir>` continues in that directory; keep hydra's record of the original launch there.
   # A fresh launch into a directory holding a checkpoint is refused; it must not overwrite the record either.
   output_subdir: ${hvmp_launch_record:${resume},${oc.select:hydra.runtime.output_dir,null},.hydra/resumed,.hydra}

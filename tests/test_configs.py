@@ -318,3 +318,23 @@ def test_the_batched_launcher_tells_each_group_how_many_processes_share_the_mach
     monkeypatch.setattr(trainers.train, "train_many", lambda group, processes: seen.append(processes))
     _train_group([], 3)
     assert seen == [3]
+
+
+def test_sweep_run_directories_stay_within_file_name_limits():
+    """A sweep's run directory is named by its overrides; a long list (an ablation with many of them) keeps
+    its readable beginning and a hash of the whole, within the 255 bytes a file name may have, distinct for
+    lists that differ only at the end. Short names stay as they are."""
+    from trainers.config import RUN_DIRNAME_MAX_BYTES, run_dirname
+
+    short = "dataset=angle,mp=promp,phase=linear,seed=0"
+    assert run_dirname(short) == short
+    long = ",".join(f"env.overrides.reward_weights.r_{i}=0.{i}" for i in range(40))
+    names = {run_dirname(long + ",seed=0"), run_dirname(long + ",seed=1")}
+    assert len(names) == 2
+    for name in names:
+        assert len(name.encode()) == RUN_DIRNAME_MAX_BYTES <= 255 and name.startswith(long[:100])
+    multibyte = "dataset.name=" + "Ä" * 150  # never cut inside a character
+    assert len(run_dirname(multibyte).encode()) <= RUN_DIRNAME_MAX_BYTES
+    with initialize_config_dir(config_dir=CONFIG_DIR, version_base=None):
+        cfg = compose("train", return_hydra_config=True)
+    assert "hvmp_run_dirname" in OmegaConf.to_container(cfg.hydra.sweep)["subdir"]

@@ -7,6 +7,7 @@ minutes into a run (an unknown dataset, a negative budget, a batch larger than t
 
 from __future__ import annotations
 
+import hashlib
 import importlib
 import importlib.util
 import math
@@ -61,6 +62,25 @@ def _launch_record(resume, output_dir, resumed: str, fresh: str):
 
 
 OmegaConf.register_new_resolver("hvmp_launch_record", _launch_record, replace=True)
+
+#: a sweep's run directory is named by its overrides (hydra's ``override_dirname``); file systems allow 255 bytes
+#: per name, and an ablation with many overrides exceeds that (``OSError: File name too long``)
+RUN_DIRNAME_MAX_BYTES = 200
+
+
+def run_dirname(overrides: str) -> str:
+    """``overrides`` as a directory name: itself up to :data:`RUN_DIRNAME_MAX_BYTES` bytes, beyond that its
+    readable beginning and a hash of the whole, so that runs differing only at the end keep distinct names.
+    Nothing reads a run's settings from its name (each run directory holds its config), so a shortened name
+    loses nothing."""
+    encoded = str(overrides).encode()
+    if len(encoded) <= RUN_DIRNAME_MAX_BYTES:
+        return str(overrides)
+    digest = hashlib.sha1(encoded).hexdigest()[:12]
+    return encoded[: RUN_DIRNAME_MAX_BYTES - len(digest) - 1].decode(errors="ignore") + "-" + digest
+
+
+OmegaConf.register_new_resolver("hvmp_run_dirname", run_dirname, replace=True)
 
 
 def _fail(field: str, value, requirement: str) -> None:
