@@ -123,12 +123,14 @@ def squared_norm_after_solve_small(cov: torch.Tensor, b: torch.Tensor) -> torch.
         raise ValueError(f"squared_norm_after_solve_small takes n <= 2, got n = {n}")
     s00, _, s10, s11 = cov.reshape(*cov.shape[:-2], 4).unbind(-1)
     b0, b1 = b.unbind(-1)
-    l00 = s00.clamp_min(tiny).sqrt()
-    l10 = s10 * l00.reciprocal()
-    l11 = (s11 - l10.square()).clamp_min(tiny).sqrt()
-    y0 = b0 / l00
-    y1 = (b1 - l10 * y0) / l11
-    return y0.square() + y1.square()
+    # squared pivots, no square roots: l00^2 = s00, l11^2 = s11 - s10^2 / s00 (each clamped, as cholesky_bl
+    # clamps them), and |L^-1 b|^2 = b0^2 / l00^2 + (b1 - s10 b0 / s00)^2 / l11^2; fused products keep the
+    # dispatched operations at 12 (at a few via points each one costs more than its arithmetic)
+    p00 = s00.clamp_min(tiny)
+    ratio = s10 / p00
+    p11 = torch.addcmul(s11, ratio, s10, value=-1.0).clamp_min(tiny)
+    rest = torch.addcmul(b1, ratio, b0, value=-1.0)
+    return torch.addcdiv(b0.square() / p00, rest.square(), p11)
 
 
 def cholesky(s: torch.Tensor) -> torch.Tensor:
