@@ -51,7 +51,11 @@ DENSE_MAX_BATCH = 256
 def _solve_dtype(dtype: torch.dtype, device: torch.device) -> torch.dtype:
     """The dtype a primitive of ``dtype`` on ``device`` conditions in: never narrower than its own, and its own
     on Apple's MPS, which has no float64."""
-    return dtype if device.type == "mps" else torch.promote_types(dtype, SOLVE_DTYPE)
+    if device.type == "mps" or dtype == SOLVE_DTYPE or dtype == torch.float64:
+        return dtype
+    if dtype == torch.float32 and SOLVE_DTYPE == torch.float64:  # the common case, without a dispatched op
+        return SOLVE_DTYPE
+    return torch.promote_types(dtype, SOLVE_DTYPE)
 
 
 def _check_dtype(dtype: torch.dtype) -> None:
@@ -472,6 +476,10 @@ class ProMP:
         mean : tensor, shape (*B, n_z, n_dof)
         """
         z = self.check_phases(z)
+        if 1 < z.dim() <= self.mean_w.dim() - 1 and z.shape[:-1].numel() == 1:
+            # one grid with leading ones that the batch absorbs ([1, n_z], the environment's layout at one
+            # trajectory): the shared grid's single GEMM gives the same values and shape
+            return self._decode(self.basis(z.reshape(z.shape[-1])), self.mean_w)
         if z.dim() > 1 and not needs_grad(z, self.mean_w):  # a grid per trajectory: its basis by chunks
             out = decode_t_rows(self.basis, z, self.mean_w)
             if out is not None:
@@ -781,7 +789,9 @@ class ProMP:
         n_via = z_via.shape[-1]
         wide = self._wide()  # every product and the solve in SOLVE_DTYPE; only the result is cast back
         gain = self.via_terms(z_via) if terms is None else terms
-        y_via = y_via.to(wide.dtype)
+        # contiguous in the cast the dtype needs anyway: a transposed y_via (a decoded mean) would otherwise
+        # make the residual's reshape below copy it once more
+        y_via = y_via.to(wide.dtype, memory_format=torch.contiguous_format)
         cov_via = None if cov_via is None else cov_via.to(wide.dtype)
         if isinstance(gain, FastGain):
             mean_w, chol = gain.solve(y_via, cov_via)
