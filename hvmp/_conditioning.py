@@ -310,6 +310,24 @@ class Pending:
         c = _linalg.cholesky_solve(innovation, chol)  # [n, *B, V*D, 1]
         return dev - (gain.ut() * c).sum(-2).unsqueeze(-1)
 
+    def map(self, take) -> Pending:
+        """This record with every batched tensor ``x`` replaced by ``take(x, n)`` (``n``: its trailing,
+        non-batch dimensions), the older conditionings' too: indexed, expanded or moved copies of a conditioned
+        primitive keep the record that :meth:`correct` replays, so their samples stay pathwise (smooth in the
+        via points) instead of falling back to a root of the covariance. The terms become a dense
+        :class:`Gain` (``phi``, ``S`` and ``U^T``: all that :meth:`correct` and :meth:`resolve` read)."""
+        old = (
+            self.old.map(take)
+            if isinstance(self.old, Pending)
+            else None
+            if self.old is None
+            else take(self.old, 2)
+        )
+        gain = self.gain
+        dense = Gain(take(gain.phi, 2), take(gain.s, 2), ut=take(gain.ut(), 2))
+        cov_via = None if self.cov_via is None else take(self.cov_via, 3)
+        return Pending(old, dense, take(self.chol, 2), cov_via)
+
     @property
     def shape(self) -> torch.Size:
         """The resolved factor's shape, [*B, DK, M]; computed once (every ``batch_shape`` of a conditioned

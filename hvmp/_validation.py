@@ -121,6 +121,16 @@ def as_tensor(
     return out if out.dtype in _FLOATS else out.to(torch.get_default_dtype())
 
 
+def device_and_dtype(device, dtype) -> tuple:
+    """A primitive's ``to(device, dtype)`` arguments, accepting torch's ``to(dtype)`` idiom: a dtype given
+    first is the dtype."""
+    if isinstance(device, torch.dtype):
+        if dtype is not None:
+            raise TypeError(f"to() got two dtypes: {device} and {dtype}")
+        return None, device
+    return device, dtype
+
+
 _ENABLED = True
 
 
@@ -148,6 +158,23 @@ def validation(enabled: bool):
 def check_finite(value: torch.Tensor, name: str) -> None:
     if _ENABLED and not bool(torch.isfinite(value).all()):
         raise ValueError(f"{name} contains NaN or inf")
+
+
+def check_psd(cov: torch.Tensor, name: str) -> None:
+    """``cov [*, n, n]`` symmetric positive semi-definite, to round-off (eigenvalues down to ``-100 eps`` of the
+    largest one's magnitude): an indefinite covariance would give NaN means a few operations later."""
+    if not _ENABLED or cov.numel() == 0:
+        return
+    scale = cov.abs().amax(dim=(-2, -1)).clamp_min(torch.finfo(cov.dtype).tiny)
+    tol = 100 * torch.finfo(cov.dtype).eps * scale
+    if bool(((cov - cov.transpose(-1, -2)).abs().amax(dim=(-2, -1)) > tol).any()):
+        raise ValueError(f"{name} must be symmetric")
+    low = torch.linalg.eigvalsh(cov.detach()).amin(-1)
+    if bool((low < -tol).any()):
+        raise ValueError(
+            f"{name} must be positive semi-definite, got an eigenvalue of {float(low.min()):.3g} (a covariance "
+            "of the via point's position)"
+        )
 
 
 def check_phase_range(z: torch.Tensor, name: str) -> None:

@@ -19,7 +19,8 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from hvmp.basis import NormalizedRBF
+from hvmp import _linalg
+from hvmp.basis import basis_from_state, basis_state
 from hvmp.promp import ProMP
 
 __all__ = ["ProMPModule"]
@@ -49,12 +50,13 @@ class ProMPModule(nn.Module):
             raise ValueError(f"promp must be unbatched, got batch_shape {tuple(promp.batch_shape)}")
         self.basis = promp.basis
         self.mean_w = nn.Parameter(promp.mean_w.detach().clone())
-        cov = promp.cov_w.detach()
-        # a tiny relative jitter: a conditioned covariance is only semi-definite
+        # factored in the solve dtype (float64 where available), where a conditioned covariance is semi-definite
+        # to round-off: rounded to float32 first, exact via points leave it indefinite by ~1e-8
+        cov = promp._wide().cov_w.detach()
         eye = torch.eye(cov.shape[-1], dtype=cov.dtype, device=cov.device)
-        jitter = 1e-10 if cov.dtype == torch.float64 else 1e-6
-        factor = torch.linalg.cholesky(cov + jitter * cov.diagonal().mean() * eye)
-        self.cov_factor = nn.Parameter(factor)
+        jitter = (1e-10 if cov.dtype == torch.float64 else 1e-6) * cov.diagonal().mean()
+        factor = _linalg.jittered_cholesky(0.5 * (cov + cov.T) + jitter * eye)
+        self.cov_factor = nn.Parameter(factor.to(promp.dtype))
         self.register_buffer("obs_cov", promp.obs_cov.detach().clone())
 
     @property
@@ -68,10 +70,10 @@ class ProMPModule(nn.Module):
         return ProMP(self.basis, self.mean_w, self.cov_w, self.obs_cov)
 
     def get_extra_state(self) -> dict:
-        return {"n_basis": self.basis.n_basis, "width": self.basis.width, "margin": self.basis.margin}
+        return basis_state(self.basis)  # any registered basis (normalized RBFs, ProDMP's), as ProMP saves it
 
     def set_extra_state(self, state: dict) -> None:
-        self.basis = NormalizedRBF(state["n_basis"], width=state["width"], margin=state["margin"])
+        self.basis = basis_from_state(state)
 
     def extra_repr(self) -> str:
         return f"n_dof={self.mean_w.shape[0]}, basis={self.basis}"

@@ -57,6 +57,13 @@ class ProDMPBasis:
     one, would over-regularize the fit and leave almost no prior variance outside the demonstrations' span. The
     goal column is not scaled: its weight is the goal itself.
 
+    Derivatives in phase: autograd differentiates the interpolant, which is exact for what ``__call__``
+    returns but has a kink at every grid node (every ``1 / (n_grid - 1)`` in phase: 0.23 and 0.5 are nodes
+    at the default 2001). There autograd gives a one-sided derivative and a central finite difference (or
+    ``torch.autograd.gradcheck``) straddles the kink; both stay within ``O(1 / n_grid)`` of the true
+    derivative (0.1-0.7 % here). :meth:`derivatives` (and ``ProDMP.time_derivative``) use the exact integrands
+    instead: smooth, and the better choice for velocities.
+
     Parameters
     ----------
     n_forcing : int
@@ -481,6 +488,7 @@ class ProDMP:
 
     def to(self, device=None, dtype=None) -> ProDMP:
         """A copy on another device and/or in another floating dtype."""
+        device, dtype = V.device_and_dtype(device, dtype)
         return type(self)(
             self.shape.to(device, dtype),
             self.y0.to(device=device, dtype=dtype),
@@ -513,7 +521,7 @@ class ProDMP:
     # -- decoding ------------------------------------------------------------------------------------
     def offset(self, z) -> torch.Tensor:
         """The initial-state term at phases ``z [*Bz, n_z]``: [*B, n_z, n_dof]."""
-        return self.basis.offset(self.shape.check_phases(z), self.y0, self.dy0)
+        return self.basis.offset(self.shape.check_phases(z, owner=self), self.y0, self.dy0)
 
     def mean(self, z) -> torch.Tensor:
         """Mean trajectory at phases ``z``.
@@ -527,7 +535,7 @@ class ProDMP:
         -------
         mean : tensor, shape (*B, n_z, n_dof)
         """
-        z = self.shape.check_phases(z)
+        z = self.shape.check_phases(z, owner=self)
         # one GEMM for the weights and the initial state: [w; g; y0; dy0] against the basis beside c(z)
         mean_w, y0, dy0 = self.shape.mean_w, self.y0, self.dy0
         batch = V.broadcast_shapes(mean_w.shape[:-2], y0.shape[:-1], dy0.shape[:-1])
@@ -558,7 +566,7 @@ class ProDMP:
         initial-state term adds ``rate c'`` or ``rate^2 c'' + rate_derivative c'`` to the mean."""
         mean, cov = self.shape.time_derivative(z, order, rate, rate_derivative)
         cov = self._batched(cov)
-        z = self.shape.check_phases(z)
+        z = self.shape.check_phases(z, owner=self)
         first = self.basis.offset(z, self.y0, self.dy0, order=1)
         if order == 1:
             return mean + V.as_tensor(rate, "rate", like=z).unsqueeze(-1) * first, cov
@@ -602,10 +610,23 @@ class ProDMP:
         at_zero = z_via == 0
         # On a GPU (and under torch.compile) a where over the batch, not a host sync on whether any via point
         # is at z = 0; on the CPU that check is cheaper than the where's six operations it usually skips
-        if z_via.device.type != "cpu" or torch.compiler.is_compiling() or bool(at_zero.any()):
+        known = z_via.device.type == "cpu" and not torch.compiler.is_compiling()
+        if not known or bool(at_zero.any()):
             at_start = at_zero.to(y_via.dtype).unsqueeze(-1)  # [*B, n_via, 1]
             count = at_start.sum(-2)  # [*B, 1]
             y0 = torch.where(count > 0, (y_via * at_start).sum(-2) / count.clamp_min(1), self.y0)
+            # y0 is a parameter, not part of the weight distribution: earlier via points were solved for the
+            # current one, and a new start would move the trajectory under them (chained != joint)
+            if (
+                self.shape._downdate is not None
+                and (known or (V.enabled() and not torch.compiler.is_compiling()))
+                and bool((y0 != self.y0).any())
+            ):
+                raise ValueError(
+                    "z_via has a via point at z = 0, which sets the initial position y0, but this ProDMP is "
+                    "conditioned already: its earlier via points were solved for the current y0 and would "
+                    "move. Condition on all via points in one call, or put the one at z = 0 in the first call"
+                )
         else:  # the shape the where gives: the via points' batch and the initial state's
             batch = V.broadcast_shapes(z_via.shape[:-1], y_via.shape[:-2], self.y0.shape[:-1])
             y0 = V.expand_to(self.y0, (*batch, self.n_dof))

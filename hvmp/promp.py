@@ -367,7 +367,8 @@ class ProMP:
         return self._cov_w
 
     def to(self, device=None, dtype=None) -> ProMP:
-        """A copy on another device and/or in another floating dtype."""
+        """A copy on another device and/or in another floating dtype (``promp.to(torch.float64)`` works too)."""
+        device, dtype = V.device_and_dtype(device, dtype)
 
         def move(x):
             return None if x is None else x.to(device=device, dtype=dtype)
@@ -380,9 +381,13 @@ class ProMP:
             # rounded float32 matrix next to a float64 factor makes a later conditioning's system indefinite
             cov = f @ f.T + lam * torch.eye(f.shape[0], dtype=f.dtype, device=f.device)
             factor = (f, lam)
-        raw = self._raw_downdate()
-        if raw is not None:  # kept as solved: never narrower than the new primitive's solve dtype
-            raw = raw.to(device=mean_w.device, dtype=_solve_dtype(mean_w.dtype, mean_w.device))
+        wide = _solve_dtype(mean_w.dtype, mean_w.device)  # kept as solved: never narrower than the new solve
+        if isinstance(
+            self._downdate, Pending
+        ):  # the record of the via points moves along: samples stay pathwise
+            raw = self._downdate.map(lambda x, _: x.to(device=mean_w.device, dtype=wide))
+        else:
+            raw = None if self._downdate is None else self._downdate.to(device=mean_w.device, dtype=wide)
         return type(self)(self.basis, mean_w, cov, move(self.obs_cov), raw, prior_factor=factor)
 
     def state_dict(self) -> dict:
@@ -423,16 +428,22 @@ class ProMP:
         term through it when their batch comes from their other tensors."""
         if self.batch_shape == batch:
             return self
-        raw = self._raw_downdate()  # as solved, as indexing keeps it
         shared_cov = self.prior_cov_w.dim() == 2
         return type(self)(
             self.basis,
             self.mean_w.expand(*batch, *self.mean_w.shape[-2:]),
             self.prior_cov_w if shared_cov else self.prior_cov_w.expand(*batch, *self.prior_cov_w.shape[-2:]),
             self.obs_cov,
-            None if raw is None else raw.expand(*batch, *raw.shape[-2:]),
+            self._mapped_downdate(lambda x, tail: x.expand(*batch, *x.shape[x.dim() - tail :])),
             prior_factor=self._prior_factor if shared_cov else None,
         )
+
+    def _mapped_downdate(self, take):
+        """The downdate as solved with ``take(x, n_trailing)`` applied to its batched tensors: a pending
+        conditioning's whole record (:meth:`Pending.map`), so that copies still sample pathwise."""
+        if isinstance(self._downdate, Pending):
+            return self._downdate.map(take)
+        return None if self._downdate is None else take(self._downdate, 2)
 
     def __getitem__(self, index) -> ProMP:
         """Index the batch dimensions, e.g. ``promp[3]`` or ``promp[mask]``."""
@@ -442,24 +453,35 @@ class ProMP:
 
         index = V.batch_index(index, len(batch), type(self).__name__)
 
-        def take(x):
-            return None if x is None else x.expand(*batch, *x.shape[-2:])[index]
+        def take(x, tail=2):
+            return x.expand(*batch, *x.shape[x.dim() - tail :])[index]
 
         shared_cov = self.prior_cov_w.dim() == 2
         cov = self.prior_cov_w if shared_cov else take(self.prior_cov_w)
         factor = self._prior_factor if shared_cov else None
         return type(self)(
-            self.basis, take(self.mean_w), cov, self.obs_cov, take(self._raw_downdate()), prior_factor=factor
+            self.basis, take(self.mean_w), cov, self.obs_cov, self._mapped_downdate(take), prior_factor=factor
         )
 
     # -- decoding ------------------------------------------------------------------------------------
     # -- the conditioning interface: what primitives built on a ProMP (VMP's f, ProDMP's forcing weights) use
-    def check_phases(self, z, name: str = "z") -> torch.Tensor:
+    def check_phases(self, z, name: str = "z", owner=None) -> torch.Tensor:
         """``z`` as a tensor of this primitive's dtype and device, shape ``[*B, n_z]``; ``ValueError`` naming
-        ``name`` for a scalar, and (with :func:`hvmp.validation` on) for phases outside [0, 1]."""
+        ``name`` for a scalar, for a grid batch that does not broadcast with the batch shape of ``owner``
+        (default: this primitive; VMP and ProDMP pass themselves), and (with :func:`hvmp.validation` on) for
+        phases outside [0, 1]."""
         z = V.as_tensor(z, name, like=self.mean_w)
         if z.dim() == 0:
             raise ValueError(f"{name} must have shape [*B, n_z] (or [n_z]), got a scalar; use z.reshape(1)")
+        if z.dim() > 1:
+            batch = (self if owner is None else owner).batch_shape
+            try:
+                V.broadcast_shapes(z.shape[:-1], batch)
+            except RuntimeError:
+                raise ValueError(
+                    f"{name} has shape {tuple(z.shape)}: its batch {tuple(z.shape[:-1])} does not broadcast with "
+                    f"the primitive's batch shape {tuple(batch)}; pass [n_z] for one grid shared by the batch"
+                ) from None
         V.check_phase_range(z, name)
         return z
 
@@ -524,6 +546,14 @@ class ProMP:
         z = self.check_phases(z)
         rate = V.as_tensor(rate, "rate", like=z)
         rate_derivative = V.as_tensor(rate_derivative, "rate_derivative", like=z)
+        for name, value in (("rate", rate), ("rate_derivative", rate_derivative)):
+            try:  # one value per phase (or fewer, broadcast): the phase function's dz/dt at z
+                V.broadcast_shapes(value.shape, z.shape)
+            except RuntimeError:
+                raise ValueError(
+                    f"{name} has shape {tuple(value.shape)}, which does not broadcast with z {tuple(z.shape)}"
+                ) from None
+            V.check_finite(value, name)
         first = self.basis.derivatives(z, 1)
         if order == 1:
             return rate.unsqueeze(-1) * first
@@ -631,11 +661,18 @@ class ProMP:
         y_via = V.as_tensor(y_via, "y_via", like=self.mean_w)
         if z_via.dim() < 1:
             raise ValueError("z_via must have shape [*B, n_via], got a scalar; use z_via.reshape(1)")
-        if y_via.dim() != z_via.dim() + 1 or y_via.shape[-1] != self.n_dof:
+        if y_via.dim() < 2 or y_via.shape[-1] != self.n_dof:
             raise ValueError(
                 f"y_via must have shape [*B, n_via, {self.n_dof}] matching z_via {tuple(z_via.shape)}, "
                 f"got {tuple(y_via.shape)}"
             )
+        # batch dimensions broadcast as in torch, also across ranks: phases shared by a batch of positions
+        # (z_via [V], y_via [B, V, D]) or one set of positions at a batch of phases
+        extra = (y_via.dim() - 2) - (z_via.dim() - 1)
+        if extra > 0:
+            z_via = z_via.reshape(*(1,) * extra, *z_via.shape)
+        elif extra < 0:
+            y_via = y_via.reshape(*(1,) * -extra, *y_via.shape)
         try:
             V.broadcast_shapes(z_via.shape, y_via.shape[:-1])
         except RuntimeError:
@@ -657,7 +694,16 @@ class ProMP:
                 raise ValueError(
                     f"cov_via must have shape [*B, n_via, {self.n_dof}, {self.n_dof}], got {tuple(cov_via.shape)}"
                 )
+            try:  # its via axis n_via (or 1), its batch broadcasting with the via points'
+                V.broadcast_shapes(cov_via.shape[:-2], y_via.shape[:-1])
+            except RuntimeError:
+                raise ValueError(
+                    f"cov_via {tuple(cov_via.shape)} does not match the via points (z_via {tuple(z_via.shape)}, "
+                    f"y_via {tuple(y_via.shape)}): expected [*B, n_via, {self.n_dof}, {self.n_dof}] with "
+                    f"n_via = {z_via.shape[-1]} (or 1), or one [{self.n_dof}, {self.n_dof}] for all"
+                ) from None
             V.check_finite(cov_via, "cov_via")
+            V.check_psd(cov_via, "cov_via")
         return z_via, y_via, cov_via
 
     def condition(self, z_via, y_via, cov_via=None) -> ProMP:
@@ -794,6 +840,13 @@ class ProMP:
         y_via = y_via.to(wide.dtype, memory_format=torch.contiguous_format)
         cov_via = None if cov_via is None else cov_via.to(wide.dtype)
         if isinstance(gain, FastGain):
+            batch = V.broadcast_shapes(
+                gain.batch, y_via.shape[:-2], () if cov_via is None else cov_via.shape[:-3]
+            )
+            if (
+                batch != gain.batch
+            ):  # positions (or their covariances) batched beyond the phases: terms per element
+                gain = self.via_terms(z_via.expand(*batch, n_via))
             mean_w, chol = gain.solve(y_via, cov_via)
         else:
             # [*B', V, D]: y_via may broadcast over z_via's batch

@@ -165,6 +165,8 @@ class VMP:
         return chi2_quantile(self.confidence, self.n_dof)
 
     def to(self, device=None, dtype=None) -> VMP:
+        device, dtype = V.device_and_dtype(device, dtype)
+
         def move(x):
             return None if x is None else x.to(device=device, dtype=dtype if x.is_floating_point() else None)
 
@@ -235,7 +237,7 @@ class VMP:
         -------
         h : tensor, shape (*B, n_z, n_dof)
         """
-        z = self.shape.check_phases(z)
+        z = self.shape.check_phases(z, owner=self)
         return _interp(self.knot_z, self.knot_y, z)
 
     def _segments(self):
@@ -267,7 +269,7 @@ class VMP:
 
     def mean(self, z) -> torch.Tensor:
         """Mean trajectory ``h(z) + E[f(z)]``, shape (*B, n_z, n_dof)."""
-        z = self.shape.check_phases(z)
+        z = self.shape.check_phases(z, owner=self)
         mean_w, knot_z, knot_y = self.shape.mean_w, self.knot_z, self.knot_y
         if not needs_grad(z, mean_w, knot_z, knot_y):
             # without autograd: f decoded and h added a chunk of trajectories at a time, in the cache
@@ -312,7 +314,7 @@ class VMP:
         is all ``f``'s (:meth:`ProMP.time_derivative`).
         """
         mean, cov = self.shape.time_derivative(z, order, rate, rate_derivative)
-        z = self.shape.check_phases(z)
+        z = self.shape.check_phases(z, owner=self)
         slope = _slope(self.knot_z, self.knot_y, z)  # [*B', n_z, D]
         factor = V.as_tensor(rate if order == 1 else rate_derivative, "rate", like=z)
         return mean + factor.unsqueeze(-1) * slope, self._batched(cov)
@@ -379,7 +381,7 @@ class VMP:
             cov = cov + cov_via
         d2 = mahalanobis(y_via, h_via + f_mean, cov, squared=True)  # [*B, V]
         inside = (d2 <= self.threshold).all(-1)  # [*B]
-        mask = inside[..., None, None]
+        mask = inside.view(*inside.shape, 1, 1)  # one view, where [..., None, None] dispatches two
         # inside: f absorbs the via point; outside: h does, and f is pinned to its own mean there
         f_target = torch.where(mask, y_via - h_via, f_mean)
         knot_vals = torch.where(mask, h_via, y_via - f_mean)
@@ -414,8 +416,8 @@ def _interp_t(
         # that ends there (x = 1) and the one that starts there (x = 0) would count. A ramp passes gradient
         # on (0, 1] only, so a knot takes the slope of the segment that ends there (the left derivative: the
         # environment decodes a segment up to its via point), and z = 0 that of the first segment.
-        starts_here = x == 0
-        starts_here[..., 1:, :] = False
+        # "the first segment" is the first of positive length: a via point at 0 duplicates the start knot
+        starts_here = (x == 0) & _first_segment(knot_z).unsqueeze(-1)
         x = torch.where((x > 0) | starts_here, x, x.detach())
         base = start if base is None else base + start
         return base + steps @ x.clamp(0.0, 1.0)
@@ -449,12 +451,22 @@ def _slope(knot_z: torch.Tensor, knot_y: torch.Tensor, z: torch.Tensor) -> torch
     """``h'(z)``: the slope of the segment each phase lies in, ``(z_j, z_j+1]`` (the first segment at 0), [*B', n_z, D]."""
     z0, z1 = knot_z[..., :-1, None], knot_z[..., 1:, None]  # [*B, M-1, 1]
     inside = (z.unsqueeze(-2) > z0) & (z.unsqueeze(-2) <= z1)  # [*B', M-1, n_z]
-    first = torch.zeros_like(inside)
-    first[..., 0, :] = True
-    inside = inside | (first & (z.unsqueeze(-2) <= z0))
+    inside = inside | (_first_segment(knot_z).unsqueeze(-1) & (z.unsqueeze(-2) <= z0))
     steps = knot_y[..., 1:, :] - knot_y[..., :-1, :]  # [*B, M-1, D]
     slopes = steps / (z1 - z0).clamp_min(torch.finfo(knot_z.dtype).tiny ** 0.5)
     return inside.transpose(-1, -2).to(slopes.dtype) @ slopes
+
+
+def _first_segment(knot_z: torch.Tensor) -> torch.Tensor:
+    """Which segment is the first of positive length, [*B, M-1] (one True per row; the first segment when all
+    knots coincide): the one whose slope ``h`` has at phase 0. Knots are sorted, so it is the segment that
+    starts at the first knot and ends beyond it; zero-length segments before it come from a via point at 0."""
+    z0, z1 = knot_z[..., :-1], knot_z[..., 1:]
+    first = (z0 == knot_z[..., :1]) & (z1 > z0)
+    # all knots at one phase: no segment of positive length; the first one, as before
+    none = ~first.any(-1, keepdim=True)
+    first[..., :1] |= none
+    return first
 
 
 def _interp(knot_z: torch.Tensor, knot_y: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
