@@ -39,6 +39,12 @@ def mahalanobis(
             raise TypeError(f"{name} must be a torch.Tensor, got {type(value).__name__}")
         if value.dim() < rank:
             raise ValueError(f"{name} must have at least {rank} dimension(s), got shape {tuple(value.shape)}")
+    if not (y.dtype == mean.dtype == cov.dtype) or not (y.device == mean.device == cov.device):
+        # as the primitives do: a silent promotion would hide a float64 point against float32 marginals
+        raise TypeError(
+            f"y, mean and cov must share a dtype and device, got {y.dtype} / {mean.dtype} / {cov.dtype} on "
+            f"{y.device} / {mean.device} / {cov.device}"
+        )
     d = y.shape[-1]
     if mean.shape[-1] != d or cov.shape[-2:] != (d, d):
         raise ValueError(

@@ -219,3 +219,10 @@ def test_vmp_is_refused_as_a_module_source(vmp):
     with pytest.raises(TypeError, match=r"promp must be an hvmp\.ProMP"):
         ProMPModule(vmp)
     assert isinstance(VMP(ProMPModule(vmp.shape)(), vmp.knot_z, vmp.knot_y), VMP)
+
+
+def test_mahalanobis_refuses_mixed_dtypes_as_the_primitives_do():
+    """A float64 point against float32 marginals came back float64, silently."""
+    y, mean, cov = torch.zeros(3, 2), torch.zeros(3, 2), torch.eye(2).expand(3, 2, 2)
+    with pytest.raises(TypeError, match="must share a dtype and device"):
+        hvmp.mahalanobis(y.double(), mean, cov)
