@@ -11,6 +11,7 @@ defaults:
   - logger: csv
   - preset: null      # preset=fast: the settings tuned for wall-clock speed (configs/preset/fast.yaml)
   - experiment: null  # experiment=table4_3_angle: a thesis table's cells as one sweep (configs/experiment/)
+  - override hydra/launcher: sequential  # sweeps: every cell's config on disk before the first trains
 
 seed: 0          # seeds torch, numpy, python and the training envs: same seed, same run on the same number of
                  # threads (runs trained in one process share torch's stream: exploration noise, replay
@@ -75,8 +76,8 @@ collector:
   init_random_frames: 100             # learning starts: uniform random actions, no updates (Table A.1)
   # Runs trained in one process (hydra/launcher=batched) that share a cell (dataset, MP, phase, env; seeds may
   # differ) step one batched environment with one stacked policy call, instead of one environment step and
-  # one policy call per run; each run still stores, logs and checkpoints its own rows. Their scenes then come
-  # from one generator per cell, seeded by the cell's first run (docs/training.md).
+  # one policy call per run; each run still stores, logs and checkpoints its own rows, and its rows draw their
+  # scenes from a generator of their own, seeded by the run's seed (docs/training.md).
   batch_runs: true
 
 replay_buffer:
@@ -168,4 +169,4 @@ hydra:
   job:
     config:
       override_dirname:
-        exclude_keys: [resume, logger, logger.progress_bar, logger.video, hydra/launcher]
+        exclude_keys: [resume, logger, logger.progress_bar, logger.video, hydra/launcher, plan_cache_dir]

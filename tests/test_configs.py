@@ -186,6 +186,12 @@ def test_run_directories_are_named_after_the_cell_and_resume_reuses_its_own():
         (["checkpoint.replay_buffer=no"], r"checkpoint\.replay_buffer \('no'\) must be true or false"),
         (["eval.test_at_end=maybe"], r"eval\.test_at_end \('maybe'\) must be true or false"),
         (["logger.progress_bar=2"], r"logger\.progress_bar \(2\) must be true or false"),
+        # an audit's (session 16): a string's truthiness turned LayerNorm on; a number where a list belongs; an
+        # unknown compile mode failed at the first compiled step, after the run directory was written
+        (["network.critic_layer_norm=no"], r"network\.critic_layer_norm \('no'\) must be true or false"),
+        (["network.hidden_sizes=16"], r"network\.hidden_sizes \(16\) must be a non-empty list"),
+        (["compile.mode=foo"], r"compile\.mode \('foo'\) must be null or one of default"),
+        (["plan_cache_dir=123"], r"plan_cache_dir \(123\) must be a directory path or null"),
     ],
 )
 def test_bad_values_fail_naming_the_field(overrides, field):

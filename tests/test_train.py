@@ -817,3 +817,84 @@ def test_logger_video_logs_one_evaluation_episode_per_evaluation_under_logs_vide
     # without a logger there is nothing to log to
     train(compose_tiny(**quick, logger="none", **{"logger.video": "true"}), tmp_path / "none")
     assert not (tmp_path / "none" / "logs").exists()
+
+
+# -- resuming, as an audit of the command line found it (session 16) ----------------------------------------
+@pytest.mark.parametrize(
+    "change",
+    [
+        "seed=7",
+        "dataset.name=sine",
+        "mp.name=promp",
+        "phase.name=linear",
+        "network.critic_layer_norm=true",
+        "optim.lr=0.1",
+        "loss.gamma=0.5",
+        "collector.init_random_frames=5",
+        "env.num_envs=4",
+    ],
+)
+def test_a_resumed_run_keeps_its_cell_and_learner(tmp_path, change):
+    """``resume=`` with another dataset, MP, phase, seed or learner used to train on and rewrite the saved
+    config, filing a run under a cell it never was; budgets, evaluation and bookkeeping may change, and
+    restating a saved value is no change."""
+    from trainers.train import _resume_config
+
+    run = tmp_path / "run"
+    train(
+        compose_tiny(**{"collector.total_frames": 20, "eval.interval": 0, "eval.test_at_end": "false"}), run
+    )
+    with pytest.raises(
+        ValueError, match=rf"{re.escape(change.split('=')[0])}: a resumed run keeps what it is"
+    ):
+        _resume_config(None, run, [change])
+    same = _resume_config(
+        None, run, ["seed=0", "mp.name=vmp", "collector.total_frames=40", "eval.interval=20"]
+    )
+    assert same.collector.total_frames == 40 and same.eval.interval == 20
+
+
+def test_a_sweep_stopped_before_its_later_cells_started_continues_them_all(tmp_path, tiny_preset):
+    """Every cell's config is on disk before the first trains (the default launcher), so ``resume=<sweep>``
+    finds the cells that never started; and a run whose test at the end failed keeps its training (its
+    checkpoint is written before the test) and is tested when it continues. Here the first cell's test fails
+    (its plan cache cannot be made), which stops the sweep before the second cell starts."""
+    sweep, blocker = tmp_path / "sweep", tmp_path / "a_file"
+    blocker.write_text("not a directory")
+    result = cli(
+        "-m", "mp=promp,vmp", "preset=tiny", tiny_preset, f"hydra.sweep.dir={sweep}",
+        f"plan_cache_dir={blocker / 'plans'}",
+    )  # fmt: skip
+    assert result.returncode != 0
+    first, second = sweep / "mp=promp,preset=tiny", sweep / "mp=vmp,preset=tiny"
+    assert (second / "config.yaml").exists() and not (second / ckpt.CHECKPOINT).exists()
+    state = ckpt.load_checkpoint(first / ckpt.CHECKPOINT)
+    assert state["frames"] == 60 and not state["tested"]  # trained to the end, untested
+    resumed = cli(f"resume={sweep}", f"plan_cache_dir={tmp_path / 'plans'}")
+    assert resumed.returncode == 0, resumed.stderr[-3000:]
+    assert "continuing its 2 unfinished run(s)" in resumed.stdout
+    for run in (first, second):
+        state = ckpt.load_checkpoint(run / ckpt.CHECKPOINT)
+        assert state["frames"] == 60 and state["tested"]
+        returns = read_csv(run / "logs" / "scalars" / "test" / "episode_return.csv")
+        assert [step for step, _ in returns] == [60]  # tested exactly once
+
+
+def test_resume_of_a_directory_that_is_no_run_leaves_nothing_behind(tmp_path):
+    missing = tmp_path / "typo"
+    result = cli(f"resume={missing}")
+    assert result.returncode != 0 and "no such directory; nothing was started" in result.stderr
+    assert not missing.exists()  # hydra's run directory (it is ${resume}) was never made
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    result = cli(f"resume={empty}")
+    assert result.returncode != 0 and "neither a run directory" in result.stderr
+
+
+def test_an_added_key_that_nothing_reads_is_refused_naming_it(tmp_path):
+    """``+optim.weight_decay=0.1`` composed, was saved in config.yaml and read by nothing: a sweep over it made
+    runs that differ in name only."""
+    result = cli(*overrides(), "+optim.weight_decay=0.1", f"hydra.run.dir={tmp_path / 'run'}")
+    assert result.returncode != 0
+    assert "optim.weight_decay: not a key of configs/train.yaml" in result.stderr
+    assert not (tmp_path / "run" / ckpt.CHECKPOINT).exists()

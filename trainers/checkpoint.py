@@ -27,6 +27,8 @@ __all__ = [
     "CHECKPOINT",
     "FORMAT_VERSION",
     "CheckpointError",
+    "checkpoint_frames",
+    "checkpoint_progress",
     "get_rng_state",
     "load_buffer",
     "load_checkpoint",
@@ -75,6 +77,12 @@ def load_checkpoint(path: str | Path) -> dict:
 def checkpoint_frames(path: str | Path) -> int:
     """The env step a checkpoint was written at, read without loading its tensors (memory-mapped): what
     resuming and continuing sweeps check before they build anything."""
+    return checkpoint_progress(path)[0]
+
+
+def checkpoint_progress(path: str | Path) -> tuple[int, bool]:
+    """``(env step, tested)`` of a checkpoint, read as :func:`checkpoint_frames` reads the step: a run
+    checkpointed at its end whose test failed or was killed is not finished yet."""
     path = Path(path)
     try:
         state = torch.load(path, map_location="cpu", weights_only=True, mmap=True)
@@ -84,7 +92,7 @@ def checkpoint_frames(path: str | Path) -> int:
         raise CheckpointError(f"{path}: not a readable checkpoint ({type(err).__name__}: {err})") from err
     if not isinstance(state, dict) or "frames" not in state:
         raise CheckpointError(f"{path}: not a checkpoint of this trainer (no 'frames')")
-    return int(state["frames"])
+    return int(state["frames"]), bool(state.get("tested", False))
 
 
 # -- RNG ---------------------------------------------------------------------------------------------------

@@ -15,7 +15,7 @@ import os
 from pathlib import Path
 
 import torch
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig, ListConfig, OmegaConf
 
 import envs
 import hvmp
@@ -200,10 +200,17 @@ def validate_config(cfg: DictConfig) -> None:
     except (ValueError, TypeError) as err:
         raise ValueError(f"env.overrides: {err}") from None
     _check_reward_terms()
-    if not cfg.network.hidden_sizes or any(
-        isinstance(n, bool) or not isinstance(n, int) or n < 1 for n in cfg.network.hidden_sizes
+    if (
+        not isinstance(cfg.network.hidden_sizes, ListConfig)
+        or not cfg.network.hidden_sizes
+        or any(isinstance(n, bool) or not isinstance(n, int) or n < 1 for n in cfg.network.hidden_sizes)
     ):
-        _fail("network.hidden_sizes", list(cfg.network.hidden_sizes), "a non-empty list of positive integers")
+        sizes = cfg.network.hidden_sizes
+        _fail(
+            "network.hidden_sizes",
+            list(sizes) if isinstance(sizes, ListConfig) else sizes,
+            "a non-empty list of positive integers, e.g. [256,256]",
+        )
     # the registries (register_activation), not copies of their names
     from trainers.factory import ACTIVATIONS, MATMUL_DTYPES
 
@@ -237,6 +244,7 @@ def validate_config(cfg: DictConfig) -> None:
     _check_int(cfg, "loss.num_qvalue_nets", 1)
     for key in (
         "keep_freed_memory",
+        "network.critic_layer_norm",
         "loss.deactivate_vmap",
         "loss.fused_critics",
         "collector.batch_runs",
@@ -314,6 +322,36 @@ def validate_config(cfg: DictConfig) -> None:
         _check_int(cfg, "compile.min_updates", 0)
     if cfg.compile.mode is not None and cfg.compile.enabled is False:
         _fail("compile.mode", cfg.compile.mode, "null unless compile.enabled is true or auto")
+    if cfg.compile.mode is not None:  # checked here: an unknown mode failed at the first compiled step
+        import torch._inductor
+
+        modes = tuple(torch._inductor.list_mode_options())
+        if cfg.compile.mode not in modes:
+            _fail("compile.mode", cfg.compile.mode, f"null or one of {', '.join(modes)}")
+    cache = OmegaConf.select(cfg, "plan_cache_dir", default=None)
+    if cache is not None and not isinstance(cache, str):
+        _fail("plan_cache_dir", cache, "a directory path or null")
+
+
+#: sections whose keys are open to ``+key=`` additions: their own checks name the unknown ones
+_OPEN_SECTIONS = ("env.overrides.", "planner.", "planner_data.")
+
+
+def refuse_added_keys(overrides) -> None:
+    """Refuse ``+key=value`` overrides (hydra's "add a key") outside :data:`_OPEN_SECTIONS`: train.yaml declares
+    every key the trainer reads, so an added one is read by nothing, and a sweep over it makes runs that differ
+    in name only. Config groups (``+preset=fast``) and ``++`` (add or override) pass."""
+    groups = {path.name for path in Path(CONFIG_DIR).iterdir() if path.is_dir()}
+    for item in overrides:
+        if not item.startswith("+") or item.startswith("++"):
+            continue
+        key = item[1:].split("=", 1)[0]
+        if key.startswith(_OPEN_SECTIONS) or key.split("/")[0].split("@")[0] in groups:
+            continue
+        raise ValueError(
+            f"{key}: not a key of configs/train.yaml, which declares every key the trainer reads; "
+            f"`{item}` would add one that nothing reads. Check its spelling (docs/training.md lists the keys)"
+        )
 
 
 def refuse_no_ops(cfg: DictConfig) -> None:

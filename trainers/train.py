@@ -43,6 +43,7 @@ from trainers.config import (
     apply_process_settings,
     flat_items,
     load_run_config,
+    refuse_added_keys,
     refuse_no_ops,
     resolve_device,
     validate_config,
@@ -189,6 +190,11 @@ class _Run:
             self.collector.reset()
             if cfg.logger.backend == "csv":
                 ckpt.truncate_csv(run_dir / "logs", self.frames)
+                # checkpointed at its end but untested (the test failed or was killed): the test runs again,
+                # so rows it may have logged at this step go
+                test_rows = run_dir / "logs" / "scalars" / "test"
+                if not state["tested"] and self.frames >= cfg.collector.total_frames and test_rows.is_dir():
+                    ckpt.truncate_csv(test_rows, self.frames - 1)
         elif cfg.logger.backend == "csv":
             # no checkpoint: a process killed before its first one left rows this run logs again from step 0
             ckpt.truncate_csv(run_dir / "logs", 0)
@@ -304,13 +310,21 @@ class _Run:
             if self.video_env is not None:
                 _log_video(cfg, self.logger, self.video_env, self.actor, step=frames)
         if frames == total and cfg.eval.test_at_end and not self.tested:
-            self.test_episodes = run_test_protocol(cfg, self.actor, self.run_dir)
-            self.log(episode_metrics("test", self.test_episodes))
-            self.tested = True
-        if self.save_due(before):
+            self.test_at_end()
+        elif self.save_due(before):
             self.save()
         if row_due:  # the next row's rates start after this row's evaluation and checkpoint
             self.window = _Window()
+
+    def test_at_end(self) -> None:
+        """The final test (``eval.test_at_end``), logged and checkpointed; the training is checkpointed before it,
+        so a test that fails (or is killed) loses no training, and the run, resumed, is tested then."""
+        if self.saved_frames != self.frames:
+            self.save()
+        self.test_episodes = run_test_protocol(self.cfg, self.actor, self.run_dir)
+        self.log(episode_metrics("test", self.test_episodes))
+        self.tested = True
+        self.save()
 
     def row_due(self, before: int) -> bool:
         """Whether the step from ``before`` to now logs a train/* row."""
@@ -586,6 +600,9 @@ def train_many(
     for source in sources:
         if isinstance(source, _SharedCollector):
             source.shutdown()
+    for run in runs:  # resumed at its end, untested: its test failed or was killed before
+        if run.frames >= total and run.cfg.eval.test_at_end and not run.tested:
+            run.test_at_end()
     for run in runs:
         run.close()
     results: list[dict[str, torch.Tensor] | None] = [None] * len(runs)
@@ -649,12 +666,30 @@ _ADDED_LEAVES = (
 )
 
 
+#: what a run is: its task, its learner and its data. A resumed run keeps these (restating a value is fine);
+#: budgets, evaluation, logging, checkpoints, threads and compilation may change
+_RUN_IDENTITY = (
+    "seed",
+    "dataset",
+    "mp",
+    "phase",
+    "env",
+    "network",
+    "optim",
+    "loss",
+    "replay_buffer",
+    "planner_data",
+)
+_COLLECTOR_FREE = ("collector.total_frames",)
+
+
 def _resume_config(cfg: DictConfig, run_dir: Path, overrides: list[str] | None = None) -> DictConfig:
     """The config saved in ``run_dir``, with the plain-value overrides of this command applied.
 
-    A resumed run keeps its cell (dataset, MP, phase, seed, networks, ...); only leaf values such as
-    ``collector.total_frames`` may change, config groups may not. ``overrides`` default to hydra's task
-    overrides of this command.
+    A resumed run keeps its cell and learner (:data:`_RUN_IDENTITY`: dataset, MP, phase, seed, environment,
+    networks, optimizer, loss, replay buffer, planner data, and the collector but its budget); only other leaf
+    values such as ``collector.total_frames`` or ``eval.interval`` may change, config groups may not.
+    ``overrides`` default to hydra's task overrides of this command.
     """
     saved = load_run_config(run_dir)
     absent = object()
@@ -668,7 +703,17 @@ def _resume_config(cfg: DictConfig, run_dir: Path, overrides: list[str] | None =
                 f"{key}: a resumed run keeps its saved config (its dataset, MP, phase, networks, ...); only "
                 f"plain values such as collector.total_frames can be overridden, got {item!r}"
             )
-        saved = OmegaConf.merge(saved, OmegaConf.from_dotlist([item]))
+        merged = OmegaConf.merge(saved, OmegaConf.from_dotlist([item]))
+        identity = key.split(".", 1)[0] in _RUN_IDENTITY or (
+            key.startswith("collector.") and key not in _COLLECTOR_FREE
+        )
+        if identity and OmegaConf.select(merged, key) != current:
+            raise ValueError(
+                f"{key}: a resumed run keeps what it is ({key} = {current!r} in {run_dir}); continuing it "
+                f"with {item!r} would file one run under another cell or learner. Start a new run instead "
+                "(another directory), or override only budgets, evaluation, logging and checkpoints"
+            )
+        saved = merged
     path = run_dir / ckpt.CHECKPOINT
     if path.exists() and (frames := ckpt.checkpoint_frames(path)) > saved.collector.total_frames:
         # refused before the saved config.yaml is rewritten with a budget the run never had
@@ -703,15 +748,22 @@ def quote_paths(args: list[str]) -> list[str]:
 
 def unfinished_runs(sweep_dir: Path, budget: int | None = None) -> list[Path]:
     """The run directories under ``sweep_dir`` whose checkpoint has not reached ``budget`` (default: each run's
-    configured budget), or that have no checkpoint yet (killed before the first one)."""
+    configured budget), that have no checkpoint yet (killed before the first one, or never started: sweeps
+    write every cell's config before the first trains), or that reached it untested (their test at the end
+    failed or was killed)."""
     runs = []
     for config in sorted(sweep_dir.rglob(RUN_CONFIG)):
         run = config.parent
         if ".hydra" in run.relative_to(sweep_dir).parts:
             continue
         path = run / ckpt.CHECKPOINT
-        target = load_run_config(run).collector.total_frames if budget is None else budget
-        if not path.exists() or ckpt.checkpoint_frames(path) < target:
+        cfg = load_run_config(run)
+        target = cfg.collector.total_frames if budget is None else budget
+        if not path.exists():
+            runs.append(run)
+            continue
+        frames, tested = ckpt.checkpoint_progress(path)
+        if frames < target or (frames == target and not tested and cfg.eval.test_at_end):
             runs.append(run)
     return runs
 
@@ -725,13 +777,26 @@ def _resume_sweep(sweep_dir: Path, overrides: list[str]) -> None:
     ``resume=<run dir>`` and this command's other overrides; with ``hydra/launcher=batched`` (and optionally
     ``hydra.launcher.runs_per_process=K``, default 12, and ``hydra.launcher.processes=P``, default 1) K at a
     time in one process, one vmapped step, P such groups at a time."""
-    budgets = [arg.partition("=")[2] for arg in overrides if arg.startswith("collector.total_frames=")]
-    runs = unfinished_runs(sweep_dir, int(budgets[-1].replace("_", "")) if budgets else None)
+
+    def integer(arg: str) -> int:
+        key, _, value = arg.partition("=")
+        try:
+            return int(value.replace("_", ""))
+        except ValueError:
+            raise SystemExit(f"hvmp-train: {key}: an integer, got {value!r}") from None
+
+    if not any(".hydra" not in config.relative_to(sweep_dir).parts for config in sweep_dir.rglob(RUN_CONFIG)):
+        raise SystemExit(
+            f"hvmp-train: resume={sweep_dir}: neither a run directory (no {RUN_CONFIG}) nor a sweep holding any; "
+            "pass the directory a run or a sweep (-m) wrote"
+        )
+    budgets = [integer(arg) for arg in overrides if arg.startswith("collector.total_frames=")]
+    runs = unfinished_runs(sweep_dir, budgets[-1] if budgets else None)
     print(f"hvmp-train: {sweep_dir} is a sweep: continuing its {len(runs)} unfinished run(s)")
     batched = [arg for arg in overrides if arg.startswith(_BATCHED)]
     if batched:
-        per_process = [int(arg.partition("=")[2]) for arg in batched if arg.startswith(_BATCHED[1])]
-        processes = [int(arg.partition("=")[2]) for arg in batched if arg.startswith(_BATCHED[2])]
+        per_process = [integer(arg) for arg in batched if arg.startswith(_BATCHED[1])]
+        processes = [integer(arg) for arg in batched if arg.startswith(_BATCHED[2])]
         k, p = per_process[-1] if per_process else 12, processes[-1] if processes else 1
         for name, value in (("runs_per_process", k), ("processes", p)):
             if value < 1:
@@ -760,6 +825,9 @@ def cli() -> None:
     ``resume=<sweep dir>`` continues every unfinished run of a sweep."""
     args = sys.argv[1:]
     resume = [arg.partition("=")[2].strip("'\"") for arg in args if arg.startswith("resume=")]
+    if resume and resume[-1] not in ("null", "None") and not Path(resume[-1]).exists():
+        # before hydra makes the run directory (hydra.run.dir is ${resume}): a typo must leave nothing behind
+        raise SystemExit(f"hvmp-train: resume={resume[-1]}: no such directory; nothing was started")
     if resume and not (Path(resume[-1]) / RUN_CONFIG).is_file() and Path(resume[-1]).is_dir():
         _resume_sweep(Path(resume[-1]), [arg for arg in args if not arg.startswith("resume=")])
         return
@@ -808,6 +876,7 @@ def main(cfg: DictConfig) -> None:
     validate_config(cfg)
     if cfg.resume is None:
         refuse_no_ops(cfg)
+        refuse_added_keys(HydraConfig.get().overrides.task)
     if launcher.deferred is not None:  # hydra/launcher=batched trains the checked jobs together
         launcher.deferred.append((cfg, run_dir))
         return
