@@ -246,8 +246,8 @@ def test_evaluate_refuses_bad_arguments(trained_run, tmp_path):
         main([f"run={trained_run}", "episodes=0"])
     with pytest.raises(SystemExit, match="Key 'steps' not in 'EvaluateArgs'"):
         main([f"run={trained_run}", "steps=40"])  # the old protocol's key
-    with pytest.raises(ValueError, match=r"eval\.test_seed \(-1\) must be an integer >= 0"):
-        main([f"run={trained_run}", "seed=-1"])
+    with pytest.raises(SystemExit, match=r"seed \(-1\) must be an integer >= 0"):
+        main([f"run={trained_run}", "seed=-1"])  # named as typed, not as the run's eval.test_seed
     with pytest.raises(FileNotFoundError, match="not a training run directory"):
         main([f"run={tmp_path}"])
 

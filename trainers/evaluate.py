@@ -225,6 +225,10 @@ def evaluate_run(
 ) -> dict:
     """Run :func:`run_test_protocol` on a run's policy as last checkpointed (the final one for a finished run)."""
     run_dir = Path(run_dir)
+    # checked as the caller passed them, before they become the run's eval.test_* fields
+    for name, value, low in (("episodes", episodes, 1), ("seed", seed, 0)):
+        if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < low):
+            raise ValueError(f"{name} ({value!r}) must be an integer >= {low}")
     cfg = _with_test_defaults(load_run_config(run_dir))
     if episodes is not None:
         cfg.eval.test_episodes = episodes
@@ -386,6 +390,8 @@ def main(argv: list[str] | None = None) -> None:
         )
     if args.episodes is not None and args.episodes < 1:
         raise SystemExit(f"episodes ({args.episodes}) must be a positive integer")
+    if args.seed is not None and args.seed < 0:  # named as typed, before it becomes the run's eval.test_seed
+        raise SystemExit(f"seed ({args.seed}) must be an integer >= 0")
     # a context, not torch.set_grad_enabled(False): main() also runs in-process (tests, notebooks)
     with torch.no_grad():
         if args.run is not None:
