@@ -74,12 +74,12 @@ def check_batchable(cfgs: Sequence[DictConfig]) -> None:
             "runs trained in one process share networks, optimizer and loop settings; these differ: "
             + ", ".join(differing[:8])
             + (" ..." if len(differing) > 8 else "")
-            + " (train them in separate processes, runs_per_process=1)"
+            + " (train them in separate processes, hydra.launcher.runs_per_process=1)"
         )
     if batch_split(cfgs[0])[1] > 0 and cfgs[0].planner_data.bc_weight > 0:
         raise ValueError(
             "planner_data.bc_weight: the stacked gradient step has no behaviour-cloning term; "
-            "set it 0 or train with runs_per_process=1"
+            "set it 0 or train with hydra.launcher.runs_per_process=1"
         )
     if cfgs[0].compile.enabled is True:
         raise ValueError("compile.enabled: the stacked gradient step is not compiled; set it false or auto")

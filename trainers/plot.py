@@ -91,7 +91,9 @@ _PALETTE = [plt.get_cmap("tab10")(i) for i in (2, 0, 1, 4, 3, 5, 6, 7, 8, 9)]
 #: budget shows as the length of a cell's curves (cells continued to different budgets stay one table); and
 #: how a run was executed, not what it learned (compiled or not, threads, memory, progress output, whether
 #: it collected together with other runs: runs trained alone and by the batched launcher, which saves
-#: compile.enabled=false, are one cell)
+#: compile.enabled=false, are one cell), and the bookkeeping around it (where it logged, checkpointed and cached
+#: plans, on which device, how it was evaluated and which planner it was compared with), as trainers.evaluate
+#: groups runs too
 _NOT_A_CELL = (
     "seed",
     "resume",
@@ -99,9 +101,12 @@ _NOT_A_CELL = (
     "threads",
     "keep_freed_memory",
     "collector.batch_runs",
-    "logger.progress_bar",
+    "plan_cache_dir",
+    "device",
+    "env.device",
+    "imports",
 )
-_NOT_A_CELL_PREFIXES = ("compile.",)
+_NOT_A_CELL_PREFIXES = ("compile.", "checkpoint.", "logger.", "eval.", "planner.")
 _FIGURE_DPI = 110
 #: figure titles by log prefix: whose episodes the rows average
 _SOURCES = {
@@ -156,7 +161,13 @@ def read_scalars(run_dir: str | Path, prefix: str = "train") -> dict[str, np.nda
     folder = Path(run_dir) / "logs" / "scalars" / prefix
     curves = {}
     for path in sorted(folder.glob("*.csv")):
-        rows = np.loadtxt(path, delimiter=",", ndmin=2)
+        # complete step,value lines only: a run killed mid-write (still running, not yet resumed) may end in a
+        # torn one, which trainers.checkpoint.truncate_csv drops on resume
+        text = path.read_text()
+        lines = [
+            line for line in text.splitlines(keepends=True) if line.endswith("\n") and line.count(",") == 1
+        ]
+        rows = np.loadtxt(lines, delimiter=",", ndmin=2) if lines else np.empty((0, 2))
         if rows.size:
             curves[path.stem] = rows[np.argsort(rows[:, 0], kind="stable")]
     return curves

@@ -1,8 +1,9 @@
 # The documented way to run a sweep on a SLURM cluster (hydra-submitit-launcher), one job per cell:
 #   python -m trainers.train -m hydra/launcher=cluster experiment=table4_3_angle \
 #       hydra.launcher.partition=<partition> hydra.launcher.account=<account>
-# Cells that hit the time limit are requeued up to max_num_timeout times; each requeued job resumes from its
-# run directory's checkpoint, so set `resume` per cell if you resubmit by hand.
+# A cell that hits the time limit is not continued by itself: a relaunch into its directory is refused (it
+# holds a checkpoint), so max_num_timeout stays 0. Continue killed cells with `resume=<sweep dir>` (on the
+# login node, one after the other) or `resume=<run dir>` per cell in a job of your own.
 defaults:
   - submitit_slurm
 
