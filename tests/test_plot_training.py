@@ -170,6 +170,33 @@ def test_how_a_run_was_executed_does_not_split_its_cell(tmp_path):
     assert {line.get_label() for line in axes[0, 0].lines} == {"VMP ReLU (2 seeds): mean ± std"}
 
 
+def test_bookkeeping_settings_do_not_split_a_cell(tmp_path):
+    """Where a run logged, checkpointed and cached plans, and how it was evaluated, are not what it learned:
+    trainers.evaluate files such runs as one cell, and so does the plot (an audit found two)."""
+    make_run(tmp_path, seed=0)
+    make_run(
+        tmp_path,
+        seed=1,
+        **{
+            "checkpoint.interval": 40,
+            "plan_cache_dir": tmp_path / "plans",
+            "eval.episodes": 3,
+            "device": "cpu",
+        },
+    )
+    axes = tp.plot_learning_curves(tmp_path)
+    assert {line.get_label() for line in axes[0, 0].lines} == {"VMP ReLU (2 seeds): mean ± std"}
+
+
+def test_a_torn_last_line_of_a_live_run_is_skipped(tmp_path):
+    """A run killed mid-write (not resumed yet, which would drop the line) still plots from its whole rows."""
+    run = make_run(tmp_path)
+    path = run / "logs" / "scalars" / "train" / "success_rate.csv"
+    whole = tp.read_scalars(run)["success_rate"]
+    path.write_text(path.read_text() + "4020")  # the step of a row whose value was never written
+    np.testing.assert_array_equal(tp.read_scalars(run)["success_rate"], whole)
+
+
 def test_learning_curves_need_csv_logs(tmp_path):
     cfg = composed()
     (tmp_path / "run").mkdir()
