@@ -344,3 +344,15 @@ def test_sweep_run_directories_stay_within_file_name_limits():
     with initialize_config_dir(config_dir=CONFIG_DIR, version_base=None):
         cfg = compose("train", return_hydra_config=True)
     assert "hvmp_run_dirname" in OmegaConf.to_container(cfg.hydra.sweep)["subdir"]
+
+
+def test_added_keys_are_refused_in_the_declared_sections_only():
+    """``+section.key=`` in a section train.yaml declares adds a key nothing reads; groups (also ones on
+    hydra.searchpath), ``++`` and the open sections (env.overrides, planner, planner_data) pass."""
+    from trainers.config import refuse_added_keys
+
+    with pytest.raises(ValueError, match=r"network\.dropout: not a key of configs/train\.yaml"):
+        refuse_added_keys(["seed=1", "+network.dropout=0.5"])
+    refuse_added_keys(
+        ["+my_group=option", "++network.hidden_sizes=[8]", "+env.overrides.k_col=1", "+planner.horizon=3"]
+    )

@@ -171,7 +171,7 @@ def test_how_a_run_was_executed_does_not_split_its_cell(tmp_path):
 
 
 def test_bookkeeping_settings_do_not_split_a_cell(tmp_path):
-    """Where a run logged, checkpointed and cached plans, and how it was evaluated, are not what it learned:
+    """Where a run logged, checkpointed and cached plans, and when it was evaluated, are not what it learned:
     trainers.evaluate files such runs as one cell, and so does the plot (an audit found two)."""
     make_run(tmp_path, seed=0)
     make_run(
@@ -180,7 +180,7 @@ def test_bookkeeping_settings_do_not_split_a_cell(tmp_path):
         **{
             "checkpoint.interval": 40,
             "plan_cache_dir": tmp_path / "plans",
-            "eval.episodes": 3,
+            "eval.interval": 400,
             "device": "cpu",
         },
     )

@@ -828,16 +828,14 @@ def test_logger_video_logs_one_evaluation_episode_per_evaluation_under_logs_vide
         "mp.name=promp",
         "phase.name=linear",
         "network.critic_layer_norm=true",
-        "optim.lr=0.1",
-        "loss.gamma=0.5",
-        "collector.init_random_frames=5",
         "env.num_envs=4",
     ],
 )
-def test_a_resumed_run_keeps_its_cell_and_learner(tmp_path, change):
-    """``resume=`` with another dataset, MP, phase, seed or learner used to train on and rewrite the saved
-    config, filing a run under a cell it never was; budgets, evaluation and bookkeeping may change, and
-    restating a saved value is no change."""
+def test_a_resumed_run_keeps_its_cell_and_networks(tmp_path, change):
+    """``resume=`` with another dataset, MP, phase, seed, environment or networks used to train on and rewrite
+    the saved config, filing a run under a cell it never was. How it goes on learning may change (a lower
+    entropy target for a continuation, as docs/make_misses.sh does), and so may budgets, evaluation,
+    bookkeeping, devices and collection; restating a saved value is no change."""
     from trainers.train import _resume_config
 
     run = tmp_path / "run"
@@ -848,36 +846,79 @@ def test_a_resumed_run_keeps_its_cell_and_learner(tmp_path, change):
         ValueError, match=rf"{re.escape(change.split('=')[0])}: a resumed run keeps what it is"
     ):
         _resume_config(None, run, [change])
-    same = _resume_config(
-        None, run, ["seed=0", "mp.name=vmp", "collector.total_frames=40", "eval.interval=20"]
-    )
-    assert same.collector.total_frames == 40 and same.eval.interval == 20
+    free = [
+        "seed=0",
+        "mp.name=vmp",
+        "collector.total_frames=40",
+        "eval.interval=20",
+        "loss.target_entropy=-16",
+    ]
+    free += ["optim.lr=0.001", "collector.batch_runs=false", "env.device=cpu"]
+    same = _resume_config(None, run, free)
+    assert same.collector.total_frames == 40 and same.loss.target_entropy == -16
 
 
-def test_a_sweep_stopped_before_its_later_cells_started_continues_them_all(tmp_path, tiny_preset):
+def test_a_sweep_killed_before_its_later_cells_started_continues_them_all(tmp_path, tiny_preset):
     """Every cell's config is on disk before the first trains (the default launcher), so ``resume=<sweep>``
-    finds the cells that never started; and a run whose test at the end failed keeps its training (its
-    checkpoint is written before the test) and is tested when it continues. Here the first cell's test fails
-    (its plan cache cannot be made), which stops the sweep before the second cell starts."""
-    sweep, blocker = tmp_path / "sweep", tmp_path / "a_file"
-    blocker.write_text("not a directory")
-    result = cli(
-        "-m", "mp=promp,vmp", "preset=tiny", tiny_preset, f"hydra.sweep.dir={sweep}",
-        f"plan_cache_dir={blocker / 'plans'}",
-    )  # fmt: skip
-    assert result.returncode != 0
+    finds the cells that never started (hydra's basic launcher made a cell's directory only when it started,
+    and such cells were skipped)."""
+    sweep = tmp_path / "sweep"
     first, second = sweep / "mp=promp,preset=tiny", sweep / "mp=vmp,preset=tiny"
+    command = [sys.executable, "-m", "trainers.train", "-m", "mp=promp,vmp", "preset=tiny", tiny_preset]
+    killed = subprocess.Popen(
+        [*command, f"hydra.sweep.dir={sweep}"],
+        cwd=ROOT,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    deadline = time.monotonic() + 180
+    while time.monotonic() < deadline and killed.poll() is None and not (first / ckpt.CHECKPOINT).exists():
+        time.sleep(0.02)
+    assert killed.poll() is None, f"the sweep ended before it could be killed: {killed.stderr.read()[-2000:]}"
+    os.kill(killed.pid, signal.SIGKILL)
+    killed.wait()
     assert (second / "config.yaml").exists() and not (second / ckpt.CHECKPOINT).exists()
-    state = ckpt.load_checkpoint(first / ckpt.CHECKPOINT)
-    assert state["frames"] == 60 and not state["tested"]  # trained to the end, untested
-    resumed = cli(f"resume={sweep}", f"plan_cache_dir={tmp_path / 'plans'}")
+    resumed = cli(f"resume={sweep}")
     assert resumed.returncode == 0, resumed.stderr[-3000:]
     assert "continuing its 2 unfinished run(s)" in resumed.stdout
     for run in (first, second):
         state = ckpt.load_checkpoint(run / ckpt.CHECKPOINT)
         assert state["frames"] == 60 and state["tested"]
-        returns = read_csv(run / "logs" / "scalars" / "test" / "episode_return.csv")
-        assert [step for step, _ in returns] == [60]  # tested exactly once
+        assert [step for step, _ in read_csv(run / "logs" / "scalars" / "test" / "episode_return.csv")] == [
+            60
+        ]
+
+
+@pytest.mark.parametrize("together", [False, True], ids=["one by one", "one process"])
+def test_a_failed_final_test_loses_no_training_and_runs_again_when_resumed(tmp_path, tiny_preset, together):
+    """The final test runs after every run's last checkpoint: a test that fails (here: its plan cache cannot
+    be made) leaves each run trained to its budget, untested, and an unfinished run that, resumed, is tested
+    once. One by one (the default launcher, which trains the other cells after one failed, as hydra's basic
+    launcher does) and in one process (the batched launcher, where it used to cost the other runs their last
+    stretch and, resumed together, crashed on a closed collector)."""
+    sweep, blocker = tmp_path / "sweep", tmp_path / "a_file"
+    blocker.write_text("not a directory")
+    launcher = ["hydra/launcher=batched"] if together else []
+    cells = "seed=0,1" if together else "mp=promp,vmp"
+    result = cli(
+        "-m", cells, "preset=tiny", tiny_preset, *launcher, f"hydra.sweep.dir={sweep}",
+        f"plan_cache_dir={blocker / 'plans'}",
+    )  # fmt: skip
+    assert result.returncode != 0
+    runs = sorted(path.parent for path in sweep.glob("*/config.yaml"))
+    assert len(runs) == 2
+    for run in runs:
+        state = ckpt.load_checkpoint(run / ckpt.CHECKPOINT)
+        assert state["frames"] == 60 and not state["tested"]  # trained to the end, untested
+    resumed = cli(f"resume={sweep}", *launcher, f"plan_cache_dir={tmp_path / 'plans'}")
+    assert resumed.returncode == 0, resumed.stderr[-3000:]
+    for run in runs:
+        state = ckpt.load_checkpoint(run / ckpt.CHECKPOINT)
+        assert state["frames"] == 60 and state["tested"]
+        assert [step for step, _ in read_csv(run / "logs" / "scalars" / "test" / "episode_return.csv")] == [
+            60
+        ]
 
 
 def test_resume_of_a_directory_that_is_no_run_leaves_nothing_behind(tmp_path):
@@ -885,6 +926,9 @@ def test_resume_of_a_directory_that_is_no_run_leaves_nothing_behind(tmp_path):
     result = cli(f"resume={missing}")
     assert result.returncode != 0 and "no such directory; nothing was started" in result.stderr
     assert not missing.exists()  # hydra's run directory (it is ${resume}) was never made
+    result = cli("resume=None")  # a string to hydra (only an unquoted null, in any case, is None): a path
+    assert result.returncode != 0 and "resume=None: no such directory" in result.stderr
+    assert not (ROOT / "None").exists()
     empty = tmp_path / "empty"
     empty.mkdir()
     result = cli(f"resume={empty}")

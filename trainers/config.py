@@ -333,20 +333,25 @@ def validate_config(cfg: DictConfig) -> None:
         _fail("plan_cache_dir", cache, "a directory path or null")
 
 
-#: sections whose keys are open to ``+key=`` additions: their own checks name the unknown ones
-_OPEN_SECTIONS = ("env.overrides.", "planner.", "planner_data.")
+#: train.yaml's sections, whose keys it declares; ``env.overrides``, ``planner`` and ``planner_data`` are left
+#: out: their own checks name unknown fields
+_CLOSED_SECTIONS = (
+    "dataset", "mp", "phase", "env", "network", "optim", "loss", "collector", "replay_buffer", "logger",
+    "checkpoint", "eval", "compile",
+)  # fmt: skip
 
 
 def refuse_added_keys(overrides) -> None:
-    """Refuse ``+key=value`` overrides (hydra's "add a key") outside :data:`_OPEN_SECTIONS`: train.yaml declares
-    every key the trainer reads, so an added one is read by nothing, and a sweep over it makes runs that differ
-    in name only. Config groups (``+preset=fast``) and ``++`` (add or override) pass."""
-    groups = {path.name for path in Path(CONFIG_DIR).iterdir() if path.is_dir()}
+    """Refuse ``+section.key=value`` overrides (hydra's "add a key") in :data:`_CLOSED_SECTIONS`: train.yaml
+    declares every key the trainer reads there, so an added one is read by nothing, and a sweep over it makes
+    runs that differ in name only. Keys outside them (a config group on ``hydra.searchpath``, ``++``: add or
+    override) pass."""
     for item in overrides:
         if not item.startswith("+") or item.startswith("++"):
             continue
         key = item[1:].split("=", 1)[0]
-        if key.startswith(_OPEN_SECTIONS) or key.split("/")[0].split("@")[0] in groups:
+        section = key.split(".", 1)[0]
+        if "." not in key or section not in _CLOSED_SECTIONS or key.startswith("env.overrides."):
             continue
         raise ValueError(
             f"{key}: not a key of configs/train.yaml, which declares every key the trainer reads; "

@@ -22,12 +22,20 @@ import multiprocessing
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 
+from hydra._internal.core_plugins.basic_launcher import BasicLauncher
 from hydra.core.utils import JobReturn, JobStatus, configure_log, filter_overrides, run_job, setup_globals
 from hydra.plugins.launcher import Launcher
 from hydra.types import HydraContext, TaskFunction
 from omegaconf import DictConfig, OmegaConf, open_dict
 
-__all__ = ["BatchedLauncher", "deferred", "deferred_training", "train_groups"]
+__all__ = [
+    "BatchedLauncher",
+    "SequentialLauncher",
+    "deferred",
+    "deferred_training",
+    "prepare_jobs",
+    "train_groups",
+]
 
 log = logging.getLogger(__name__)
 
@@ -72,49 +80,78 @@ class BatchedLauncher(Launcher):
         self.config, self.hydra_context, self.task_function = config, hydra_context, task_function
 
     def launch(self, job_overrides: Sequence[Sequence[str]], initial_job_idx: int) -> Sequence[JobReturn]:
-        from trainers.config import RUN_CONFIG
         from trainers.multirun import check_batchable
 
-        setup_globals()
         assert self.config is not None and self.hydra_context is not None and self.task_function is not None
-        configure_log(self.config.hydra.hydra_logging, self.config.hydra.verbose)
-        Path(str(self.config.hydra.sweep.dir)).mkdir(parents=True, exist_ok=True)
         log.info(f"Launching {len(job_overrides)} jobs, {self.runs_per_process} per process")
-        returns: list[JobReturn] = []
-        jobs = []
-        with deferred_training() as prepared:
-            for idx, overrides in enumerate(job_overrides, start=initial_job_idx):
-                log.info(f"\t#{idx} : {' '.join(filter_overrides(overrides))}")
-                sweep_config = self.hydra_context.config_loader.load_sweep_config(
-                    self.config, list(overrides)
-                )
-                with open_dict(sweep_config):
-                    sweep_config.hydra.job.id = idx
-                    sweep_config.hydra.job.num = idx
-                ret = run_job(
-                    hydra_context=self.hydra_context,
-                    task_function=self.task_function,
-                    config=sweep_config,
-                    job_dir_key="hydra.sweep.dir",
-                    job_subdir_key="hydra.sweep.subdir",
-                )
-                if ret.status == JobStatus.FAILED:
-                    _ = ret.return_value  # re-raises the job's error before any training starts
-                returns.append(ret)
-                configure_log(self.config.hydra.hydra_logging, self.config.hydra.verbose)
-            jobs = list(prepared)
+        returns, jobs = prepare_jobs(
+            self.config, self.hydra_context, self.task_function, job_overrides, initial_job_idx
+        )
         groups = [jobs[i : i + self.runs_per_process] for i in range(0, len(jobs), self.runs_per_process)]
         for group in groups:  # every group is checked before the first one trains
             if len(group) > 1:
                 check_batchable([cfg for cfg, _ in group])
-        for cfg, run_dir in jobs:
-            # each job's config is on disk from the start, so a sweep killed before its later groups began is
-            # still found and continued by resume=<sweep dir>
-            run_dir.mkdir(parents=True, exist_ok=True)
-            if not (run_dir / RUN_CONFIG).exists():
-                OmegaConf.save(cfg, run_dir / RUN_CONFIG, resolve=True)
         train_groups(groups, self.processes)
         return returns
+
+
+class SequentialLauncher(BasicLauncher):
+    """Hydra's basic launcher (every job in turn, in this process; a job that fails is reported with the others
+    when all have run), except that every job is first composed and checked, and its config written to its
+    run directory, before the first one trains (configs/hydra/launcher/sequential.yaml, the default of sweeps).
+    A bad override then fails at once, and ``resume=<sweep dir>`` finds every cell of a sweep stopped early,
+    the ones that never started included."""
+
+    def launch(self, job_overrides: Sequence[Sequence[str]], initial_job_idx: int) -> Sequence[JobReturn]:
+        assert self.config is not None and self.hydra_context is not None and self.task_function is not None
+        prepare_jobs(self.config, self.hydra_context, self.task_function, job_overrides, initial_job_idx)
+        return super().launch(job_overrides, initial_job_idx)
+
+
+def prepare_jobs(
+    config: DictConfig,
+    hydra_context: HydraContext,
+    task_function: TaskFunction,
+    job_overrides: Sequence[Sequence[str]],
+    initial_job_idx: int,
+) -> tuple[list[JobReturn], list[tuple[DictConfig, Path]]]:
+    """Compose, check and give its directory every job of a sweep, as hydra's basic launcher does, without
+    training any (``trainers.train.main`` under :func:`deferred_training`); write each job's config to its run
+    directory. The first job that fails its checks raises, before anything trains.
+
+    Returns hydra's job returns and the ``(config, run dir)`` of every job, in order."""
+    from trainers.config import RUN_CONFIG
+
+    setup_globals()
+    configure_log(config.hydra.hydra_logging, config.hydra.verbose)
+    Path(str(config.hydra.sweep.dir)).mkdir(parents=True, exist_ok=True)
+    returns: list[JobReturn] = []
+    with deferred_training() as prepared:
+        for idx, overrides in enumerate(job_overrides, start=initial_job_idx):
+            log.info(f"\t#{idx} : {' '.join(filter_overrides(overrides))}")
+            sweep_config = hydra_context.config_loader.load_sweep_config(config, list(overrides))
+            with open_dict(sweep_config):
+                sweep_config.hydra.job.id = idx
+                sweep_config.hydra.job.num = idx
+            ret = run_job(
+                hydra_context=hydra_context,
+                task_function=task_function,
+                config=sweep_config,
+                job_dir_key="hydra.sweep.dir",
+                job_subdir_key="hydra.sweep.subdir",
+            )
+            if ret.status == JobStatus.FAILED:
+                _ = ret.return_value  # re-raises the job's error before any training starts
+            returns.append(ret)
+            configure_log(config.hydra.hydra_logging, config.hydra.verbose)
+        jobs = list(prepared)
+    for cfg, run_dir in jobs:
+        # each job's config is on disk from the start, so a sweep stopped before its later jobs began is still
+        # found and continued by resume=<sweep dir>
+        run_dir.mkdir(parents=True, exist_ok=True)
+        if not (run_dir / RUN_CONFIG).exists():
+            OmegaConf.save(cfg, run_dir / RUN_CONFIG, resolve=True)
+    return returns, jobs
 
 
 def train_groups(groups: list[list[tuple[DictConfig, Path]]], processes: int = 1) -> None:

@@ -92,7 +92,7 @@ _PALETTE = [plt.get_cmap("tab10")(i) for i in (2, 0, 1, 4, 3, 5, 6, 7, 8, 9)]
 #: how a run was executed, not what it learned (compiled or not, threads, memory, progress output, whether
 #: it collected together with other runs: runs trained alone and by the batched launcher, which saves
 #: compile.enabled=false, are one cell), and the bookkeeping around it (where it logged, checkpointed and cached
-#: plans, on which device, how it was evaluated and which planner it was compared with), as trainers.evaluate
+#: plans, on which device, when it was evaluated and which planner it was compared with), as trainers.evaluate
 #: groups runs too
 _NOT_A_CELL = (
     "seed",
@@ -105,8 +105,11 @@ _NOT_A_CELL = (
     "device",
     "env.device",
     "imports",
+    # when evaluations ran, not what they measured (their episodes, seed and horizon do tell curves apart)
+    "eval.interval",
+    "eval.test_at_end",
 )
-_NOT_A_CELL_PREFIXES = ("compile.", "checkpoint.", "logger.", "eval.", "planner.")
+_NOT_A_CELL_PREFIXES = ("compile.", "checkpoint.", "logger.", "planner.")
 _FIGURE_DPI = 110
 #: figure titles by log prefix: whose episodes the rows average
 _SOURCES = {

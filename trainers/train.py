@@ -309,9 +309,7 @@ class _Run:
             self.log(_evaluate(cfg, self.eval_env, self.actor))
             if self.video_env is not None:
                 _log_video(cfg, self.logger, self.video_env, self.actor, step=frames)
-        if frames == total and cfg.eval.test_at_end and not self.tested:
-            self.test_at_end()
-        elif self.save_due(before):
+        if self.save_due(before):  # at the end too: the final test runs after the loop, from a checkpoint
             self.save()
         if row_due:  # the next row's rates start after this row's evaluation and checkpoint
             self.window = _Window()
@@ -597,12 +595,14 @@ def train_many(
                 progress.set_postfix(success=f"{sum(successes) / len(successes):.2f}", refresh=False)
             progress.update(sum(after - before for before, after in spans))
     progress.close()
+    # every run is checkpointed at its end before the first test runs: a test that fails loses no run's training,
+    # and the runs left untested (also ones resumed at their end after such a failure) are tested when resumed
+    for run in runs:
+        if run.frames >= total and run.cfg.eval.test_at_end and not run.tested:
+            run.test_at_end()
     for source in sources:
         if isinstance(source, _SharedCollector):
             source.shutdown()
-    for run in runs:  # resumed at its end, untested: its test failed or was killed before
-        if run.frames >= total and run.cfg.eval.test_at_end and not run.tested:
-            run.test_at_end()
     for run in runs:
         run.close()
     results: list[dict[str, torch.Tensor] | None] = [None] * len(runs)
@@ -666,29 +666,20 @@ _ADDED_LEAVES = (
 )
 
 
-#: what a run is: its task, its learner and its data. A resumed run keeps these (restating a value is fine);
-#: budgets, evaluation, logging, checkpoints, threads and compilation may change
-_RUN_IDENTITY = (
-    "seed",
-    "dataset",
-    "mp",
-    "phase",
-    "env",
-    "network",
-    "optim",
-    "loss",
-    "replay_buffer",
-    "planner_data",
-)
-_COLLECTOR_FREE = ("collector.total_frames",)
+#: what a run is: its cell (dataset, MP, phase, environment with its reward weights, seed) and its networks,
+#: which its checkpoint holds. A resumed run keeps these (restating a value is fine); how it goes on learning
+#: (optimizer, loss, e.g. a lower entropy target for a continuation, docs/results.md), budgets, evaluation,
+#: logging, checkpoints, devices, threads and compilation may change
+_RUN_IDENTITY = ("seed", "dataset", "mp", "phase", "env", "network")
+_IDENTITY_FREE = ("env.device",)
 
 
 def _resume_config(cfg: DictConfig, run_dir: Path, overrides: list[str] | None = None) -> DictConfig:
     """The config saved in ``run_dir``, with the plain-value overrides of this command applied.
 
-    A resumed run keeps its cell and learner (:data:`_RUN_IDENTITY`: dataset, MP, phase, seed, environment,
-    networks, optimizer, loss, replay buffer, planner data, and the collector but its budget); only other leaf
-    values such as ``collector.total_frames`` or ``eval.interval`` may change, config groups may not.
+    A resumed run keeps its cell and networks (:data:`_RUN_IDENTITY`: dataset, MP, phase, environment, seed,
+    networks); other leaf values such as ``collector.total_frames``, ``eval.interval`` or
+    ``loss.target_entropy`` may change, config groups may not.
     ``overrides`` default to hydra's task overrides of this command.
     """
     saved = load_run_config(run_dir)
@@ -704,10 +695,8 @@ def _resume_config(cfg: DictConfig, run_dir: Path, overrides: list[str] | None =
                 f"plain values such as collector.total_frames can be overridden, got {item!r}"
             )
         merged = OmegaConf.merge(saved, OmegaConf.from_dotlist([item]))
-        identity = key.split(".", 1)[0] in _RUN_IDENTITY or (
-            key.startswith("collector.") and key not in _COLLECTOR_FREE
-        )
-        if identity and OmegaConf.select(merged, key) != current:
+        identity = key.split(".", 1)[0] in _RUN_IDENTITY and key not in _IDENTITY_FREE
+        if identity and current is not absent and OmegaConf.select(merged, key) != current:
             raise ValueError(
                 f"{key}: a resumed run keeps what it is ({key} = {current!r} in {run_dir}); continuing it "
                 f"with {item!r} would file one run under another cell or learner. Start a new run instead "
@@ -824,8 +813,10 @@ def cli() -> None:
     """``python -m trainers.train`` and ``hvmp-train``: hydra's command line, run directories as typed;
     ``resume=<sweep dir>`` continues every unfinished run of a sweep."""
     args = sys.argv[1:]
-    resume = [arg.partition("=")[2].strip("'\"") for arg in args if arg.startswith("resume=")]
-    if resume and resume[-1] not in ("null", "None") and not Path(resume[-1]).exists():
+    values = [arg.partition("=")[2] for arg in args if arg.startswith("resume=")]
+    resume = [value.strip("'\"") for value in values]
+    # hydra reads an unquoted null in any case as None (a fresh run); anything else is a path
+    if resume and values[-1].lower() != "null" and not Path(resume[-1]).exists():
         # before hydra makes the run directory (hydra.run.dir is ${resume}): a typo must leave nothing behind
         raise SystemExit(f"hvmp-train: resume={resume[-1]}: no such directory; nothing was started")
     if resume and not (Path(resume[-1]) / RUN_CONFIG).is_file() and Path(resume[-1]).is_dir():
