@@ -316,13 +316,10 @@ class Pending:
         primitive keep the record that :meth:`correct` replays, so their samples stay pathwise (smooth in the
         via points) instead of falling back to a root of the covariance. The terms become a dense
         :class:`Gain` (``phi``, ``S`` and ``U^T``: all that :meth:`correct` and :meth:`resolve` read)."""
-        old = (
-            self.old.map(take)
-            if isinstance(self.old, Pending)
-            else None
-            if self.old is None
-            else take(self.old, 2)
-        )
+        if isinstance(self.old, Pending):
+            old = self.old.map(take)
+        else:  # a plain factor [*B, DK, M] (a loaded state's) or none
+            old = None if self.old is None else take(self.old, 2)
         gain = self.gain
         dense = Gain(take(gain.phi, 2), take(gain.s, 2), ut=take(gain.ut(), 2))
         cov_via = None if self.cov_via is None else take(self.cov_via, 3)

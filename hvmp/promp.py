@@ -382,9 +382,8 @@ class ProMP:
             cov = f @ f.T + lam * torch.eye(f.shape[0], dtype=f.dtype, device=f.device)
             factor = (f, lam)
         wide = _solve_dtype(mean_w.dtype, mean_w.device)  # kept as solved: never narrower than the new solve
-        if isinstance(
-            self._downdate, Pending
-        ):  # the record of the via points moves along: samples stay pathwise
+        # a pending conditioning's record of its via points moves along, so samples stay pathwise
+        if isinstance(self._downdate, Pending):
             raw = self._downdate.map(lambda x, _: x.to(device=mean_w.device, dtype=wide))
         else:
             raw = None if self._downdate is None else self._downdate.to(device=mean_w.device, dtype=wide)

@@ -699,8 +699,9 @@ def _resume_config(cfg: DictConfig, run_dir: Path, overrides: list[str] | None =
         if identity and current is not absent and OmegaConf.select(merged, key) != current:
             raise ValueError(
                 f"{key}: a resumed run keeps what it is ({key} = {current!r} in {run_dir}); continuing it "
-                f"with {item!r} would file one run under another cell or learner. Start a new run instead "
-                "(another directory), or override only budgets, evaluation, logging and checkpoints"
+                f"with {item!r} would file one run under another cell, or load its checkpoint into other "
+                "networks. Start a new run instead (another directory); budgets, evaluation, logging, "
+                "checkpoints and the optimizer and loss settings may change"
             )
         saved = merged
     path = run_dir / ckpt.CHECKPOINT
