@@ -7,6 +7,7 @@ settings; the whole file takes well under a minute on two cores. Returns are com
 ``atol=1e-4`` (the same float32 dynamics evaluated in differently sized batches differ by ~1e-7).
 """
 
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -432,10 +433,14 @@ def test_plan_cli_prints_the_test_table_of_a_cell(tmp_path):
         "phase=relu",
         "planner.receding=false",
         *(f"{key}={value}" for key, value in settings.items()),
-        f"hydra.run.dir={tmp_path / 'run'}",
     ]
-    result = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=120)
+    # run where it writes nothing but its cache (it made a runs/<cell>/<time>/ directory per call, an audit found)
+    cwd = tmp_path / "cwd"
+    cwd.mkdir()
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    result = subprocess.run(command, cwd=cwd, capture_output=True, text=True, timeout=120, env=env)
     assert result.returncode == 0, result.stderr[-3000:]
+    assert not list(cwd.iterdir())
     out = result.stdout
     assert "| metric | angle, vmp relu, planner (open loop) |" in out
     for row in ("r", "r_sim", "success rate", "number of via points", "path inside band", "unfinished"):

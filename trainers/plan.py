@@ -386,5 +386,22 @@ def main(cfg: DictConfig) -> None:
     )
 
 
-if __name__ == "__main__":
+def cli() -> None:
+    """``python -m trainers.plan`` and ``hvmp-plan``: hydra's command line, writing nothing but the plan cache.
+    train.yaml's run directory is a training run's: a plan made one per call (``.hydra`` and ``plan.log``
+    under runs/), so the planner's hydra keeps its record and log off disk (a ``hydra.run.dir=`` given on the
+    command line still wins)."""
+    import sys
+    import tempfile
+
+    sys.argv[1:] = [
+        "hydra.output_subdir=null",
+        "hydra/job_logging=stdout",
+        f"hydra.run.dir={tempfile.gettempdir()}",
+        *sys.argv[1:],
+    ]
     main()
+
+
+if __name__ == "__main__":
+    cli()
