@@ -135,6 +135,12 @@ def test_cli_sweep_trains_every_mp_phase_cell_and_logs_the_documented_metrics(tm
                 state["frames"] == 60 and state["updates"] == 40
             )  # one update per step after 20 random ones
             assert state["config"]["mp"]["name"] == mp and state["config"]["phase"]["name"] == phase
+            # its own messages in its own train.log (every run's was empty: the trainer printed, and torchrl's
+            # logger does not propagate), the test table included
+            log = (run / "train.log").read_text()
+            assert f"/ {mp} / {phase} phase, seed 0: starting step 0 of 60 -> {run}" in log
+            assert "[torchrl][INFO] - Initialized" in log and "| metric |" in log
+            assert log.count("starting step") == 1
             scalars = run / "logs" / "scalars"
             for prefix, names in metrics.items():
                 for name in names:

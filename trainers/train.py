@@ -20,6 +20,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import functools
+import logging
 import math
 import random
 import subprocess
@@ -134,6 +135,32 @@ class _Schedule:
         )
 
 
+#: the trainer's messages in hydra's job log (``<run dir>/train.log``) as well as on the console: they are
+#: printed (so that the Python API shows them too), and torchrl's logger has a console handler of its own and
+#: does not propagate, so without this the log file of every run stayed empty
+log = logging.getLogger("hvmp.train")
+log.propagate = False
+
+
+def say(message: str) -> None:
+    """Print ``message`` and write it to the run's log file (when hydra made one: :func:`_log_to_job_file`)."""
+    print(message)
+    log.info(message)
+
+
+def _log_to_job_file() -> None:
+    """Give the trainer's and torchrl's loggers the file handlers hydra put on the root logger for this job, and
+    none of an earlier job's: a sweep's jobs share the process, and a closed handler would reopen its file."""
+    files = [handler for handler in logging.getLogger().handlers if isinstance(handler, logging.FileHandler)]
+    for logger in (log, logging.getLogger("torchrl")):
+        for handler in [h for h in logger.handlers if isinstance(h, logging.FileHandler) and h not in files]:
+            logger.removeHandler(handler)
+        for handler in files:
+            if handler not in logger.handlers:
+                logger.addHandler(handler)
+        logger.setLevel(min(logger.level or logging.INFO, logging.INFO))
+
+
 class _Run:
     """One run's parts and bookkeeping: env, agent, loss, buffer, collector, logger, counters, checkpoint.
 
@@ -208,7 +235,7 @@ class _Run:
             if video and self.logger is not None and self.eval_env is not None
             else None
         )
-        print(
+        say(
             f"hvmp-train: {cfg.dataset.name} / {cfg.mp.name} / {cfg.phase.name} phase, seed {cfg.seed}: "
             f"{'resuming at' if state else 'starting'} step {self.frames} of {cfg.collector.total_frames} "
             f"-> {run_dir}"
@@ -238,7 +265,7 @@ class _Run:
             self.pretrained = pretrained is not None
             if pretrained is not None:
                 values = ", ".join(f"{key} {value:.3g}" for key, value in zip(LOSS_KEYS, pretrained.tolist()))
-                print(f"hvmp-train: {cfg.planner_data.pretrain_steps} steps on planner data: {values}")
+                say(f"hvmp-train: {cfg.planner_data.pretrain_steps} steps on planner data: {values}")
         # replaced when the run's optimizer is shared, or when it collects through a shared collector
         self.optimizer_state = self.optimizer.state_dict
         self.collector_state = lambda: _cloned(self.collector.state_dict())
@@ -367,7 +394,7 @@ class _Run:
             self.logger.close()
         total = self.cfg.collector.total_frames
         if self.state is not None and self.state["frames"] == total:
-            print(f"hvmp-train: {self.run_dir} had already finished at step {total}")
+            say(f"hvmp-train: {self.run_dir} had already finished at step {total}")
 
 
 class _SharedCollector:
@@ -490,6 +517,9 @@ def train_many(
     list
         Per run, what :func:`train` returns.
     """
+    # a run launched by hydra logs to its train.log; a group trained after all its jobs were prepared (the batched
+    # launcher) has no one job's file, and the Python API none: there the messages are printed only
+    _log_to_job_file()
     cfgs = [cfg for cfg, _ in jobs]
     for cfg in cfgs:  # the Python API checks what the command line checks, before anything is built
         validate_config(cfg)
@@ -545,7 +575,7 @@ def train_many(
     if runs[0].state is not None:
         ckpt.set_rng_state(runs[0].state["rng"])
     if cfg.collector.total_frames < THESIS_STEPS:
-        print(
+        say(
             f"hvmp-train: a short budget, minutes on a laptop CPU (the progress bar shows the ETA); the thesis "
             f"trains {THESIS_STEPS:_} steps: collector.total_frames={THESIS_STEPS:_} or experiment=table4_*"
         )
@@ -873,7 +903,7 @@ def main(cfg: DictConfig) -> None:
         launcher.deferred.append((cfg, run_dir))
         return
     if train(cfg, run_dir) is not None:
-        print((run_dir / TEST_MD).read_text())
+        say((run_dir / TEST_MD).read_text())
 
 
 if __name__ == "__main__":
