@@ -941,6 +941,15 @@ def test_resume_of_a_directory_that_is_no_run_leaves_nothing_behind(tmp_path):
     assert result.returncode != 0 and "neither a run directory" in result.stderr
 
 
+def test_a_refused_fresh_launch_leaves_no_directory(tmp_path):
+    """hydra makes the run directory, its record and its log before the trainer's checks run: a refused launch
+    (here a number where a list belongs) used to leave them, one directory per typo under runs/."""
+    run = tmp_path / "runs" / "run"
+    result = cli(*overrides(), "network.hidden_sizes=16", f"hydra.run.dir={run}")
+    assert result.returncode != 0 and "network.hidden_sizes (16) must be a non-empty list" in result.stderr
+    assert not run.exists()
+
+
 def test_an_added_key_that_nothing_reads_is_refused_naming_it(tmp_path):
     """``+optim.weight_decay=0.1`` composed, was saved in config.yaml and read by nothing: a sweep over it made
     runs that differ in name only."""

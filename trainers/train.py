@@ -23,6 +23,7 @@ import functools
 import logging
 import math
 import random
+import shutil
 import subprocess
 import sys
 import time
@@ -888,17 +889,32 @@ def refuse_existing_run(cfg: DictConfig, run_dir: Path) -> None:
     )
 
 
+def _discard_launch_record(run_dir: Path) -> None:
+    """What hydra wrote for a fresh launch that its checks refused (``.hydra/``, ``train.log``, and the run
+    directory itself once empty): before, every typo left a directory under runs/. Nothing else is touched."""
+    shutil.rmtree(run_dir / ".hydra", ignore_errors=True)
+    (run_dir / "train.log").unlink(missing_ok=True)
+    with contextlib.suppress(OSError):  # not empty: it holds something else
+        run_dir.rmdir()
+
+
 @hydra.main(version_base=None, config_path=CONFIG_DIR, config_name=CONFIG_NAME)
 def main(cfg: DictConfig) -> None:
     """The hydra entry point (:func:`cli` is the command line's)."""
     run_dir = Path(HydraConfig.get().runtime.output_dir)
     refuse_existing_run(cfg, run_dir)
-    if cfg.resume is not None:
-        cfg = _resume_config(cfg, run_dir)
-    validate_config(cfg)
-    if cfg.resume is None:
-        refuse_no_ops(cfg)
-        refuse_added_keys(HydraConfig.get().overrides.task)
+    fresh = cfg.resume is None
+    try:
+        if not fresh:
+            cfg = _resume_config(cfg, run_dir)
+        validate_config(cfg)
+        if fresh:
+            refuse_no_ops(cfg)
+            refuse_added_keys(HydraConfig.get().overrides.task)
+    except (ValueError, TypeError):
+        if fresh:
+            _discard_launch_record(run_dir)
+        raise
     if launcher.deferred is not None:  # hydra/launcher=batched trains the checked jobs together
         launcher.deferred.append((cfg, run_dir))
         return
