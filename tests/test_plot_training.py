@@ -379,3 +379,18 @@ def test_a_resumed_wandb_run_is_rewound_to_the_checkpoint_online(monkeypatch, tm
         assert seen["resume_from"] == "abc123?_step=17" and seen["resume"] is None and seen["id"] is None
     else:
         assert seen["id"] == "abc123" and "resume_from" not in seen
+
+
+def test_a_legend_of_long_cell_labels_stays_inside_the_figure(tmp_path):
+    """Cells told apart by many keys make labels wider than the figure: they wrap instead of being clipped
+    (the legend's full width used to run off both sides of a one-column figure)."""
+    keys = {f"+env.overrides.extra_term_{i}": 0.5 for i in range(6)}
+    make_run(tmp_path / "plain", seed=0)
+    make_run(tmp_path / "keys", seed=0, **keys)
+    axes = tp.plot_learning_curves(tmp_path)
+    fig = axes[0, 0].figure
+    fig.canvas.draw()
+    legend = fig.legends[-1]
+    assert max(len(t.get_text()) for t in legend.texts) > 150  # the label itself is long
+    box = legend.get_window_extent()
+    assert box.x0 >= 0 and box.x1 <= fig.bbox.width, (box, fig.bbox.width)

@@ -46,6 +46,7 @@ from pathlib import Path
 import matplotlib.pyplot as plt
 import numpy as np
 import torch
+from matplotlib.font_manager import FontProperties
 from matplotlib.ticker import EngFormatter
 from omegaconf import DictConfig, OmegaConf
 
@@ -348,8 +349,16 @@ def plot_learning_curves(
     ncols = min(len(labels), 3 if axes.shape[1] > 1 else 2)
     if max(map(len, labels), default=0) > 40:  # cells told apart by several keys: one entry per line fits
         ncols = 1
-    hp.legend(fig, list(axes.flat), loc="outside lower center", ncols=ncols)
+    hp.legend(fig, list(axes.flat), loc="outside lower center", ncols=ncols, wrap=_legend_width(fig, ncols))
     return axes
+
+
+def _legend_width(fig, ncols: int) -> int:
+    """Characters per line of a legend entry that fit ``ncols`` columns across ``fig`` at the legend's font:
+    longer labels (cells told apart by many keys) wrap instead of running off the figure."""
+    points = FontProperties(size="small").get_size_in_points()
+    per_inch = 72.0 / (0.6 * points)  # an average glyph of the default sans font is ~0.55 em wide
+    return max(20, int(fig.get_figwidth() * per_inch / ncols) - 8)  # less the swatch and the padding
 
 
 # ---------------------------------------------------------------------------------------------------------

@@ -12,6 +12,8 @@ equal aspect, legend outside). Nothing here draws data.
 
 from __future__ import annotations
 
+import textwrap
+
 from matplotlib.axes import Axes
 from matplotlib.figure import Figure
 from matplotlib.legend_handler import HandlerTuple
@@ -66,7 +68,7 @@ def _merged_entries(axes) -> tuple[list, list[str]]:
     return [tuple(h) if len(h) > 1 else h[0] for h in merged.values()], list(merged)
 
 
-def legend(ax: Axes | Figure, axes=None, **kwargs):
+def legend(ax: Axes | Figure, axes=None, wrap: int | None = None, **kwargs):
     """A legend that merges every artist sharing a label into one entry, drawn on top of each other.
 
     A band and its mean line labelled alike (``"nominal MP: mean ± 2σ"``) thus show as one swatch with the
@@ -77,6 +79,9 @@ def legend(ax: Axes | Figure, axes=None, **kwargs):
     ax : Axes or Figure
         Where the legend goes. For a figure, ``axes`` says whose artists it lists (default: all of its axes),
         and each label appears once however many panels repeat it.
+    wrap : int, optional
+        Break labels longer than this many characters into lines (at spaces), so that a legend of long
+        labels stays as wide as the figure instead of being clipped by it.
     kwargs
         Passed to ``legend``; ``fontsize`` defaults to ``"small"``.
 
@@ -89,6 +94,8 @@ def legend(ax: Axes | Figure, axes=None, **kwargs):
     handles, labels = _merged_entries(axes)
     if not handles:
         return None
+    if wrap is not None:
+        labels = [textwrap.fill(label, wrap, break_on_hyphens=False) for label in labels]
     kwargs.setdefault("fontsize", "small")
     kwargs.setdefault("framealpha", 0.9)
     return ax.legend(handles, labels, handler_map={tuple: HandlerTuple(ndivide=1)}, **kwargs)
