@@ -22,6 +22,14 @@ if TYPE_CHECKING:
 
 needs_grad = V.needs_grad  # the conditioning and decoding modules import it from here
 
+
+def stale(cached: torch.Tensor, *sources) -> bool:
+    """Whether a product cached from ``sources`` must be rebuilt: it was built without autograd (under
+    ``torch.no_grad()``: a logged covariance, a sample drawn to act) from sources that need gradients now,
+    and reusing it would silently cut their gradient."""
+    return not cached.requires_grad and needs_grad(*sources)
+
+
 __all__ = [
     "FastGain",
     "Gain",
@@ -32,6 +40,7 @@ __all__ = [
     "jitter",
     "needs_grad",
     "regularized",
+    "stale",
     "via_noise",
 ]
 
@@ -163,6 +172,10 @@ class FastGain:
         self.s_t = s
         self.mean_t = (promp.mean_w @ flat).reshape(d, v, n)  # prior mean at the via points [D, V, B]
 
+    def needs_grad(self) -> bool:
+        """Whether autograd would record products of these terms now."""
+        return needs_grad(self.phi_t, self.s_t, self.hf_t, self.factor)
+
     # batch-first views for callers that inspect the terms (VMP's inside test, the lazy covariance)
     @property
     def phi(self) -> torch.Tensor:
@@ -233,9 +246,13 @@ class Gain:
     def via_mean(self) -> torch.Tensor:
         """Prior mean at the via points, [*B, V, D]; computed once (VMP's inside test and the conditioning
         that follows both need it)."""
-        if self._via_mean is None:
+        if self._via_mean is None or stale(self._via_mean, self.phi, self.mean_w):
             self._via_mean = decode(self.phi, self.mean_w)
         return self._via_mean
+
+    def needs_grad(self) -> bool:
+        """Whether autograd would record products of these terms now."""
+        return needs_grad(self.phi, self.s, self._ut, self.hf, self.factor)
 
     def via_cov(self) -> torch.Tensor:
         """Prior covariance (no observation noise) at each via point, [*B, V, D, D]."""
@@ -253,7 +270,7 @@ class Gain:
         return h.reshape(*phi.shape[:-2], phi.shape[-2] * d, d * phi.shape[-1])
 
     def ut(self) -> torch.Tensor:
-        if self._ut is None:
+        if self._ut is None or (self.hf is not None and stale(self._ut, self.hf, self.factor, self.phi)):
             self._ut = self.hf @ self.factor.transpose(-1, -2) + self.lam * self.h_matrix()
         return self._ut
 
@@ -336,8 +353,13 @@ class Pending:
             self._shape = torch.Size([*V.broadcast_shapes(s.shape[:-2], self.chol.shape[:-2]), n, m])
         return self._shape
 
+    def needs_grad(self) -> bool:
+        """Whether autograd would record the resolved factor now (through this record or an older one)."""
+        old = self.old.needs_grad() if isinstance(self.old, Pending) else needs_grad(self.old)
+        return old or self.gain.needs_grad() or needs_grad(self.chol, self.cov_via)
+
     def resolve(self) -> torch.Tensor:
-        if self._resolved is None:
+        if self._resolved is None or (not self._resolved.requires_grad and self.needs_grad()):
             old = self.old.resolve() if isinstance(self.old, Pending) else self.old
             w_new = torch.linalg.solve_triangular(self.chol, self.gain.ut(), upper=False).transpose(-1, -2)
             if old is None:

@@ -360,11 +360,20 @@ class ProMP:
     @property
     def cov_w(self) -> torch.Tensor:
         """Weight covariance, shape (*B, n_dof * K, n_dof * K) (materialized on first access)."""
-        if self._cov_w is None:
+        # rebuilt when it was cached under no_grad and autograd would record it now (see _conditioning.stale)
+        if self._cov_w is None or (not self._cov_w.requires_grad and self._downdate_needs_grad()):
             w = self.downdate
             cov = self.prior_cov_w - w @ w.transpose(-1, -2)
             self._cov_w = 0.5 * (cov + cov.transpose(-1, -2))
         return self._cov_w
+
+    def _downdate_needs_grad(self) -> bool:
+        """Whether autograd would record the posterior covariance now (False for a prior)."""
+        pending = self._downdate
+        if pending is None:
+            return False
+        sources = pending.needs_grad() if isinstance(pending, Pending) else needs_grad(pending)
+        return sources or needs_grad(self.prior_cov_w)
 
     def to(self, device=None, dtype=None) -> ProMP:
         """A copy on another device and/or in another floating dtype (``promp.to(torch.float64)`` works too)."""
@@ -537,7 +546,10 @@ class ProMP:
             w = downdate.reshape(*downdate.shape[:-2], d, k, downdate.shape[-1])  # sizes spelled: B may be 0
             pw = torch.einsum("...zk,...dkm->...zdm", phi, w)
             cov = cov - pw @ pw.transpose(-1, -2)
-        return 0.5 * (cov + cov.transpose(-1, -2))
+        cov = 0.5 * (cov + cov.transpose(-1, -2))
+        # the batch shape of the primitive, whichever of its tensors carries it (a mean batched by y_via alone
+        # left the covariance unbatched without autograd and batched with it), as a view
+        return V.expand_to(cov, (*V.broadcast_shapes(cov.shape[:-3], self.batch_shape), *cov.shape[-3:]))
 
     def _derivative_map(self, z, order: int, rate, rate_derivative) -> torch.Tensor:
         """The basis map of the ``order``-th time derivative, ``[*Bz, n_z, K]``: ``rate phi'`` (velocity) or
