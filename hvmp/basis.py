@@ -88,6 +88,10 @@ class NormalizedRBF:
         if not width > 0 or not math.isfinite(width):
             raise ValueError(f"width must be positive, got {width!r}")
         self.width = float(width)
+        # The fast paths clamp exponents at -80 (below). Inside [0, 1] the nearest center is at most half a
+        # spacing away; where even its exponent could pass -40 (a width under spacing^2 / 320, ~1000x narrower
+        # than the default), the clamp would change the basis, so such a basis normalizes by softmax instead.
+        self._narrow = (0.5 * spacing) ** 2 / (2.0 * self.width) > 40.0 and n_basis > 1
         self._centers: dict[tuple[torch.dtype, torch.device], torch.Tensor] = {}
 
     def config(self) -> dict:
@@ -118,7 +122,7 @@ class NormalizedRBF:
         phi : tensor, shape (*S, n_basis), each row sums to 1
         """
         z = as_tensor(z, "z")
-        if not _in_unit_range(z):
+        if self._narrow or not _in_unit_range(z):
             # far outside the centers every Gaussian underflows; softmax normalizes in log space instead
             return torch.softmax((z.unsqueeze(-1) - self.centers(z)).square() * (-0.5 / self.width), dim=-1)
         b = z.unsqueeze(-1) - self.centers(z)
@@ -157,6 +161,8 @@ class NormalizedRBF:
         rows. No autograd-specific path is needed; nothing here is in place on a tensor autograd saves.
         """
         c = self.centers(z).reshape(-1, *([1] * z.dim()))
+        if self._narrow:
+            return torch.softmax((z.unsqueeze(0) - c).square().mul(-0.5 / self.width), dim=0)
         b = (z.unsqueeze(0) - c).square().mul(-0.5 / self.width).clamp_min(-80.0).exp()
         return b / b.sum(0, keepdim=True)
 

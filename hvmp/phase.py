@@ -136,7 +136,8 @@ class Phase(abc.ABC):
         return t0 + self._psi_inv(z.clamp(0.0, 1.0)) / a
 
     def rate(self, t, t0=0.0, alpha=None) -> torch.Tensor:
-        """Phase velocity ``dz/dt`` at time ``t`` (0 before ``t0`` and once the phase has saturated)."""
+        """Phase velocity ``dz/dt`` at time ``t`` (0 before ``t0`` and once the phase has saturated; at ``t0``
+        the right derivative and at the saturation instant the left one, as autograd through :meth:`phase`)."""
         t, t0, a = self._args("t", t, "t0", t0, alpha)
         x = a * (t - t0)
         xc = x.clamp_min(0.0)
@@ -159,7 +160,9 @@ class ReLUPhase(Phase):
         return z
 
     def _dpsi(self, x, z):
-        return (x < 1.0).to(x.dtype)
+        # moving on the closed interval [0, 1]: at the stop the rate is the left derivative, as autograd's
+        # through clamp (and VMP's slope at a knot, and a segment decoded up to its via point) take it
+        return (x <= 1.0).to(x.dtype)
 
 
 class LinearPhase(ReLUPhase):

@@ -62,7 +62,10 @@ class ProDMPBasis:
     at the default 2001). There autograd gives a one-sided derivative and a central finite difference (or
     ``torch.autograd.gradcheck``) straddles the kink; both stay within ``O(1 / n_grid)`` of the true
     derivative (0.1-0.7 % here). :meth:`derivatives` (and ``ProDMP.time_derivative``) use the exact integrands
-    instead: smooth, and the better choice for velocities.
+    instead: smooth, and the better choice for velocities. A *second* derivative by autograd (``create_graph``
+    twice through ``__call__`` or ``mean``) is the interpolant's curvature inside a grid cell, not the basis's:
+    wrong by O(1) (73 against -6.5 in an audit). Take accelerations from ``derivatives(z, 2)`` or
+    ``time_derivative(z, order=2)``; autograd through those is first-order accurate.
 
     Parameters
     ----------

@@ -48,6 +48,15 @@ SOLVE_DTYPE = torch.float64
 DENSE_MAX_BATCH = 256
 
 
+def _identity(x: torch.Tensor) -> tuple:
+    """A tensor's identity and version: it changes when the tensor is replaced or written in place (inference
+    tensors have no version counter; writes to them go unnoticed). None under torch.compile, which cannot
+    guard on versions: a primitive built there trusts its prior factor (see ProMP._live_factor)."""
+    if torch.compiler.is_compiling():
+        return None
+    return (id(x), None if x.is_inference() else x._version)
+
+
 def _solve_dtype(dtype: torch.dtype, device: torch.device) -> torch.dtype:
     """The dtype a primitive of ``dtype`` on ``device`` conditions in: never narrower than its own, and its own
     on Apple's MPS, which has no float64."""
@@ -195,12 +204,14 @@ class ProMP:
     def _assign(self, basis, mean_w, cov_w, obs_cov, downdate, prior_factor) -> None:
         self.basis = basis
         self.mean_w = mean_w
-        self.prior_cov_w = cov_w
+        self._prior_cov_w = cov_w
         self.obs_cov = obs_cov
         self._downdate = downdate
         self._cov_w: torch.Tensor | None = None if downdate is not None else cov_w
-        #: optional exact structure of the prior, ``cov_w = F F^T + lam I``; from_demos sets it (R = n_demos)
+        #: optional exact structure of the prior, ``cov_w = F F^T + lam I``; from_demos sets it (R = n_demos).
+        #: It describes prior_cov_w as it was then: _live_factor() drops it once that tensor changed.
         self._prior_factor = prior_factor
+        self._factor_of = None if prior_factor is None else _identity(cov_w)
         self._sig_k: tuple | None = None  # caches of _rearranged: (source, version, value)
         self._fac_k: tuple | None = None
         self._fac_d: tuple | None = None
@@ -256,6 +267,30 @@ class ProMP:
 
     # -- properties ----------------------------------------------------------------------------------
     @property
+    def prior_cov_w(self) -> torch.Tensor:
+        """The prior weight covariance, shape (*B, n_dof * K, n_dof * K)."""
+        return self._prior_cov_w
+
+    @prior_cov_w.setter
+    def prior_cov_w(self, value: torch.Tensor) -> None:
+        # another covariance (e.g. made trainable): the low-rank structure of the old one no longer holds
+        self._prior_cov_w, self._prior_factor, self._factor_of = value, None, None
+        self._cov_w = value if self._downdate is None else None
+
+    def _live_factor(self, grad_ok: bool = False):
+        """The prior factor ``(F, lam)`` where it still describes :attr:`prior_cov_w`, else None: not after that
+        tensor changed in place (an optimizer step on it), and, unless ``grad_ok``, not while autograd records
+        it (gradients must reach ``prior_cov_w`` itself, which the factor's products never read)."""
+        if self._prior_factor is None:
+            return None
+        cov = self._prior_cov_w
+        if not grad_ok and cov.requires_grad and torch.is_grad_enabled():
+            return None
+        if self._factor_of is not None and _identity(cov) not in (self._factor_of, None):
+            return None
+        return self._prior_factor
+
+    @property
     def n_dof(self) -> int:
         return self.mean_w.shape[-2]
 
@@ -305,7 +340,8 @@ class ProMP:
         wide = _solve_dtype(mean_w.dtype, mean_w.device)
         if wide == mean_w.dtype:
             return self
-        factor = None if self._prior_factor is None else self._prior_factor[0]
+        live = self._live_factor()  # none while autograd records cov_w: the twin then casts cov_w itself
+        factor = None if live is None else live[0]
         # rebuilt when a source changed in place (an optimizer step on nn.Parameters) and, under autograd, on
         # every call, so that gradients reach the primitive's own tensors through a fresh cast; under
         # torch.compile on every call too (tensor versions cannot be guarded on, and the casts fuse)
@@ -343,7 +379,7 @@ class ProMP:
             if factor is not None:
                 # rebuilt from the factor: the rounded float32 matrix differs from F F^T + lam I by ~1e-8, and a
                 # chained conditioning that mixes the two (prior S minus the fast path's downdate) turns indefinite
-                f, lam = up(factor), self._prior_factor[1]
+                f, lam = up(factor), live[1]
                 cov = f @ f.T + lam * torch.eye(f.shape[0], dtype=wide, device=f.device)
                 wide_factor = (f, lam)
             self._wide_copy = type(self)(
@@ -383,9 +419,9 @@ class ProMP:
             return None if x is None else x.to(device=device, dtype=dtype)
 
         mean_w = move(self.mean_w)
-        cov, factor = move(self.prior_cov_w), None
-        if self._prior_factor is not None:
-            f, lam = move(self._prior_factor[0]), self._prior_factor[1]
+        cov, factor, live = move(self.prior_cov_w), None, self._live_factor(grad_ok=True)
+        if live is not None:
+            f, lam = move(live[0]), live[1]
             # the covariance rebuilt from the factor in the new dtype, as the conditioning's own copy does: a
             # rounded float32 matrix next to a float64 factor makes a later conditioning's system indefinite
             cov = f @ f.T + lam * torch.eye(f.shape[0], dtype=f.dtype, device=f.device)
@@ -402,7 +438,7 @@ class ProMP:
         """Everything that defines this ProMP, as plain tensors and numbers (``torch.save`` it; load with
         ``ProMP.from_state_dict(torch.load(path, weights_only=True))``). Conditioned ones keep their
         posterior factor, so a loaded one decodes and conditions exactly like the original."""
-        factor = self._prior_factor
+        factor = self._live_factor(grad_ok=True)
         return {
             "basis": basis_state(self.basis),  # TypeError for a basis class not registered for saving
             "mean_w": self.mean_w,
@@ -443,7 +479,7 @@ class ProMP:
             self.prior_cov_w if shared_cov else self.prior_cov_w.expand(*batch, *self.prior_cov_w.shape[-2:]),
             self.obs_cov,
             self._mapped_downdate(lambda x, tail: x.expand(*batch, *x.shape[x.dim() - tail :])),
-            prior_factor=self._prior_factor if shared_cov else None,
+            prior_factor=self._live_factor(grad_ok=True) if shared_cov else None,
         )
 
     def _mapped_downdate(self, take):
@@ -466,7 +502,7 @@ class ProMP:
 
         shared_cov = self.prior_cov_w.dim() == 2
         cov = self.prior_cov_w if shared_cov else take(self.prior_cov_w)
-        factor = self._prior_factor if shared_cov else None
+        factor = self._live_factor(grad_ok=True) if shared_cov else None
         return type(self)(
             self.basis, take(self.mean_w), cov, self.obs_cov, self._mapped_downdate(take), prior_factor=factor
         )
@@ -633,8 +669,9 @@ class ProMP:
     def _prior_deviation(self, draws: tuple[int, ...], cov, *, exact_prior: bool, generator) -> torch.Tensor:
         """Draws of ``N(0, cov)`` over the weights, ``[*draws, DK, 1]`` (``draws = (n, *B)``)."""
         opts = {"dtype": self.dtype, "device": self.device, "generator": generator}
-        if exact_prior and self._prior_factor is not None:
-            factor, lam = self._prior_factor  # Sigma_w = F F^T + lam I: exact, no factorization
+        live = self._live_factor() if exact_prior else None
+        if live is not None:
+            factor, lam = live  # Sigma_w = F F^T + lam I: exact, no factorization
             eps_f = torch.randn(*draws, factor.shape[-1], 1, **opts)
             eps_n = torch.randn(*draws, factor.shape[0], 1, **opts)
             return factor @ eps_f + lam**0.5 * eps_n
@@ -750,12 +787,13 @@ class ProMP:
         n_via = z_via.shape[-1]
         shared = self._downdate is None and self.mean_w.dim() == 2
         dense = shared and self.prior_cov_w.dim() == 2 and self._small_cpu_batch(z_via)
-        if shared and self._prior_factor is not None and not dense:
+        live = None if dense else self._live_factor()
+        if shared and live is not None:
             return FastGain(self, z_via)
         phi = self.basis(z_via)  # [*B, V, K]
-        if self._prior_factor is not None and self._downdate is None and not dense:
+        if live is not None and self._downdate is None:
             # Sigma_w = F F^T + lam I with F [DK, R], R = n_demos: every product goes through rank R
-            factor, lam = self._prior_factor
+            factor, lam = live
             r = factor.shape[-1]
             hf = (phi.reshape(-1, k) @ self._factor_by_basis()).reshape(*phi.shape[:-2], n_via * d, r)
             pp = phi @ phi.transpose(-1, -2)  # [*B, V, V]
@@ -882,7 +920,7 @@ class ProMP:
             self.prior_cov_w,
             self.obs_cov,
             Pending(wide._downdate, gain, chol, cov_via),
-            self._prior_factor,
+            self._live_factor(grad_ok=True),
         )
 
     def __repr__(self) -> str:

@@ -76,11 +76,21 @@ def mahalanobis(
                     upper=False,
                 )
                 d2 = sol.square().sum((-2, -1))
-                return d2 if squared else d2.clamp_min(0).sqrt()
+                return d2 if squared else _root(d2)
         cov_bl = cov.expand(*batch, d, d).movedim((-2, -1), (0, 1))
         chol = _linalg.cholesky_bl(cov_bl)
         d2 = _linalg.squared_norm_after_solve_bl(chol, diff.expand(*batch, d).movedim(-1, 0))
-    return d2 if squared else d2.clamp_min(0).sqrt()
+    return d2 if squared else _root(d2)
+
+
+def _root(d2: torch.Tensor) -> torch.Tensor:
+    """``sqrt(max(d2, 0))`` with the zero subgradient at ``d2 = 0`` (as ``torch.linalg.vector_norm`` has): the
+    plain root backpropagates sqrt'(0) = inf times 0, a NaN gradient for a point on its mean, and through a
+    covariance shared by a batch, for every point."""
+    if not (torch.is_grad_enabled() and d2.requires_grad):
+        return d2.clamp_min(0).sqrt()
+    positive = d2 > 0
+    return torch.where(positive, torch.where(positive, d2, 1.0).sqrt(), 0.0)
 
 
 @torch.compiler.assume_constant_result  # a Python float of Python arguments: a constant to torch.compile

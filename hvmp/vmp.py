@@ -495,4 +495,9 @@ def _merge_knots(knot_z, knot_y, z_via, y_via):
     all_y = torch.gather(all_y, -2, order.unsqueeze(-1).expand(*order.shape, d))
     # the last index of each knot's group of equal phases: in the sorted phases, the last one not above it
     last = torch.searchsorted(all_z, all_z, right=True) - 1
+    # the group's phase is the newest knot's as well: the same value, but the segment that ends at the group
+    # (at its first knot) must carry the newest knot's phase gradient, or d h / d z_via of a via point that
+    # lands on an older knot (the goal at 1) goes into a zero-length segment
+    if needs_grad(z_via, knot_z):
+        all_z = torch.gather(all_z, -1, last)
     return all_z, torch.gather(all_y, -2, last.unsqueeze(-1).expand(*last.shape, d))

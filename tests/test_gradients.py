@@ -73,3 +73,91 @@ def test_a_conditioned_primitive_used_under_no_grad_keeps_its_gradients(demos, l
 
     expected = central_difference(lambda zv: LOSSES[loss](prior.condition(zv, y_via)), z_via)
     torch.testing.assert_close(gradient(after_touch, z_via), expected, rtol=1e-6, atol=1e-6)
+
+
+def test_gradients_reach_a_prior_covariance_made_trainable(demos):
+    """from_demos keeps a low-rank factor of its prior covariance for speed; assigned a covariance of their own
+    (or while it needs gradients) the primitives condition on that covariance itself, with autograd and without
+    (the factor's products used to ignore it: no gradient for the mean, 35 % off for the covariance)."""
+    base = hvmp.ProMP.from_demos(demos, n_basis=6)
+    z_via = torch.tensor([0.3, 0.7], dtype=F64)
+    y_via = base.mean(z_via) + 0.3
+    direction = torch.randn(base.prior_cov_w.shape, dtype=F64, generator=torch.Generator().manual_seed(0))
+    direction = direction + direction.T
+
+    def conditioned(cov):
+        promp = hvmp.ProMP.from_demos(demos, n_basis=6)
+        promp.prior_cov_w = cov
+        return promp.condition(z_via, y_via)
+
+    for output in (lambda c: c.mean(Z), lambda c: c.cov(Z)):
+        cov = base.prior_cov_w.detach().clone().requires_grad_()
+        (grad,) = torch.autograd.grad(output(conditioned(cov)).sum(), cov)
+        with torch.no_grad():
+            plus = output(conditioned(base.prior_cov_w + STEP * direction)).sum()
+            minus = output(conditioned(base.prior_cov_w - STEP * direction)).sum()
+        torch.testing.assert_close(
+            (grad * direction).sum(), (plus - minus) / (2 * STEP), rtol=1e-6, atol=1e-8
+        )
+    # another covariance written in place: the factor of the old one is no longer used
+    promp = hvmp.ProMP.from_demos(demos, n_basis=6)
+    with torch.no_grad():
+        promp.prior_cov_w.add_(1e-2 * direction)
+        expected = conditioned(base.prior_cov_w + 1e-2 * direction).mean(Z)
+    torch.testing.assert_close(promp.condition(z_via, y_via).mean(Z), expected, rtol=1e-9, atol=1e-9)
+
+
+@pytest.mark.parametrize("inside", [True, False])
+def test_a_vmp_via_point_at_the_goal_phase_has_its_left_derivative(demos, inside):
+    """A via point at z = 1 replaces the goal knot; its phase can only move left, and d mean / d z_via is the
+    left difference (its gradient used to go into a zero-length segment: 0.9 off inside, the sign flipped
+    outside)."""
+    vmp = hvmp.VMP.from_demos(demos, n_basis=8)
+    z = torch.tensor([0.7, 0.95], dtype=F64)
+    y_via = vmp.mean(torch.tensor([0.5, 1.0], dtype=F64)) + (0.02 if inside else 1.5)
+
+    def mean(last):
+        return vmp.condition(torch.stack([torch.tensor(0.5, dtype=F64), last]), y_via).mean(z)
+
+    last = torch.tensor(1.0, dtype=F64)
+    assert bool(vmp.condition(torch.tensor([0.5, 1.0], dtype=F64), y_via).inside) == inside
+    with torch.no_grad():
+        left = (mean(last) - mean(last - 1e-7)) / 1e-7
+    torch.testing.assert_close(gradient(mean, last), left.sum(), rtol=1e-5, atol=1e-6)
+
+
+def test_mahalanobis_distance_of_a_point_on_its_mean_has_a_zero_gradient():
+    """The distance itself (not squared) at y = mean: a zero subgradient, as torch.linalg.vector_norm's, not
+    NaN, which reached a covariance shared by the batch from that one point."""
+    mean = torch.randn(3, 2, dtype=F64, generator=torch.Generator().manual_seed(0))
+    y = (mean + torch.tensor([[0.0], [0.5], [0.5]], dtype=F64)).requires_grad_()
+    root = torch.eye(2, dtype=F64).requires_grad_()
+    distance = hvmp.mahalanobis(y, mean, root @ root.T, squared=False)
+    grad_y, grad_root = torch.autograd.grad(distance.sum(), (y, root))
+    assert torch.isfinite(grad_root).all()
+    torch.testing.assert_close(grad_y[0], torch.zeros(2, dtype=F64))
+    torch.testing.assert_close(grad_y[1:], (y - mean)[1:].detach() / distance[1:, None].detach())
+
+
+def test_the_relu_phase_rate_at_its_stop_is_autograds_left_derivative():
+    """At t = t0 + 1 / alpha the phase reaches 1: rate() and autograd both give the left derivative alpha (as
+    at t0 both give the right one), so time_derivative(rate=rate(t)) equals d mean(phase(t)) / dt there."""
+    phase = hvmp.ReLUPhase()
+    alpha, t0 = 1.3, 0.2
+    t = torch.tensor([t0, t0 + 0.5 / alpha, t0 + 1.0 / alpha], dtype=F64)
+    autograd = torch.stack([gradient(lambda s: phase.phase(s, t0=t0, alpha=alpha), x) for x in t])
+    torch.testing.assert_close(phase.rate(t, t0=t0, alpha=alpha), autograd)
+    torch.testing.assert_close(autograd, torch.full_like(t, alpha))
+
+
+def test_a_very_narrow_basis_keeps_its_values_and_derivatives():
+    """Exponents are clamped at -80 on the fast paths; for a basis ~1000x narrower than the default that
+    clamp changed the activations (0.41 instead of 0.5) and parted them from their derivatives."""
+    basis = hvmp.NormalizedRBF(5, width=1e-4)
+    z = torch.tensor([0.125, 0.3, 0.61], dtype=F64)
+    centers = torch.linspace(0.0, 1.0, 5, dtype=F64)
+    expected = torch.softmax(-((z[:, None] - centers) ** 2) / (2 * 1e-4), dim=-1)
+    torch.testing.assert_close(basis(z), expected, rtol=1e-12, atol=1e-300)
+    torch.testing.assert_close(basis.batch_last(z), expected.T, rtol=1e-12, atol=1e-300)
+    fd = (basis(z + STEP) - basis(z - STEP)) / (2 * STEP)
+    torch.testing.assert_close(basis.derivatives(z), fd, rtol=1e-4, atol=1e-6)
