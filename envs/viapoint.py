@@ -357,8 +357,10 @@ class ViaPointEnv(EnvBase):
         for block, block_seed in enumerate(seeds):
             self._seed_block(block, block_seed)
         self._dynamics = ViaPointEnv._transition  # eager until compile(); called with the environment
-        # zeros until the first reset(), which draws the first episodes: a seed fixes them wherever it is set
+        # zeros until the first reset(), which draws the first episodes: a seed fixes them wherever it is set;
+        # stepping before it (TorchRL's rand_step on a fresh environment) is refused, not run from zeros
         self._allocate_state()
+        self._started = False
 
     # -- construction --------------------------------------------------------------------------------
     def _take_reward_terms(self) -> None:
@@ -455,6 +457,8 @@ class ViaPointEnv(EnvBase):
         self.action_spec = Bounded(low=-1.0, high=1.0, shape=(n, 4), dtype=torch.float32, device=dev)
         # the reward and its unweighted terms: reward keys, so TorchRL's RewardSum and friends accept the terms
         terms = {
+            # a half-bounded term keeps its one bound in a Bounded spec (TorchRL has no half-bounded one), whose
+            # rand() samples NaN: the bound is what RewardSum and readers of the spec use, rand() nothing here
             name: Unbounded(shape=(n, 1), dtype=torch.float32, device=dev)
             if math.isinf(term.low) and math.isinf(term.high)
             else scalar(term.low, term.high)
@@ -811,33 +815,48 @@ class ViaPointEnv(EnvBase):
             raise ValueError(
                 "action contains NaN or inf (values outside [-1, 1] are clipped, non-finite ones are rejected)"
             )
-        return action.to(device=self.device, dtype=self.mp.dtype)
+        # detached: the dynamics are not differentiated (see MacroStep), and a policy acting outside no_grad
+        # would otherwise thread its graph through the state, which partial resets keep: it grew every step
+        return action.detach().to(device=self.device, dtype=self.mp.dtype)
 
     # -- TorchRL interface ----------------------------------------------------------------------------
     def _outputs(self) -> TensorDict:
+        # Fresh tensors, never views of the state: a caller writing into an output in place (an episode
+        # counter, a mask) must not change what the next step reads. One stack per dtype copies them.
         s = self._s
+        floats = torch.stack([s[key] for key in (*PATH_KEYS, "dt")]).to(torch.float32)  # [4, N]
+        flags = torch.stack([s["success"], s["collision"], s["terminated"], s["truncated"]])  # [4, N]
         out = {
             "observation": self._observation(),
-            **{key: s[key].to(torch.float32)[:, None] for key in (*PATH_KEYS, "dt")},
-            "success": s["success"][:, None],
-            "collision": s["collision"][:, None],
-            "n_via": s["n_via"][:, None],
-            "terminated": s["terminated"][:, None],
-            "truncated": s["truncated"][:, None],
-            "done": (s["terminated"] | s["truncated"])[:, None],
+            **{key: floats[i, :, None] for i, key in enumerate((*PATH_KEYS, "dt"))},
+            "success": flags[0, :, None],
+            "collision": flags[1, :, None],
+            "n_via": s["n_via"][:, None].clone(),
+            "terminated": flags[2, :, None],
+            "truncated": flags[3, :, None],
+            "done": (flags[2] | flags[3])[:, None],
         }
         return TensorDict(out, batch_size=self.batch_size, device=self.device)
 
     def _reset(self, tensordict: TensorDictBase | None, **kwargs) -> TensorDictBase:
+        if kwargs:  # e.g. gymnasium's reset(seed=...): silently ignored, it would not fix the scenes
+            raise TypeError(
+                f"ViaPointEnv.reset() got unexpected keyword arguments {sorted(kwargs)}; "
+                "seed the scenes with env.set_seed(seed) before reset() (TorchRL's way)"
+            )
         mask = None if tensordict is None else tensordict.get("_reset", None)
+        self._started = True
         self._reset_state(None if mask is None else mask.reshape(self.batch_size[0]).to(self.device))
         return self._outputs()
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        if not self._started:
+            raise RuntimeError("ViaPointEnv.step() before the first reset(): call env.reset() first")
         self._advance(self._check_action(tensordict.get("action")))
         out = self._outputs()
-        for key in ("reward", *self.term_keys):
-            out.set(key, self._s[key].to(torch.float32)[:, None])
+        rewards = torch.stack([self._s[key] for key in ("reward", *self.term_keys)]).to(torch.float32)
+        for i, key in enumerate(("reward", *self.term_keys)):
+            out.set(key, rewards[i, :, None])
         return out
 
     def _seed_block(self, block: int, seed: int | None) -> None:
@@ -894,6 +913,7 @@ class ViaPointEnv(EnvBase):
         scene = self._scene(state, "state")
         if scene["t"].shape != self._s["t"].shape:
             raise ValueError(f"state must have batch {list(self.batch_size)}, got {list(state.batch_size)}")
+        self._started = True
         for key in ("success", "collision", "terminated", "truncated"):
             self._s[key] = torch.zeros_like(self._s[key])
         for key in (*self.term_keys, *PATH_KEYS, "reward", "dt"):
@@ -967,7 +987,8 @@ class ViaPointEnv(EnvBase):
     def to(self, device) -> ViaPointEnv:
         """Move the environment, its state and its primitive; the random stream continues from a drawn seed."""
         device = torch.device(device)
-        if device == self.device:
+        # "cpu:0" is the CPU: a no-op move must not reseed (the one CPU device has no index that matters)
+        if device == self.device or (device.type == "cpu" and self.device.type == "cpu"):
             return self
         seeds = [int(torch.randint(2**62, (), generator=rng, device=self.device)) for rng in self._rngs]
         super().to(device)

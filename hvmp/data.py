@@ -328,8 +328,14 @@ def load_dataset(name: str, **kwargs) -> Demonstrations:
                 f"dataset {name!r}: its loader returned {type(demos).__name__}, not Demonstrations"
             )
         return demos
-    key = str(name).lower().replace("-", "").replace("_", "")
-    lasa = {n.lower(): n for n in lasa_names()}
+
+    def fold(
+        text: str,
+    ) -> str:  # both sides alike: LASA's own names have underscores (Leaf_1, Multi_Models_2)
+        return text.lower().replace("-", "").replace("_", "")
+
+    key = fold(str(name))
+    lasa = {fold(n): n for n in lasa_names()}
     if key.startswith("lasa/") and key[5:] in lasa:
         return load_lasa(lasa[key[5:]], **kwargs)
     if key == "lshape":

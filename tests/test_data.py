@@ -194,3 +194,13 @@ def test_unknown_names_list_the_registered_datasets_and_unregistering_keeps_buil
     unregister_dataset("angle")
     assert DATASETS["angle"] == "Angle"
     assert "mine" not in DATASETS
+
+
+def test_every_lasa_shape_loads_by_its_own_name_and_folded_spellings():
+    """Leaf_1, JShape_2, Multi_Models_1-4: LASA's own names have underscores, which the lookup folded on one
+    side only (seven of the thirty shapes the error message offered were refused)."""
+    for name in lasa_names():
+        assert load_dataset(name).positions.shape[-1] == 2
+    torch.testing.assert_close(
+        load_dataset("multi-models-3").positions, load_dataset("Multi_Models_3").positions
+    )

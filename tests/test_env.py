@@ -628,3 +628,56 @@ def test_seeds_given_as_a_one_shot_iterator_are_read_once():
     a = make_env("lshape", num_envs=2, seed=(s for s in (1, 2)), n_basis=10)
     b = make_env("lshape", num_envs=2, seed=[1, 2], n_basis=10)
     torch.testing.assert_close(a.reset()["observation"], b.reset()["observation"], rtol=0, atol=0)
+
+
+def test_a_policy_acting_with_autograd_leaves_no_graph_in_the_state(lshape, nominal):
+    """A policy with parameters stepping the environment outside no_grad (TorchRL's rollout adds none) threaded
+    its graph through the state, which partial resets kept: 1.7 MiB more per step at N = 256. The dynamics
+    are not differentiated; the action is taken as data."""
+    env = build(lshape, nominal, n=8)
+    weight = torch.ones(4, requires_grad=True)
+    td = env.reset()
+    for _ in range(6):
+        td["action"] = (0.3 * weight).expand(8, 4)
+        td = env.step_and_maybe_reset(td)[1]
+        assert all(not value.requires_grad for value in env._s.values())
+        assert not td["observation"].requires_grad
+
+
+def test_outputs_are_copies_a_caller_may_write_into(lshape, nominal):
+    """Editing what step() returned in place (an episode counter, a done mask) must not change the state the
+    next step reads; the outputs used to be views of it (n_via + 100 became the episode's via-point count)."""
+    env = build(lshape, nominal, n=4)
+    env.reset()
+    out = env.rand_step()
+    n_via = env._s["n_via"].clone()
+    flags = {key: env._s[key].clone() for key in ("success", "collision", "terminated", "truncated")}
+    out["next", "n_via"].add_(100)
+    for key in (*flags, "done"):
+        out["next", key].logical_not_()
+    for key in ("path_points", "dt", "reward"):
+        out["next", key].add_(7.0)
+    assert torch.equal(env._s["n_via"], n_via)
+    assert all(torch.equal(env._s[key], value) for key, value in flags.items())
+
+
+def test_stepping_before_the_first_reset_is_refused(lshape, nominal):
+    env = build(lshape, nominal, n=2)
+    with pytest.raises(RuntimeError, match=r"before the first reset\(\)"):
+        env.rand_step()
+    env.reset()
+    env.rand_step()
+
+
+def test_reset_refuses_keywords_it_would_ignore(lshape, nominal):
+    """gymnasium's reset(seed=...) used to be dropped silently: two calls gave different scenes."""
+    env = build(lshape, nominal, n=2)
+    with pytest.raises(TypeError, match=r"\['seed'\].*env.set_seed"):
+        env.reset(seed=123)
+
+
+def test_a_move_to_the_cpu_it_is_on_keeps_the_seeded_scenes(lshape, nominal):
+    """``cpu:0`` is the CPU: the move is a no-op and must not reseed (a collector with device="cpu:0" did)."""
+    a, b = build(lshape, nominal, n=4, seed=3), build(lshape, nominal, n=4, seed=3)
+    b = b.to("cpu:0")
+    torch.testing.assert_close(a.reset()["observation"], b.reset()["observation"])
