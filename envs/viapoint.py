@@ -99,11 +99,17 @@ def _seeds(seed) -> list[int | None]:
     """``seed`` (None, an integer or a sequence of integers) as a list; ValueError naming it otherwise (a
     string would be a sequence of its characters, a float silently truncated)."""
     if seed is None or _is_integer(seed):
-        return [None if seed is None else int(seed)]
-    values = [] if isinstance(seed, (str, bytes)) else _iterable(seed)  # listed once: an iterator is consumed
-    if not values or not all(_is_integer(value) for value in values):
-        raise ValueError(f"seed must be an integer or a sequence of integers, got {seed!r}")
-    return [int(value) for value in values]
+        values = [seed]
+    else:
+        values = (
+            [] if isinstance(seed, (str, bytes)) else _iterable(seed)
+        )  # listed once: an iterator is consumed
+        if not values or not all(_is_integer(value) for value in values):
+            raise ValueError(f"seed must be an integer or a sequence of integers, got {seed!r}")
+    # torch.Generator.manual_seed's range (its own error names no argument)
+    if any(value is not None and not -(2**63) <= int(value) < 2**64 for value in values):
+        raise ValueError(f"seed must lie in [-2**63, 2**64), got {seed!r}")
+    return [None if value is None else int(value) for value in values]
 
 
 def _iterable(value):
@@ -233,10 +239,9 @@ class ViaPointConfig:
         object.__setattr__(self, "alpha_range", alpha)
         if self.dt_min > self.dt_max:
             raise ValueError(f"dt_min must not exceed dt_max, got dt_min={self.dt_min}, dt_max={self.dt_max}")
-        if not (
-            isinstance(self.n_samples, int) and not isinstance(self.n_samples, bool) and self.n_samples >= 1
-        ):
+        if not (_is_integer(self.n_samples) and self.n_samples >= 1):
             raise ValueError(f"n_samples must be a positive integer, got {self.n_samples!r}")
+        object.__setattr__(self, "n_samples", int(self.n_samples))  # a NumPy integer as the others are
         if not (is_real(self.goal_phase) and 0.0 < self.goal_phase <= 1.0):
             raise ValueError(f"goal_phase must lie in (0, 1], got {self.goal_phase!r}")
         if not (is_real(self.confidence) and 0.0 < self.confidence < 1.0):
@@ -335,8 +340,10 @@ class ViaPointEnv(EnvBase):
         config = ViaPointConfig() if config is None else config
         if not isinstance(config, ViaPointConfig):
             raise TypeError(f"config must be a ViaPointConfig, got {type(config).__name__}")
-        if isinstance(batch_size, int):
-            batch_size = (batch_size,)
+        if isinstance(batch_size, bool) or not (_is_integer(batch_size) or isinstance(batch_size, Sequence)):
+            raise ValueError(f"batch_size must be [N] with N >= 1, got {batch_size!r}")
+        if _is_integer(batch_size):  # NumPy integers too
+            batch_size = (int(batch_size),)
         batch_size = torch.Size(batch_size)
         if len(batch_size) != 1 or batch_size[0] < 1:
             raise ValueError(f"batch_size must be [N] with N >= 1, got {list(batch_size)}")
@@ -845,6 +852,8 @@ class ViaPointEnv(EnvBase):
                 "seed the scenes with env.set_seed(seed) before reset() (TorchRL's way)"
             )
         mask = None if tensordict is None else tensordict.get("_reset", None)
+        if mask is not None and mask.dtype != torch.bool:
+            raise ValueError(f"_reset must be a bool mask of shape [N] or [N, 1], got dtype {mask.dtype}")
         self._started = True
         self._reset_state(None if mask is None else mask.reshape(self.batch_size[0]).to(self.device))
         return self._outputs()
@@ -866,6 +875,9 @@ class ViaPointEnv(EnvBase):
             self._rngs[block].manual_seed(int(seed))
 
     def _set_seed(self, seed: int | None) -> None:
+        # checked before any block is seeded: a float used to seed the first block, then fail on the next
+        if seed is not None and not _is_integer(seed):
+            raise ValueError(f"seed must be an integer or None, got {seed!r}")
         # with k blocks of rows (a sequence of seeds at construction), block i is seeded seed + i
         for block in range(len(self._rngs)):
             self._seed_block(block, None if seed is None else int(seed) + block)

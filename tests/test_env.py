@@ -681,3 +681,22 @@ def test_a_move_to_the_cpu_it_is_on_keeps_the_seeded_scenes(lshape, nominal):
     a, b = build(lshape, nominal, n=4, seed=3), build(lshape, nominal, n=4, seed=3)
     b = b.to("cpu:0")
     torch.testing.assert_close(a.reset()["observation"], b.reset()["observation"])
+
+
+def test_numpy_integers_are_taken_and_bad_seeds_batches_and_masks_are_named(lshape, nominal):
+    import numpy as np
+
+    assert ViaPointConfig(n_samples=np.int64(8)).n_samples == 8
+    assert build(lshape, nominal, n=np.int64(2)).batch_size == torch.Size([2])
+    with pytest.raises(ValueError, match="batch_size must be"):
+        build(lshape, nominal, n=True)
+    with pytest.raises(ValueError, match=r"seed must lie in"):
+        build(lshape, nominal, seed=2**64)
+    env = build(lshape, nominal, n=2, seed=0)
+    first = env.rng_state()
+    with pytest.raises(ValueError, match=r"seed must be an integer or None, got 1\.5"):
+        env.set_seed(1.5)
+    assert torch.equal(env.rng_state(), first)  # refused before any block was seeded
+    env.reset()
+    with pytest.raises(ValueError, match="_reset must be a bool mask"):
+        env.reset(TensorDict({"_reset": torch.ones(2, 1)}, batch_size=[2]))
