@@ -147,7 +147,7 @@ compile:
   # recomputing still made its step 1.09x faster there (benchmarks/profile_compile.py). Measured on a CPU only
   recompute: true
   # Also compile the training environment's dynamics (envs.ViaPointEnv.compile) whenever the gradient step is
-  # compiled and env.num_envs <= 256: a macro step is ~1000 small tensor operations, fused into a few kernels.
+  # compiled and env.num_envs <= 256: a macro step is ~400 small tensor operations (VMP, N = 1), fused into a few kernels.
   # benchmarks/bench_env.py --threads 1 --compile on the 2-core CPU, VMP: 3.16x the macro steps/s at N = 1,
   # 2.98x at 64; at 1024 and more rows compiled code is slower (0.88x), so those stay eager. Evaluation and
   # planner environments stay eager (they run rarely, at other batch sizes)
