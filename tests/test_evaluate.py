@@ -23,6 +23,7 @@ from trainers.evaluate import (
     TEST_MD,
     TEST_ROWS,
     aggregate_sweep,
+    evaluate_run,
     main,
 )
 from trainers.train import train
@@ -267,3 +268,75 @@ def test_action_slice_without_a_shift_replays_the_actors_own_return(trained_run,
     cells = re.search(r"^\| 0 \| (-?[\d.]+) \([\d.]+\) \| (-?[\d.]+) \([\d.]+\) \|$", out, re.M)
     assert cells is not None, out
     assert float(cells.group(1)) == pytest.approx(own, abs=0.006)  # printed to 3 and 2 decimals
+
+
+def _copy_run(source: Path, target: Path, **changes) -> Path:
+    """``source``'s checkpoint, test table and config in ``target``, the config with ``changes`` (dotted keys)."""
+    target.mkdir(parents=True)
+    for name in (ckpt.CHECKPOINT, TEST_CSV):
+        if (source / name).exists():
+            shutil.copy(source / name, target / name)
+    cfg = OmegaConf.load(source / RUN_CONFIG)
+    for key, value in changes.items():
+        OmegaConf.update(cfg, key, value)
+    OmegaConf.save(cfg, target / RUN_CONFIG)
+    return target
+
+
+def test_sweep_columns_are_the_cells_the_curves_show(trained_run, tmp_path):
+    """Runs that differ in more than their seed (here optim.lr) are columns of their own, labelled as in the
+    learning curves; they were averaged as two seeds of one cell. A run with a config but no checkpoint yet
+    is named below the tables, and a misspelt keyword is refused before anything is tested."""
+    evaluate_run(trained_run)  # its test.csv, copied with it
+    sweep = tmp_path / "sweep"
+    _copy_run(trained_run, sweep / "lr=3e-4")
+    _copy_run(trained_run, sweep / "lr=0.1", **{"optim.lr": 0.1})
+    unstarted = _copy_run(trained_run, sweep / "lr=1e-3", **{"optim.lr": 1e-3})
+    (unstarted / ckpt.CHECKPOINT).unlink()
+    with pytest.raises(TypeError, match=r"\['episode'\]"):
+        aggregate_sweep(sweep, episode=100)
+    text = aggregate_sweep(sweep)
+    header = next(line for line in text.splitlines() if line.startswith("| metric"))
+    assert header == "| metric | VMP ReLU, optim.lr=0.0003 | VMP ReLU, optim.lr=0.1 |"
+    assert "seeds per cell: {'VMP ReLU, optim.lr=0.0003': 1, 'VMP ReLU, optim.lr=0.1': 1}" in text
+    assert "no checkpoint.pt yet** (1): lr=1e-3" in text
+    with open(sweep / SUMMARY_CSV, newline="") as file:
+        assert {row["cell"] for row in csv.DictReader(file)} == {
+            "VMP ReLU, optim.lr=0.0003",
+            "VMP ReLU, optim.lr=0.1",
+        }
+
+
+def test_another_runs_checkpoint_is_refused_by_test_and_train(trained_run, tmp_path):
+    """A checkpoint copied from another cell loads into networks of the same shapes: the test used to file
+    it under this run's label, and train() continued it as this run and rewrote config.yaml to match."""
+    other = _copy_run(trained_run, tmp_path / "other", seed=7, **{"dataset.name": "angle"})
+    config = (other / RUN_CONFIG).read_text()
+    with pytest.raises(ckpt.CheckpointError, match=r"written by another run.*dataset.name.*seed"):
+        evaluate_run(other)
+    cfg = OmegaConf.load(other / RUN_CONFIG)
+    with pytest.raises(
+        ckpt.CheckpointError, match=r"another run: it differs in dataset.name.*seed \(0 there\)"
+    ):
+        train(cfg, other)
+    shorter = OmegaConf.load(trained_run / RUN_CONFIG)
+    shorter.collector.total_frames = 20
+    with pytest.raises(ValueError, match=r"collector.total_frames \(20\) must be >= 40"):
+        train(shorter, trained_run)
+    assert (other / RUN_CONFIG).read_text() == config  # nothing was changed
+
+
+def test_train_takes_a_str_directory_and_gives_the_callers_threads_back(trained_run):
+    """The Python API: run_dir as a str (it raised AttributeError after reseeding), and the caller's torch
+    thread count restored after the run's ``threads`` setting applied (a notebook stayed single-threaded)."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        cfg = OmegaConf.load(trained_run / RUN_CONFIG)
+        cfg.threads = 1
+        train(cfg, str(trained_run))  # at its budget already: loads, trains nothing
+        assert torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(before)

@@ -394,3 +394,16 @@ def test_a_legend_of_long_cell_labels_stays_inside_the_figure(tmp_path):
     assert max(len(t.get_text()) for t in legend.texts) > 150  # the label itself is long
     box = legend.get_window_extent()
     assert box.x0 >= 0 and box.x1 <= fig.bbox.width, (box, fig.bbox.width)
+
+
+def test_cell_episodes_take_the_first_checkpointed_seed_and_name_a_wrong_axes_grid(tmp_path, capsys):
+    """A cell whose first seed has no checkpoint yet (still starting) shows its next one: the figure used to
+    claim there was no checkpoint at all. Axes of the wrong size are named, not a numpy reshape error."""
+    make_run(tmp_path, dataset="lshape", seed=0)
+    second = make_run(tmp_path, dataset="lshape", seed=1)
+    _checkpoint(second, "lshape")
+    axes = tp.plot_cell_episodes(tmp_path, max_steps=2)
+    assert axes.shape == (1, 1) and axes[0, 0].get_visible()
+    _, four = plt.subplots(2, 2)
+    with pytest.raises(ValueError, match=r"axes must hold 3 x 1 Axes \(a row per metric"):
+        tp.plot_learning_curves(tmp_path, axes=four)

@@ -439,3 +439,36 @@ def load_run_config(run_dir: str | Path) -> DictConfig:
     cfg = OmegaConf.load(path)
     import_plugins(cfg)  # the run's registered datasets, terms, ...: its tables and plots need them
     return cfg
+
+
+#: what a run is: its cell (dataset, MP, phase, environment with its reward weights, seed) and its networks,
+#: which its checkpoint holds. A resumed run keeps these (restating a value is fine); how it goes on learning
+#: (optimizer, loss, e.g. a lower entropy target for a continuation, docs/results.md), budgets, evaluation,
+#: logging, checkpoints, devices, threads and compilation may change
+RUN_IDENTITY = ("seed", "dataset", "mp", "phase", "env", "network")
+IDENTITY_FREE = ("env.device",)
+
+
+def identity_differences(cfg: DictConfig | dict, saved: DictConfig | dict) -> list[str]:
+    """The leaves of :data:`RUN_IDENTITY` (dotted, e.g. ``dataset.name``) whose values differ between two
+    configs (``saved``: a checkpoint's resolved config, or another run's)."""
+
+    def leaves(node, prefix):
+        if isinstance(node, dict):
+            for key, value in node.items():
+                yield from leaves(value, f"{prefix}.{key}" if prefix else str(key))
+        else:
+            yield prefix, node
+
+    def identity(config):
+        if isinstance(config, DictConfig):
+            config = OmegaConf.to_container(config, resolve=True)
+        return {
+            key: value
+            for section in RUN_IDENTITY
+            for key, value in leaves(config.get(section), section)
+            if key not in IDENTITY_FREE
+        }
+
+    mine, theirs = identity(cfg), identity(saved)
+    return sorted(key for key in mine.keys() | theirs.keys() if mine.get(key) != theirs.get(key))

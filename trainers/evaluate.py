@@ -36,13 +36,15 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from envs import lower_layer_label, reward_term_label
-from hvmp.phase import phase_label, phase_rank
+from hvmp.phase import phase_label
 from trainers import checkpoint as ckpt
+from trainers.cells import group_cells
 from trainers.cli import arg, parse
 from trainers.config import (
     CONFIG_DIR,
     CONFIG_NAME,
     RUN_CONFIG,
+    identity_differences,
     load_run_config,
     resolve_device,
     validate_config,
@@ -211,6 +213,13 @@ def load_policy(run_dir: str | Path, *, cfg: DictConfig | None = None, device=No
     cfg = load_run_config(run_dir) if cfg is None else cfg
     path = run_dir / ckpt.CHECKPOINT
     state = ckpt.load_checkpoint(path)
+    # another run's checkpoint with networks of the same shapes would load, and be tested under this label
+    differ = [] if state.get("config") is None else identity_differences(cfg, state["config"])
+    if differ:
+        raise ckpt.CheckpointError(
+            f"{path} was written by another run than {run_dir / RUN_CONFIG} describes: they differ in "
+            f"{', '.join(differ[:6])}{' ...' if len(differ) > 6 else ''}"
+        )
     env = make_env(cfg, num_envs=1, seed=cfg.eval.seed)
     actor = make_actor(cfg, env, resolve_device(cfg.device) if device is None else torch.device(device))
     try:
@@ -297,13 +306,16 @@ def aggregate_sweep(sweep_dir: str | Path, *, retest: bool = False, **test_kwarg
         The markdown written to ``<sweep_dir>/summary.md``.
     """
     sweep_dir = Path(sweep_dir)
-    run_dirs = sorted(
-        path.parent for path in sweep_dir.rglob(RUN_CONFIG) if (path.parent / ckpt.CHECKPOINT).exists()
-    )
+    unknown = sorted(set(test_kwargs) - {"episodes", "seed", "planner"})
+    if unknown:  # checked before any run is tested: they used to be ignored when every run was tested already
+        raise TypeError(
+            f"aggregate_sweep() got unexpected keyword arguments {unknown}; it takes episodes, seed, planner"
+        )
+    configured = sorted(path.parent for path in sweep_dir.rglob(RUN_CONFIG))
+    run_dirs = [run for run in configured if (run / ckpt.CHECKPOINT).exists()]
     if not run_dirs:
         raise FileNotFoundError(f"{sweep_dir}: no run directories (with {RUN_CONFIG} and {ckpt.CHECKPOINT})")
-    # dataset -> (mp, phase) -> per-seed means of every row
-    cells: dict[str, dict[tuple[str, str], list[dict[str, float]]]] = defaultdict(lambda: defaultdict(list))
+    unstarted = [str(run.relative_to(sweep_dir)) for run in configured if run not in run_dirs]
     if test_kwargs.get("episodes") is not None or test_kwargs.get("seed") is not None:
         retest = True
     if test_kwargs.get("planner", True) is False:
@@ -312,11 +324,19 @@ def aggregate_sweep(sweep_dir: str | Path, *, retest: bool = False, **test_kwarg
     for run_dir in run_dirs:
         if retest or not (run_dir / TEST_CSV).exists():
             evaluate_run(run_dir, **test_kwargs)
-        cfg = load_run_config(run_dir)
-        cells[cfg.dataset.name][(cfg.mp.name, cfg.phase.name)].append(
-            {**_read_test(run_dir), **_read_cost(run_dir, cfg)}
-        )
         scenes[_test_episodes(run_dir)].append(str(run_dir.relative_to(sweep_dir)))
+    # dataset -> cell label -> per-seed means of every row. Cells as the learning curves group them: runs that
+    # differ in more than their seed (optim.lr=0.1 beside 3e-4) are columns of their own, not seeds of one
+    cells: dict[str, dict[str, list[dict[str, float]]]] = {}
+    cell_of: dict[str, tuple[str, str]] = {}  # label -> (mp, phase), for summary.csv
+    for dataset, by_label in group_cells(run_dirs).items():
+        cells[dataset] = {}
+        for label, runs in by_label.items():
+            configs = [load_run_config(run) for run in runs]
+            cell_of[label] = (configs[0].mp.name, configs[0].phase.name)
+            cells[dataset][label] = [
+                {**_read_test(run), **_read_cost(run, cfg)} for run, cfg in zip(runs, configs)
+            ]
 
     # the terms registered now, and after them those of test tables written where other terms were registered
     term_rows = list(table_rows())
@@ -326,12 +346,12 @@ def aggregate_sweep(sweep_dir: str | Path, *, retest: bool = False, **test_kwarg
     ]
     other = [label for label in dict.fromkeys(written) if label not in known]
     after = term_rows.index(next(iter(_AFTER_TERMS)))
-    labels = [*term_rows[:after], *other, *term_rows[after:], *EXTRA_ROWS, *GAP_ROWS, *COST_ROWS]
+    gap_rows = GAP_ROWS if test_kwargs.get("planner", True) is not False else ()  # planner=false: left out
+    labels = [*term_rows[:after], *other, *term_rows[after:], *EXTRA_ROWS, *gap_rows, *COST_ROWS]
     markdown, csv_rows = [], []
     for dataset, by_cell in sorted(cells.items()):
-        # thesis order: linear first, then the phase function; ProMP before VMP within a phase
-        keys = sorted(by_cell, key=lambda cell: (phase_rank(cell[1]), cell[0]))
-        header = ["metric"] + [f"{lower_layer_label(mp)} {phase_label(phase)}" for mp, phase in keys]
+        keys = list(by_cell)  # thesis order (group_cells): linear first, ProMP before VMP within a phase
+        header = ["metric", *keys]
         rows = []
         for label in labels:
             row = [label]
@@ -344,22 +364,24 @@ def aggregate_sweep(sweep_dir: str | Path, *, retest: bool = False, **test_kwarg
                     row.append(COST_ROWS[label](mean, std))
                 else:
                     row.append("n/a" if math.isnan(mean) else _pm(mean, std))
-                csv_rows.append([dataset, key[0], key[1], label, mean, std, len(values)])
+                csv_rows.append([dataset, *cell_of[key], label, mean, std, len(values), key])
             rows.append(row)
-        seeds = {
-            lower_layer_label(mp) + " " + phase_label(phase): len(runs)
-            for (mp, phase), runs in by_cell.items()
-        }
+        seeds = {key: len(runs) for key, runs in by_cell.items()}
         markdown.append(f"### {dataset}\n\n" + _markdown(header, rows) + f"\nseeds per cell: {seeds}\n")
     with open(sweep_dir / SUMMARY_CSV, "w", newline="") as file:
         writer = csv.writer(file)
-        writer.writerow(["dataset", "mp", "phase", "metric", "mean", "std", "seeds"])
+        writer.writerow(["dataset", "mp", "phase", "metric", "mean", "std", "seeds", "cell"])
         writer.writerows(csv_rows)
     if len(scenes) > 1:  # e.g. one run retested alone on other scenes: its column would mix protocols
         listed = "; ".join(f"{n} scenes: {', '.join(runs)}" for n, runs in sorted(scenes.items()))
         markdown.append(
             f"**The runs' tests cover different numbers of scenes** ({listed}); test them alike with "
             "`retest=true` (and the same `episodes=` / `seed=`).\n"
+        )
+    if unstarted:  # configured but never checkpointed: not in the tables, and said so
+        markdown.append(
+            f"**Left out, no {ckpt.CHECKPOINT} yet** ({len(unstarted)}): {', '.join(unstarted)}; resume the sweep "
+            "to train them.\n"
         )
     text = "\n".join(markdown)
     (sweep_dir / SUMMARY_MD).write_text(text)

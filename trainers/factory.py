@@ -597,15 +597,22 @@ def make_update(
     return compiled_update
 
 
-def make_replay_buffer(cfg: DictConfig, device: torch.device, run_dir: Path | None) -> TensorDictReplayBuffer:
+def make_replay_buffer(
+    cfg: DictConfig, device: torch.device | str, run_dir: str | Path | None
+) -> TensorDictReplayBuffer:
     """Uniform replay of ``replay_buffer.size`` transitions, sampled in batches of ``optim.batch_size``.
 
     ``storage: tensor`` keeps the buffer in memory on ``device`` (allocated on the first write);
     ``storage: memmap`` keeps it in files under ``<run_dir>/replay_buffer`` (so it needs ``run_dir``) and moves
     samples to ``device``.
     """
-    size = cfg.replay_buffer.size
+    size, device = cfg.replay_buffer.size, torch.device(device)
     if cfg.replay_buffer.storage == "memmap":
+        if run_dir is None:
+            raise ValueError(
+                "replay_buffer.storage=memmap keeps the buffer under <run_dir>: give make_replay_buffer a run_dir"
+            )
+        run_dir = Path(run_dir)
         # scratch space: a resumed run refills the buffer from its checkpoint, not from these files
         scratch = run_dir / "replay_buffer"
         shutil.rmtree(scratch, ignore_errors=True)
@@ -626,7 +633,7 @@ def batch_split(cfg: DictConfig) -> tuple[int, int]:
 
 
 def make_collector(
-    cfg: DictConfig, env: EnvBase, actor: ProbabilisticActor, device: torch.device
+    cfg: DictConfig, env: EnvBase, actor: ProbabilisticActor, device: torch.device | str
 ) -> Collector:
     """Steps ``env`` with the exploring actor, ``collector.frames_per_batch`` transitions per iteration.
 
@@ -636,6 +643,7 @@ def make_collector(
     is compiled (TorchRL's ``compile_policy``) where the gradient step is and ``compile.policy`` is on.
     """
     compile_policy = compile_enabled(cfg) and bool(OmegaConf.select(cfg, "compile.policy", default=True))
+    device = torch.device(device)
     return Collector(
         env,
         actor,
@@ -661,7 +669,7 @@ def make_collector(
     )
 
 
-def make_logger(cfg: DictConfig, run_dir: Path, state: dict | None = None) -> Logger | None:
+def make_logger(cfg: DictConfig, run_dir: str | Path, state: dict | None = None) -> Logger | None:
     """The configured TorchRL logger writing under ``run_dir``, or None for ``logger=none``.
 
     ``state`` is what a checkpoint recorded about the logger (:func:`logger_state`). CSV files are simply
@@ -671,7 +679,7 @@ def make_logger(cfg: DictConfig, run_dir: Path, state: dict | None = None) -> Lo
     and keep them (docs/training.md). Each wandb logger is its own wandb run, also when several runs train
     in one process.
     """
-    backend = cfg.logger.backend
+    backend, run_dir = cfg.logger.backend, Path(run_dir)
     if backend == "none":
         return None
     if backend == "csv":

@@ -38,7 +38,6 @@ from __future__ import annotations
 
 import csv
 import sys
-from collections import defaultdict
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -48,14 +47,13 @@ import numpy as np
 import torch
 from matplotlib.font_manager import FontProperties
 from matplotlib.ticker import EngFormatter
-from omegaconf import DictConfig, OmegaConf
 
 import envs
 import hvmp.plot as hp
-from envs import lower_layer_label, reward_term_label
+from envs import reward_term_label
 from envs.render import Episode, plot_episode, plot_episode_path, run_episode, save_gif
-from hvmp.phase import phase_label, phase_rank
 from trainers import checkpoint as ckpt
+from trainers.cells import group_cells
 from trainers.cli import arg, parse
 from trainers.config import RUN_CONFIG, load_run_config
 from trainers.evaluate import TEST_CSV, load_policy
@@ -88,29 +86,6 @@ LEARNING_CURVES, EVAL_CURVES, CELL_EPISODES, EPISODE_PNG, EPISODE_GIF = (
 )
 #: matplotlib's tab10 reordered so that two cells (ProMP, VMP) come out green and blue, as in the thesis
 _PALETTE = [plt.get_cmap("tab10")(i) for i in (2, 0, 1, 4, 3, 5, 6, 7, 8, 9)]
-#: config keys that never tell cells apart: the seed is what a cell averages over, resume is a path, and a
-#: budget shows as the length of a cell's curves (cells continued to different budgets stay one table); and
-#: how a run was executed, not what it learned (compiled or not, threads, memory, progress output, whether
-#: it collected together with other runs: runs trained alone and by the batched launcher, which saves
-#: compile.enabled=false, are one cell), and the bookkeeping around it (where it logged, checkpointed and cached
-#: plans, on which device, when it was evaluated and which planner it was compared with), as trainers.evaluate
-#: groups runs too
-_NOT_A_CELL = (
-    "seed",
-    "resume",
-    "collector.total_frames",
-    "threads",
-    "keep_freed_memory",
-    "collector.batch_runs",
-    "plan_cache_dir",
-    "device",
-    "env.device",
-    "imports",
-    # when evaluations ran, not what they measured (their episodes, seed and horizon do tell curves apart)
-    "eval.interval",
-    "eval.test_at_end",
-)
-_NOT_A_CELL_PREFIXES = ("compile.", "checkpoint.", "logger.", "planner.")
 _FIGURE_DPI = 110
 #: figure titles by log prefix: whose episodes the rows average
 _SOURCES = {
@@ -207,53 +182,13 @@ def seed_band(curves: Sequence[np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.
     return steps, mean, std, count
 
 
-def _flat(cfg: DictConfig) -> dict[str, str]:
-    """A config's leaves as dotted keys -> printed values, for comparing runs (an empty group has none)."""
-    flat = {}
-
-    def walk(node, prefix):
-        if isinstance(node, dict):
-            for key, value in node.items():
-                walk(value, f"{prefix}{key}.")
-        else:
-            flat[prefix[:-1]] = str(node)
-
-    walk(OmegaConf.to_container(cfg, resolve=True), "")
-    return flat
-
-
-def _cells(runs: Sequence[Path]) -> dict[str, dict[str, list[Path]]]:
-    """Runs grouped by dataset, then by cell label, both in thesis order (linear phase first, ProMP first)."""
-    configs = {run: load_run_config(run) for run in runs}
-    flats = {run: _flat(cfg) for run, cfg in configs.items()}
-    keys = set().union(*flats.values())
-    # what tells two cells apart beyond dataset, MP and phase: any other key whose value differs
-    extra = sorted(
-        key
-        for key in keys
-        if len({flat.get(key) for flat in flats.values()}) > 1
-        and key not in _NOT_A_CELL
-        and not key.startswith(_NOT_A_CELL_PREFIXES)
-        and key.split(".")[0] not in ("dataset", "mp", "phase")
-    )
-    grouped: dict[str, dict[tuple, list[Path]]] = defaultdict(lambda: defaultdict(list))
-    for run, cfg in configs.items():
-        key = (
-            phase_rank(cfg.phase.name),
-            cfg.phase.name,
-            cfg.mp.name,
-            # a key only some runs set (an env override) keeps the environment's default in the others
-            tuple(f"{k}={flats[run].get(k, 'default')}" for k in extra),
-        )
-        grouped[cfg.dataset.name][key].append(run)
-    cells: dict[str, dict[str, list[Path]]] = {}
-    for dataset in sorted(grouped):
-        cells[dataset] = {}
-        for key in sorted(grouped[dataset]):
-            _, phase, mp, extras = key
-            label = f"{lower_layer_label(mp)} {phase_label(phase)}"
-            cells[dataset][", ".join([label, *extras])] = grouped[dataset][key]
-    return cells
+def _axes_grid(axes, shape: tuple[int, int], layout: str) -> np.ndarray:
+    """The caller's axes as a ``shape`` grid, or ValueError naming what is needed (numpy's reshape error
+    named neither the argument nor the grid)."""
+    grid = np.asarray(axes, dtype=object)
+    if grid.size != shape[0] * shape[1]:
+        raise ValueError(f"axes must hold {shape[0]} x {shape[1]} Axes ({layout}), got {grid.size}")
+    return grid.reshape(shape)
 
 
 def planner_reference(runs: Sequence[Path]) -> float | None:
@@ -307,7 +242,8 @@ def plot_learning_curves(
         raise FileNotFoundError(
             f"no {prefix}/ curves found: the runs need CSV logs under <run>/logs/scalars/{prefix}/ (logger=csv)"
         )
-    cells = _cells(runs)  # loads the runs' configs, which imports their plugins (registered terms' labels)
+    # loads the runs' configs, which imports their plugins (registered terms' labels)
+    cells = group_cells(runs)
     if not isinstance(metrics, Mapping):
         metrics = {name: metric_label(name) for name in metrics}
     labels = list(dict.fromkeys(label for by_cell in cells.values() for label in by_cell))
@@ -317,7 +253,7 @@ def plot_learning_curves(
             len(metrics), len(cells), figsize=(max(6.0, 4.6 * len(cells) + 0.6), 2.5 * len(metrics) + 0.9),
             layout="constrained", squeeze=False, sharex="col",
         )  # fmt: skip
-    axes = np.asarray(axes, dtype=object).reshape(len(metrics), len(cells))
+    axes = _axes_grid(axes, (len(metrics), len(cells)), "a row per metric, a column per dataset")
     for col, (dataset, by_cell) in enumerate(cells.items()):
         for row, (metric, axis_label) in enumerate(metrics.items()):
             ax = axes[row, col]
@@ -420,7 +356,7 @@ def plot_cell_episodes(
 ) -> np.ndarray:
     """One deterministic episode per cell, a row per dataset, every cell of a row on the same scene.
 
-    Each cell shows its first seed's checkpointed policy (runs sorted by path; cells without a checkpoint
+    Each cell shows the policy of its first checkpointed seed (runs sorted by path; cells without a checkpoint
     are left out), so a row compares how the MP x phase cells of a dataset pass the same obstacle.
 
     Parameters
@@ -439,13 +375,14 @@ def plot_cell_episodes(
     axes : ndarray of Axes, shape (n_datasets, n_cells)
     """
     runs = find_runs(runs) if isinstance(runs, str | Path) else [Path(run) for run in runs]
+    # each cell's first checkpointed seed: a first seed not checkpointed yet (still starting) leaves the next
     chosen = {
         dataset: {
-            label: sorted(cell)[0]
+            label: checkpointed[0]
             for label, cell in cells.items()
-            if (sorted(cell)[0] / ckpt.CHECKPOINT).exists()
+            if (checkpointed := [run for run in sorted(cell) if (run / ckpt.CHECKPOINT).exists()])
         }
-        for dataset, cells in _cells(runs).items()
+        for dataset, cells in group_cells(runs).items()
     }
     chosen = {dataset: cells for dataset, cells in chosen.items() if cells}
     if not chosen:
@@ -454,7 +391,7 @@ def plot_cell_episodes(
     if axes is None:
         _, axes = plt.subplots(n_rows, n_cols, figsize=(3.6 * n_cols, 3.9 * n_rows + 1.0), layout="constrained",
                                squeeze=False)  # fmt: skip
-    axes = np.asarray(axes, dtype=object).reshape(n_rows, n_cols)
+    axes = _axes_grid(axes, (n_rows, n_cols), "a row per dataset, a column per cell")
     for row, (dataset, cells) in zip(axes, chosen.items()):
         for ax, (label, run) in zip(row, cells.items()):
             env, episode = _policy_episode(run, seed, max_steps)

@@ -41,9 +41,12 @@ from trainers import launcher
 from trainers.config import (
     CONFIG_DIR,
     CONFIG_NAME,
+    IDENTITY_FREE,
     RUN_CONFIG,
+    RUN_IDENTITY,
     apply_process_settings,
     flat_items,
+    identity_differences,
     load_run_config,
     refuse_added_keys,
     refuse_no_ops,
@@ -162,6 +165,29 @@ def _log_to_job_file() -> None:
         logger.setLevel(min(logger.level or logging.INFO, logging.INFO))
 
 
+def _check_continuation(cfg: DictConfig, state: dict, path: Path) -> None:
+    """CheckpointError (another run) or ValueError (a budget below it) unless ``cfg`` may continue the
+    checkpoint ``state`` (at ``path``): the same run
+    (:data:`~trainers.config.RUN_IDENTITY`) and a budget it has not passed. The Python API's ``train(cfg,
+    run_dir)`` used to continue any checkpoint under any config, and rewrite config.yaml to match."""
+    saved = state.get("config")
+    differ = [] if saved is None else identity_differences(cfg, saved)
+    if differ:
+        shown = ", ".join(
+            f"{key} ({OmegaConf.select(OmegaConf.create(saved), key)!r} there)" for key in differ[:6]
+        )
+        raise ckpt.CheckpointError(
+            f"{path}: does not match this run's config, it holds another run: it differs in {shown}"
+            f"{' ...' if len(differ) > 6 else ''}. A run continues as what it is; start a new one in another "
+            "directory. Nothing was changed."
+        )
+    if state["frames"] > cfg.collector.total_frames:
+        raise ValueError(
+            f"collector.total_frames ({cfg.collector.total_frames}) must be >= {state['frames']}: {path} is "
+            "checkpointed at that env step, and a resumed run continues from there. Nothing was changed."
+        )
+
+
 class _Run:
     """One run's parts and bookkeeping: env, agent, loss, buffer, collector, logger, counters, checkpoint.
 
@@ -175,6 +201,8 @@ class _Run:
         run_dir.mkdir(parents=True, exist_ok=True)
         self.checkpoint_path = run_dir / ckpt.CHECKPOINT
         state = ckpt.load_checkpoint(self.checkpoint_path) if self.checkpoint_path.exists() else None
+        if state is not None:  # before any work: the command line checks the same in _resume_config
+            _check_continuation(cfg, state, self.checkpoint_path)
         self.state = state
 
         torch.manual_seed(cfg.seed)  # each run's networks start as they would in a process of their own
@@ -487,7 +515,7 @@ def _compiled_parts(cfg: DictConfig, env) -> str:
     return ", ".join(parts[:-1]) + " and " + parts[-1] if len(parts) > 1 else parts[0]
 
 
-def train(cfg: DictConfig, run_dir: Path) -> dict[str, torch.Tensor] | None:
+def train(cfg: DictConfig, run_dir: str | Path) -> dict[str, torch.Tensor] | None:
     """Train (or continue training) the run in ``run_dir`` to ``collector.total_frames`` env steps.
 
     A checkpoint already in ``run_dir`` is continued from; its replayed rows are first dropped from the CSV
@@ -503,7 +531,7 @@ def train(cfg: DictConfig, run_dir: Path) -> dict[str, torch.Tensor] | None:
 
 
 def train_many(
-    jobs: list[tuple[DictConfig, Path]], *, processes: int = 1
+    jobs: list[tuple[DictConfig, str | Path]], *, processes: int = 1
 ) -> list[dict[str, torch.Tensor] | None]:
     """Train K runs in one process, in lockstep: K collectors, K replay buffers, one gradient step for all.
 
@@ -517,7 +545,20 @@ def train_many(
     -------
     list
         Per run, what :func:`train` returns.
+
+    The process's torch thread count (the ``threads`` setting) applies while the runs train; the caller's is
+    restored afterwards, so a notebook's evaluation and plots after ``train()`` run as before it.
     """
+    threads = torch.get_num_threads()
+    try:
+        return _train_many([(cfg, Path(run_dir)) for cfg, run_dir in jobs], processes=processes)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _train_many(
+    jobs: list[tuple[DictConfig, Path]], *, processes: int
+) -> list[dict[str, torch.Tensor] | None]:
     # a run launched by hydra logs to its train.log; a group trained after all its jobs were prepared (the batched
     # launcher) has no one job's file, and the Python API none: there the messages are printed only
     _log_to_job_file()
@@ -697,12 +738,7 @@ _ADDED_LEAVES = (
 )
 
 
-#: what a run is: its cell (dataset, MP, phase, environment with its reward weights, seed) and its networks,
-#: which its checkpoint holds. A resumed run keeps these (restating a value is fine); how it goes on learning
-#: (optimizer, loss, e.g. a lower entropy target for a continuation, docs/results.md), budgets, evaluation,
-#: logging, checkpoints, devices, threads and compilation may change
-_RUN_IDENTITY = ("seed", "dataset", "mp", "phase", "env", "network")
-_IDENTITY_FREE = ("env.device",)
+_RUN_IDENTITY, _IDENTITY_FREE = RUN_IDENTITY, IDENTITY_FREE  # what a resumed run keeps (trainers.config)
 
 
 def _resume_config(cfg: DictConfig, run_dir: Path, overrides: list[str] | None = None) -> DictConfig:
