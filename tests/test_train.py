@@ -957,3 +957,25 @@ def test_an_added_key_that_nothing_reads_is_refused_naming_it(tmp_path):
     assert result.returncode != 0
     assert "optim.weight_decay: not a key of configs/train.yaml" in result.stderr
     assert not (tmp_path / "run" / ckpt.CHECKPOINT).exists()
+
+
+def test_train_leaves_no_log_file_open(tmp_path):
+    """TorchRL's CSV logger closes its files only when garbage-collected, and a run is in a reference cycle:
+    a notebook kept ~20 descriptors open per train() call until the cyclic collector ran."""
+    import gc
+
+    def open_csv() -> int:
+        fds = Path("/proc/self/fd")
+        return sum(1 for fd in fds.iterdir() if os.path.realpath(fd).endswith(".csv")) if fds.exists() else 0
+
+    gc.collect()
+    before = open_csv()
+    gc.disable()  # the files must be closed by train() itself, not by a collection
+    try:
+        train(
+            compose_tiny(**{"collector.total_frames": 20, "eval.interval": 0, "eval.test_at_end": "false"}),
+            tmp_path,
+        )
+        assert open_csv() == before
+    finally:
+        gc.enable()

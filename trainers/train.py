@@ -421,6 +421,10 @@ class _Run:
             self.video_env.close()
         if self.logger is not None:
             self.logger.close()
+            # TorchRL's CSV logger closes its files only when garbage-collected, and this run is in a reference
+            # cycle: without this a notebook kept ~20 descriptors open per train() call
+            for file in getattr(getattr(self.logger, "experiment", None), "files", {}).values():
+                file.close()
         total = self.cfg.collector.total_frames
         if self.state is not None and self.state["frames"] == total:
             say(f"hvmp-train: {self.run_dir} had already finished at step {total}")
