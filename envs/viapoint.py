@@ -878,6 +878,8 @@ class ViaPointEnv(EnvBase):
         # checked before any block is seeded: a float used to seed the first block, then fail on the next
         if seed is not None and not _is_integer(seed):
             raise ValueError(f"seed must be an integer or None, got {seed!r}")
+        if seed is not None:  # every block's seed in range, the last one seed + k - 1
+            _seeds([int(seed), int(seed) + len(self._rngs) - 1])
         # with k blocks of rows (a sequence of seeds at construction), block i is seeded seed + i
         for block in range(len(self._rngs)):
             self._seed_block(block, None if seed is None else int(seed) + block)

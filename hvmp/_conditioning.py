@@ -173,8 +173,8 @@ class FastGain:
         self.mean_t = (promp.mean_w @ flat).reshape(d, v, n)  # prior mean at the via points [D, V, B]
 
     def needs_grad(self) -> bool:
-        """Whether autograd would record products of these terms now."""
-        return needs_grad(self.phi_t, self.s_t, self.hf_t, self.factor)
+        """Whether autograd would record ``U^T`` (what a resolved posterior factor reads of these terms) now."""
+        return needs_grad(self.phi_t, self.hf_t, self.factor)
 
     # batch-first views for callers that inspect the terms (VMP's inside test, the lazy covariance)
     @property
@@ -251,8 +251,10 @@ class Gain:
         return self._via_mean
 
     def needs_grad(self) -> bool:
-        """Whether autograd would record products of these terms now."""
-        return needs_grad(self.phi, self.s, self._ut, self.hf, self.factor)
+        """Whether autograd would record ``U^T`` (what a resolved posterior factor reads of these terms) now."""
+        if self.hf is None:  # dense: U^T was given
+            return needs_grad(self._ut)
+        return needs_grad(self.hf, self.factor, self.phi)
 
     def via_cov(self) -> torch.Tensor:
         """Prior covariance (no observation noise) at each via point, [*B, V, D, D]."""
@@ -354,9 +356,11 @@ class Pending:
         return self._shape
 
     def needs_grad(self) -> bool:
-        """Whether autograd would record the resolved factor now (through this record or an older one)."""
+        """Whether autograd would record the resolved factor now: what :meth:`resolve` reads (the older factor,
+        ``chol`` and ``U^T``) needs gradients. Nothing else, or a factor that cannot carry any would be rebuilt
+        on every access."""
         old = self.old.needs_grad() if isinstance(self.old, Pending) else needs_grad(self.old)
-        return old or self.gain.needs_grad() or needs_grad(self.chol, self.cov_via)
+        return old or needs_grad(self.chol) or self.gain.needs_grad()
 
     def resolve(self) -> torch.Tensor:
         if self._resolved is None or (not self._resolved.requires_grad and self.needs_grad()):

@@ -89,7 +89,7 @@ def _root(d2: torch.Tensor) -> torch.Tensor:
     covariance shared by a batch, for every point."""
     if not (torch.is_grad_enabled() and d2.requires_grad):
         return d2.clamp_min(0).sqrt()
-    positive = d2 > 0
+    positive = ~(d2 <= 0)  # NaN included: a NaN distance stays NaN, as without autograd
     return torch.where(positive, torch.where(positive, d2, 1.0).sqrt(), 0.0)
 
 

@@ -652,6 +652,7 @@ def test_outputs_are_copies_a_caller_may_write_into(lshape, nominal):
     out = env.rand_step()
     n_via = env._s["n_via"].clone()
     flags = {key: env._s[key].clone() for key in ("success", "collision", "terminated", "truncated")}
+    floats = {key: env._s[key].clone() for key in ("path_points", "dt", "reward")}
     out["next", "n_via"].add_(100)
     for key in (*flags, "done"):
         out["next", key].logical_not_()
@@ -659,6 +660,8 @@ def test_outputs_are_copies_a_caller_may_write_into(lshape, nominal):
         out["next", key].add_(7.0)
     assert torch.equal(env._s["n_via"], n_via)
     assert all(torch.equal(env._s[key], value) for key, value in flags.items())
+    for key, value in floats.items():
+        torch.testing.assert_close(env._s[key], value, rtol=0, atol=0)
 
 
 def test_stepping_before_the_first_reset_is_refused(lshape, nominal):

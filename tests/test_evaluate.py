@@ -293,13 +293,16 @@ def test_sweep_columns_are_the_cells_the_curves_show(trained_run, tmp_path):
     _copy_run(trained_run, sweep / "lr=0.1", **{"optim.lr": 0.1})
     unstarted = _copy_run(trained_run, sweep / "lr=1e-3", **{"optim.lr": 1e-3})
     (unstarted / ckpt.CHECKPOINT).unlink()
+    hydra_record = sweep / "lr=0.1" / ".hydra"  # hydra's own config.yaml of a run: no run of its own
+    hydra_record.mkdir()
+    shutil.copy(sweep / "lr=0.1" / RUN_CONFIG, hydra_record / RUN_CONFIG)
     with pytest.raises(TypeError, match=r"\['episode'\]"):
         aggregate_sweep(sweep, episode=100)
     text = aggregate_sweep(sweep)
     header = next(line for line in text.splitlines() if line.startswith("| metric"))
     assert header == "| metric | VMP ReLU, optim.lr=0.0003 | VMP ReLU, optim.lr=0.1 |"
     assert "seeds per cell: {'VMP ReLU, optim.lr=0.0003': 1, 'VMP ReLU, optim.lr=0.1': 1}" in text
-    assert "no checkpoint.pt yet** (1): lr=1e-3" in text
+    assert "no checkpoint.pt yet** (1): lr=1e-3;" in text
     with open(sweep / SUMMARY_CSV, newline="") as file:
         assert {row["cell"] for row in csv.DictReader(file)} == {
             "VMP ReLU, optim.lr=0.0003",

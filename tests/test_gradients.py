@@ -137,6 +137,11 @@ def test_mahalanobis_distance_of_a_point_on_its_mean_has_a_zero_gradient():
     assert torch.isfinite(grad_root).all()
     torch.testing.assert_close(grad_y[0], torch.zeros(2, dtype=F64))
     torch.testing.assert_close(grad_y[1:], (y - mean)[1:].detach() / distance[1:, None].detach())
+    # a NaN distance stays NaN with autograd, as without it
+    nan = hvmp.mahalanobis(
+        y, mean + torch.tensor([[float("nan")], [0.0], [0.0]], dtype=F64), root @ root.T, squared=False
+    )
+    assert nan.isnan().tolist() == [True, False, False]
 
 
 def test_the_relu_phase_rate_at_its_stop_is_autograds_left_derivative():
@@ -161,3 +166,14 @@ def test_a_very_narrow_basis_keeps_its_values_and_derivatives():
     torch.testing.assert_close(basis.batch_last(z), expected.T, rtol=1e-12, atol=1e-300)
     fd = (basis(z + STEP) - basis(z - STEP)) / (2 * STEP)
     torch.testing.assert_close(basis.derivatives(z), fd, rtol=1e-4, atol=1e-6)
+
+
+def test_a_factor_conditioned_without_autograd_is_cached_where_it_cannot_carry_gradients(demos):
+    """Rebuilt only where autograd would record the rebuild: a cov_via that requires grad but was used under
+    no_grad gives a factor that never can, and checking the covariance's inputs too rebuilt it every access."""
+    prior = hvmp.ProMP.from_demos(demos, n_basis=6)
+    z_via = torch.tensor([0.3, 0.7], dtype=F64)
+    cov_via = (1e-2 * torch.eye(2, dtype=F64)).expand(2, 2, 2).clone().requires_grad_()
+    with torch.no_grad():
+        cond = prior.condition(z_via, prior.mean(z_via) + 0.3, cov_via)
+    assert cond.cov_w is cond.cov_w

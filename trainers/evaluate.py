@@ -201,7 +201,8 @@ def load_policy(run_dir: str | Path, *, cfg: DictConfig | None = None, device=No
     run_dir : path
         A training run directory (it holds the run's config and checkpoint).
     cfg : DictConfig, optional
-        The run's config with changes (e.g. another evaluation seed); default: as the run saved it.
+        The run's config with changes (e.g. another evaluation seed); default: as the run saved it. What the
+        run is (its seed, dataset, MP, phase, environment and networks) must stay as its checkpoint has it.
     device : torch.device or str, optional
         Where the actor runs; default: the run's configured device.
 
@@ -209,15 +210,16 @@ def load_policy(run_dir: str | Path, *, cfg: DictConfig | None = None, device=No
     -------
     cfg, env, actor
     """
-    run_dir = Path(run_dir)
+    run_dir, given = Path(run_dir), cfg is not None
     cfg = load_run_config(run_dir) if cfg is None else cfg
     path = run_dir / ckpt.CHECKPOINT
     state = ckpt.load_checkpoint(path)
     # another run's checkpoint with networks of the same shapes would load, and be tested under this label
     differ = [] if state.get("config") is None else identity_differences(cfg, state["config"])
     if differ:
+        described = "the given cfg" if given else run_dir / RUN_CONFIG
         raise ckpt.CheckpointError(
-            f"{path} was written by another run than {run_dir / RUN_CONFIG} describes: they differ in "
+            f"{path} was written by another run than {described} describes: they differ in "
             f"{', '.join(differ[:6])}{' ...' if len(differ) > 6 else ''}"
         )
     env = make_env(cfg, num_envs=1, seed=cfg.eval.seed)
@@ -311,7 +313,12 @@ def aggregate_sweep(sweep_dir: str | Path, *, retest: bool = False, **test_kwarg
         raise TypeError(
             f"aggregate_sweep() got unexpected keyword arguments {unknown}; it takes episodes, seed, planner"
         )
-    configured = sorted(path.parent for path in sweep_dir.rglob(RUN_CONFIG))
+    # hydra's own record (<run>/.hydra/config.yaml, .hydra/resumed/) is no run
+    configured = sorted(
+        path.parent
+        for path in sweep_dir.rglob(RUN_CONFIG)
+        if not any(part.startswith(".") for part in path.parent.relative_to(sweep_dir).parts)
+    )
     run_dirs = [run for run in configured if (run / ckpt.CHECKPOINT).exists()]
     if not run_dirs:
         raise FileNotFoundError(f"{sweep_dir}: no run directories (with {RUN_CONFIG} and {ckpt.CHECKPOINT})")

@@ -165,6 +165,16 @@ def _log_to_job_file() -> None:
         logger.setLevel(min(logger.level or logging.INFO, logging.INFO))
 
 
+def _checked_state(cfg: DictConfig, run_dir: Path) -> dict | None:
+    """The checkpoint in ``run_dir`` (None without one), refused unless ``cfg`` may continue it."""
+    path = run_dir / ckpt.CHECKPOINT
+    if not path.exists():
+        return None
+    state = ckpt.load_checkpoint(path)
+    _check_continuation(cfg, state, path)  # the command line checks the same in _resume_config
+    return state
+
+
 def _check_continuation(cfg: DictConfig, state: dict, path: Path) -> None:
     """CheckpointError (another run) or ValueError (a budget below it) unless ``cfg`` may continue the
     checkpoint ``state`` (at ``path``): the same run
@@ -195,14 +205,17 @@ class _Run:
     others writes the same directory, logs and checkpoints as one trained alone.
     """
 
-    def __init__(self, cfg: DictConfig, run_dir: Path, device: torch.device):
+    def __init__(
+        self, cfg: DictConfig, run_dir: Path, device: torch.device, state: dict | bool | None = True
+    ):
+        """``state``: the run's checked checkpoint (:func:`_checked_state`), None for none, or True to read it
+        here."""
         self.cfg, self.run_dir = cfg, run_dir
         self.every = _Schedule.of(cfg)
+        if state is True:
+            state = _checked_state(cfg, run_dir)
         run_dir.mkdir(parents=True, exist_ok=True)
         self.checkpoint_path = run_dir / ckpt.CHECKPOINT
-        state = ckpt.load_checkpoint(self.checkpoint_path) if self.checkpoint_path.exists() else None
-        if state is not None:  # before any work: the command line checks the same in _resume_config
-            _check_continuation(cfg, state, self.checkpoint_path)
         self.state = state
 
         torch.manual_seed(cfg.seed)  # each run's networks start as they would in a process of their own
@@ -587,7 +600,9 @@ def _train_many(
     random.seed(cfg.seed)
     apply_process_settings(cfg, runs=len(jobs), processes=processes)
     device = resolve_device(cfg.device)
-    runs = [_Run(run_cfg, run_dir, device) for run_cfg, run_dir in jobs]
+    # every run's checkpoint checked before any run is built: a group refused for one of them changes none
+    states = [_checked_state(run_cfg, run_dir) for run_cfg, run_dir in jobs]
+    runs = [_Run(run_cfg, run_dir, device, state) for (run_cfg, run_dir), state in zip(jobs, states)]
     if len({run.frames for run in runs}) > 1:
         raise ckpt.CheckpointError(
             "runs trained in one process continue from the same step; their checkpoints are at steps "
