@@ -407,3 +407,13 @@ def test_cell_episodes_take_the_first_checkpointed_seed_and_name_a_wrong_axes_gr
     _, four = plt.subplots(2, 2)
     with pytest.raises(ValueError, match=r"axes must hold 3 x 1 Axes \(a row per metric"):
         tp.plot_learning_curves(tmp_path, axes=four)
+
+
+def test_curves_drawn_twice_into_a_callers_figure_keep_its_title_and_one_legend(tmp_path):
+    make_run(tmp_path, seed=0)
+    fig, axes = plt.subplots(3, 1)
+    fig.suptitle("my sweep")
+    tp.plot_learning_curves(tmp_path, axes=axes)
+    tp.plot_learning_curves(tmp_path, axes=axes)
+    assert fig.get_suptitle() == "my sweep"
+    assert len(fig.legends) == 1

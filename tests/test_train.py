@@ -979,3 +979,43 @@ def test_train_leaves_no_log_file_open(tmp_path):
         assert open_csv() == before
     finally:
         gc.enable()
+
+
+def test_an_interrupted_train_leaves_no_log_file_open_and_resumes(tmp_path, monkeypatch):
+    """A KeyboardInterrupt mid-run (Ctrl-C in a notebook) released the run's files only at garbage collection;
+    the same process then resumes from the last checkpoint."""
+    import gc
+
+    import trainers.train as trainer
+
+    def open_csv() -> int:
+        return sum(1 for fd in Path("/proc/self/fd").iterdir() if os.path.realpath(fd).endswith(".csv"))
+
+    quick = {
+        "collector.total_frames": 40,
+        "checkpoint.interval": 20,
+        "eval.interval": 0,
+        "eval.test_at_end": "false",
+    }
+    cfg = compose_tiny(**quick)
+    after_updates = trainer._Run.after_updates
+
+    def interrupt_late(self, *args):
+        after_updates(self, *args)
+        if self.frames >= 30:
+            raise KeyboardInterrupt
+
+    gc.collect()
+    before = open_csv()
+    gc.disable()
+    try:
+        monkeypatch.setattr(trainer._Run, "after_updates", interrupt_late)
+        with pytest.raises(KeyboardInterrupt):
+            train(cfg, tmp_path)
+        assert open_csv() == before
+    finally:
+        gc.enable()
+    monkeypatch.undo()
+    assert ckpt.load_checkpoint(tmp_path / ckpt.CHECKPOINT)["frames"] == 20
+    train(cfg, tmp_path)
+    assert ckpt.load_checkpoint(tmp_path / ckpt.CHECKPOINT)["frames"] == 40

@@ -280,12 +280,19 @@ def plot_learning_curves(
         axes[0, col].set_title(dataset)
         axes[-1, col].set_xlabel("env steps")
     fig = axes[0, 0].figure
-    fig.suptitle(_SOURCES.get(prefix, f"{prefix}/ rows"))
+    if not fig.get_suptitle():  # a caller's own title stays
+        fig.suptitle(_SOURCES.get(prefix, f"{prefix}/ rows"))
     # a single column of panels is too narrow for three legend entries side by side
     ncols = min(len(labels), 3 if axes.shape[1] > 1 else 2)
     if max(map(len, labels), default=0) > 40:  # cells told apart by several keys: one entry per line fits
         ncols = 1
-    hp.legend(fig, list(axes.flat), loc="outside lower center", ncols=ncols, wrap=_legend_width(fig, ncols))
+    for old in [legend for legend in fig.legends if getattr(legend, "_hvmp_cells", False)]:
+        old.remove()  # drawn again into the same axes: one legend, not one per call
+    legend = hp.legend(
+        fig, list(axes.flat), loc="outside lower center", ncols=ncols, wrap=_legend_width(fig, ncols)
+    )
+    if legend is not None:
+        legend._hvmp_cells = True
     return axes
 
 

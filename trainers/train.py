@@ -428,7 +428,8 @@ class _Run:
         """Whether every parameter of this run's loss (actor, critics, entropy coefficient) is finite."""
         return bool(torch.stack([p.isfinite().all() for _, p in self.loss.named_parameters()]).all())
 
-    def close(self) -> None:
+    def release(self) -> None:
+        """Shut the collector and the video environment down and close the log files (also after an error)."""
         self.collector.shutdown()
         if self.video_env is not None:
             self.video_env.close()
@@ -438,6 +439,9 @@ class _Run:
             # cycle: without this a notebook kept ~20 descriptors open per train() call
             for file in getattr(getattr(self.logger, "experiment", None), "files", {}).values():
                 file.close()
+
+    def close(self) -> None:
+        self.release()
         total = self.cfg.collector.total_frames
         if self.state is not None and self.state["frames"] == total:
             say(f"hvmp-train: {self.run_dir} had already finished at step {total}")
@@ -566,15 +570,27 @@ def train_many(
     The process's torch thread count (the ``threads`` setting) applies while the runs train; the caller's is
     restored afterwards, so a notebook's evaluation and plots after ``train()`` run as before it.
     """
-    threads = torch.get_num_threads()
+    threads, built = torch.get_num_threads(), []
     try:
-        return _train_many([(cfg, Path(run_dir)) for cfg, run_dir in jobs], processes=processes)
+        return _train_many([(cfg, Path(run_dir)) for cfg, run_dir in jobs], processes=processes, built=built)
+    except BaseException:
+        # an error or an interrupt mid-run: the runs' log files and collectors are released (their checkpoints
+        # and rows are on disk already), and the progress bar ends its line
+        for part in built:
+            with contextlib.suppress(Exception):
+                if isinstance(part, _Run):
+                    part.release()
+                elif isinstance(part, _SharedCollector):
+                    part.shutdown()
+                else:  # the progress bar
+                    part.close()
+        raise
     finally:
         torch.set_num_threads(threads)
 
 
 def _train_many(
-    jobs: list[tuple[DictConfig, Path]], *, processes: int
+    jobs: list[tuple[DictConfig, Path]], *, processes: int, built: list
 ) -> list[dict[str, torch.Tensor] | None]:
     # a run launched by hydra logs to its train.log; a group trained after all its jobs were prepared (the batched
     # launcher) has no one job's file, and the Python API none: there the messages are printed only
@@ -603,6 +619,7 @@ def _train_many(
     # every run's checkpoint checked before any run is built: a group refused for one of them changes none
     states = [_checked_state(run_cfg, run_dir) for run_cfg, run_dir in jobs]
     runs = [_Run(run_cfg, run_dir, device, state) for (run_cfg, run_dir), state in zip(jobs, states)]
+    built.extend(runs)  # released by train_many if anything below raises
     if len({run.frames for run in runs}) > 1:
         raise ckpt.CheckpointError(
             "runs trained in one process continue from the same step; their checkpoints are at steps "
@@ -626,6 +643,7 @@ def _train_many(
         members = runs[start : start + len(group)]
         if len(members) > 1:
             sources.append(_SharedCollector(members, stacked, start, device))
+            built.append(sources[-1])
         else:
             sources.append([batch] for batch in members[0].collector)
         start += len(group)
@@ -652,6 +670,7 @@ def _train_many(
         disable=not cfg.logger.progress_bar,
         dynamic_ncols=True,
     )
+    built.append(progress)
     # compile.enabled=auto: a part that fails to compile (the step, the dynamics, or the policy, which the
     # collector compiles at its first calls inside this loop) trains eager with a warning instead of raising
     fall_back = stacked is None and cfg.compile.enabled == "auto" and compile_enabled(cfg)
