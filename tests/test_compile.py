@@ -177,7 +177,7 @@ def _stored_transitions(tmp_path, monkeypatch, enabled: str) -> TensorDict:
     torch.compile on dynamo's ``aot_eager`` backend (no code generated) where ``compile.enabled=true``."""
     from test_train import compose_tiny
 
-    from trainers.train import _Run
+    from trainers.train import _checked_state, _Run
 
     monkeypatch.setattr(torch, "compile", functools.partial(REAL_COMPILE, backend="aot_eager"))
     torch._dynamo.reset()
@@ -185,7 +185,7 @@ def _stored_transitions(tmp_path, monkeypatch, enabled: str) -> TensorDict:
         **{"compile.enabled": enabled, "collector.init_random_frames": 8, "collector.total_frames": 40}
     )
     torch.manual_seed(0)
-    run = _Run(cfg, tmp_path / enabled, torch.device("cpu"))
+    run = _Run(cfg, tmp_path / enabled, torch.device("cpu"), _checked_state(cfg, tmp_path / enabled))
     # the acting path is what compile.env and compile.policy compile
     assert (run.train_env._dynamics is not envs.ViaPointEnv._transition) == (enabled == "true")
     assert bool(run.collector.compiled_policy) == (enabled == "true")

@@ -35,6 +35,7 @@ import torch
 import tqdm
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, ListConfig, OmegaConf
+from torchrl.record.loggers import CSVLogger
 
 from trainers import checkpoint as ckpt
 from trainers import launcher
@@ -205,15 +206,10 @@ class _Run:
     others writes the same directory, logs and checkpoints as one trained alone.
     """
 
-    def __init__(
-        self, cfg: DictConfig, run_dir: Path, device: torch.device, state: dict | bool | None = True
-    ):
-        """``state``: the run's checked checkpoint (:func:`_checked_state`), None for none, or True to read it
-        here."""
+    def __init__(self, cfg: DictConfig, run_dir: Path, device: torch.device, state: dict | None):
+        """``state``: the run's checkpoint as :func:`_checked_state` read and checked it (None: none)."""
         self.cfg, self.run_dir = cfg, run_dir
         self.every = _Schedule.of(cfg)
-        if state is True:
-            state = _checked_state(cfg, run_dir)
         run_dir.mkdir(parents=True, exist_ok=True)
         self.checkpoint_path = run_dir / ckpt.CHECKPOINT
         self.state = state
@@ -437,8 +433,9 @@ class _Run:
             self.logger.close()
             # TorchRL's CSV logger closes its files only when garbage-collected, and this run is in a reference
             # cycle: without this a notebook kept ~20 descriptors open per train() call
-            for file in getattr(getattr(self.logger, "experiment", None), "files", {}).values():
-                file.close()
+            if isinstance(self.logger, CSVLogger):
+                for file in self.logger.experiment.files.values():
+                    file.close()
 
     def close(self) -> None:
         self.release()
@@ -776,13 +773,10 @@ _ADDED_LEAVES = (
 )
 
 
-_RUN_IDENTITY, _IDENTITY_FREE = RUN_IDENTITY, IDENTITY_FREE  # what a resumed run keeps (trainers.config)
-
-
 def _resume_config(cfg: DictConfig, run_dir: Path, overrides: list[str] | None = None) -> DictConfig:
     """The config saved in ``run_dir``, with the plain-value overrides of this command applied.
 
-    A resumed run keeps its cell and networks (:data:`_RUN_IDENTITY`: dataset, MP, phase, environment, seed,
+    A resumed run keeps its cell and networks (:data:`~trainers.config.RUN_IDENTITY`: dataset, MP, phase, environment, seed,
     networks); other leaf values such as ``collector.total_frames``, ``eval.interval`` or
     ``loss.target_entropy`` may change, config groups may not.
     ``overrides`` default to hydra's task overrides of this command.
@@ -800,7 +794,7 @@ def _resume_config(cfg: DictConfig, run_dir: Path, overrides: list[str] | None =
                 f"plain values such as collector.total_frames can be overridden, got {item!r}"
             )
         merged = OmegaConf.merge(saved, OmegaConf.from_dotlist([item]))
-        identity = key.split(".", 1)[0] in _RUN_IDENTITY and key not in _IDENTITY_FREE
+        identity = key.split(".", 1)[0] in RUN_IDENTITY and key not in IDENTITY_FREE
         if identity and current is not absent and OmegaConf.select(merged, key) != current:
             raise ValueError(
                 f"{key}: a resumed run keeps what it is ({key} = {current!r} in {run_dir}); continuing it "
