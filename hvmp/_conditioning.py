@@ -130,10 +130,12 @@ def via_noise(s: torch.Tensor, cov_via, n_via: int, d: int) -> torch.Tensor:
 
 def regularized(s: torch.Tensor, cov_via, n_via: int, d: int) -> torch.Tensor:
     """``S + jitter I + blockdiag(cov_via)``, batch-first [*B, V*D, V*D]."""
-    if cov_via is None:  # the jitter added to a copy's diagonal: the same numbers, no identity matrix built
+    if cov_via is None:  # the jitter (:func:`jitter`) added to a copy's diagonal, without an identity matrix
         out = s.clone()
         diag = out.diagonal(dim1=-2, dim2=-1)
-        diag += jitter(s, diag.mean(-1)).unsqueeze(-1)
+        diag.add_(
+            diag.mean(-1, keepdim=True).clamp_min_(1e-12), alpha=1e-12 if s.dtype == torch.float64 else 1e-6
+        )
         return out
     return s + via_noise(s, cov_via, n_via, d)
 
@@ -275,6 +277,16 @@ class Gain:
         if self._ut is None or (self.hf is not None and stale(self._ut, self.hf, self.factor, self.phi)):
             self._ut = self.hf @ self.factor.transpose(-1, -2) + self.lam * self.h_matrix()
         return self._ut
+
+    def posterior_mean(self, mean_w: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
+        """``mean_w + U c`` for ``c [*B, V*D, 1]``, as weights [*B, D, K]."""
+        ut = self._ut
+        if ut is not None and mean_w.dim() == 2 and ut.dim() == 3 and c.shape[:-2] == ut.shape[:-2]:
+            # a shared prior mean and one batch dimension: one baddbmm ([B, 1, V*D] @ [B, V*D, D*K] plus the
+            # mean) instead of six dispatched calls; c [B, V*D, 1] is laid out as [B, 1, V*D] already
+            out = torch.baddbmm(mean_w.view(1, ut.shape[-1]), c.view(c.shape[0], 1, c.shape[-2]), ut)
+            return out.view(c.shape[0], *mean_w.shape)
+        return mean_w + self.delta_mean(c)
 
     def delta_mean(self, c: torch.Tensor) -> torch.Tensor:
         """``U c`` for ``c [*B, V*D, 1]``, as weights [*B, D, K]."""

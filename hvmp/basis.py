@@ -92,7 +92,8 @@ class NormalizedRBF:
         # spacing away; where even its exponent could pass -40 (a width under spacing^2 / 320, ~1000x narrower
         # than the default), the clamp would change the basis, so such a basis normalizes by softmax instead.
         self._narrow = (0.5 * spacing) ** 2 / (2.0 * self.width) > 40.0 and n_basis > 1
-        self._centers: dict[tuple[torch.dtype, torch.device], torch.Tensor] = {}
+        self._scale = (0.5 / self.width) ** 0.5
+        self._centers: dict[tuple, torch.Tensor] = {}  # (dtype, device[, "scaled"]) -> centers
 
     def config(self) -> dict:
         """The arguments that rebuild this basis: ``NormalizedRBF(**basis.config())``."""
@@ -107,6 +108,18 @@ class NormalizedRBF:
                 -self.margin, 1.0 + self.margin, self.n_basis, dtype=like.dtype, device=like.device
             )
             self._centers[key] = c
+        return c
+
+    #: at most this many phases (and no gradient) take the short path of :meth:`__call__`; on a whole grid
+    #: its softmax kernel meets the subnormal exponentials the -80 clamp avoids and is slower
+    _FEW = 64
+
+    def _scaled_centers(self, like: torch.Tensor) -> torch.Tensor:
+        """The centers times ``1 / sqrt(2 h)``, shape (n_basis,), with ``like``'s dtype and device."""
+        key = (like.dtype, like.device, "scaled")
+        c = self._centers.get(key)
+        if c is None:
+            c = self._centers[key] = self.centers(like) * self._scale
         return c
 
     def __call__(self, z) -> torch.Tensor:
@@ -125,10 +138,19 @@ class NormalizedRBF:
         if self._narrow or not _in_unit_range(z):
             # far outside the centers every Gaussian underflows; softmax normalizes in log space instead
             return torch.softmax((z.unsqueeze(-1) - self.centers(z)).square() * (-0.5 / self.width), dim=-1)
+        grad = torch.is_grad_enabled() and z.requires_grad
+        if not grad and z.numel() <= self._FEW:
+            # a few phases (via points): four dispatched calls instead of eight, each of which costs more than
+            # its arithmetic here. softmin(((c - z) s)^2) with s^2 = 1 / (2 h) is the same normalized Gaussian;
+            # it subtracts the row's minimum first, so nothing underflows
+            scaled = self._scaled_centers(z)
+            return torch.nn.functional.softmin(
+                torch.add(scaled, z.unsqueeze(-1), alpha=-self._scale).square_(), dim=-1
+            )
         b = z.unsqueeze(-1) - self.centers(z)
         # Clamping the exponent at -80 (e^-80 ~ 1e-35, negligible next to the nearest center's ~1) keeps
         # exp() out of the subnormal range, where CPUs take a slow microcode path: 7x faster here.
-        if torch.is_grad_enabled() and z.requires_grad:
+        if grad:
             b = (b.square() * (-0.5 / self.width)).clamp_min(-80.0).exp()
             return b / b.sum(-1, keepdim=True)
         # Inside [0, 1] the nearest center is at most half a spacing away, so the sum cannot underflow;

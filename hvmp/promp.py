@@ -814,16 +814,14 @@ class ProMP:
             hw = torch.einsum("...vl,...dlm->...vdm", phi, w.reshape(*w.shape[:-2], d, k, m))
             ut = ut - (hw.reshape(*hw.shape[:-3], n_via * d, m) @ w.transpose(-1, -2))
         # S[n, (u, e)] = sum_l U^T[n, (e, l)] phi[u, l]: a batched matmul with the via and DoF axes folded
-        if ut.shape[:-2] == phi.shape[:-2]:  # bmm on the flattened batch: fewer dispatched views than matmul
-            s = torch.bmm(ut.reshape(-1, n_via * d * d, k), phi.reshape(-1, n_via, k).transpose(1, 2))
-            s = s.view(*phi.shape[:-2], n_via * d * d, n_via)  # [*B, V*D*D, V]
+        batch = ut.shape[:-2]
+        if batch == phi.shape[:-2]:  # bmm on the flattened batch: fewer dispatched views than matmul
+            flat_phi = phi if phi.dim() == 3 else phi.reshape(-1, n_via, k)
+            s = torch.bmm(ut.reshape(-1, n_via * d * d, k), flat_phi.transpose(1, 2))
         else:
-            s = ut.reshape(*ut.shape[:-2], n_via * d * d, k) @ phi.transpose(-1, -2)
-        s = (
-            s.reshape(*s.shape[:-2], n_via * d, d, n_via)
-            .transpose(-1, -2)
-            .reshape(*s.shape[:-2], n_via * d, n_via * d)  # sizes spelled: -1 is ambiguous for an empty batch
-        )
+            s = ut.reshape(*batch, n_via * d * d, k) @ phi.transpose(-1, -2)
+        # [*B, (V, D), E, U] -> [*B, (V, D), (U, E)]; sizes spelled: -1 is ambiguous for an empty batch
+        s = s.view(*batch, n_via * d, d, n_via).transpose(-1, -2).reshape(*batch, n_via * d, n_via * d)
         if not dense:  # LAPACK reads the lower triangle only, and the dense path never differentiates
             s = 0.5 * (s + s.transpose(-1, -2))
         return Gain(phi, s, ut=ut, mean_w=self.mean_w)
@@ -906,14 +904,16 @@ class ProMP:
             # unrolled factor's reads its lower triangle: with a gradient, the unrolled one at every batch size
             if gain._ut is not None and _linalg.lapack_pays(s, s.shape[:-2].numel()):
                 chol, info = torch.linalg.cholesky_ex(s)  # LAPACK, one call for the batch
-                if info.any():  # the clamped pivots of the unrolled factor: finite where LAPACK gives up
+                # the clamped pivots of the unrolled factor: finite where LAPACK gives up (one flag is read
+                # without the any() kernel)
+                if info if info.numel() == 1 else info.any():
                     chol = _linalg.cholesky(s)
                 c = torch.cholesky_solve(residual, chol)
             else:
                 chol = _linalg.cholesky(s)
                 c = _linalg.cholesky_solve(residual, chol)  # [*B, V*D, 1]
             # mean += U S^-1 r; the covariance downdate U S^-1 U^T stays factored until someone needs it
-            mean_w = wide.mean_w + gain.delta_mean(c)
+            mean_w = gain.posterior_mean(wide.mean_w, c)
         return self._unchecked(
             self.basis,
             mean_w.to(self.dtype),
