@@ -633,8 +633,18 @@ class ProDMP:
         else:  # the shape the where gives: the via points' batch and the initial state's
             batch = V.broadcast_shapes(z_via.shape[:-1], y_via.shape[:-2], self.y0.shape[:-1])
             y0 = V.expand_to(self.y0, (*batch, self.n_dof))
-        target = y_via - self.basis.offset(z_via, y0, self.dy0)
-        return self._unchecked(self.shape.condition_on(z_via, target, cov_via), y0, self.dy0)
+        # the basis and the initial-state functions at the via points in one evaluation, in the solve dtype:
+        # they share an exponential, and the initial-state term is one matmul (some twenty dispatched calls
+        # fewer than evaluating them apart, each of which costs more than its arithmetic at a few via points)
+        wide = self.shape.solve_dtype
+        both = self.basis.with_initial(z_via.to(wide))  # [*B, V, K + 3]
+        n = self.basis.n_basis
+        dy0 = self.dy0
+        pair = (y0, dy0) if y0.shape == dy0.shape else torch.broadcast_tensors(y0, dy0)
+        initial = torch.stack(pair, -2).to(wide)  # [*B, 2, D]
+        target = y_via - both[..., n:] @ initial  # [*B', V, D], in the solve dtype
+        terms = self.shape.via_terms(z_via, phi=both[..., :n])
+        return self._unchecked(self.shape.condition_on(z_via, target, cov_via, terms=terms), y0, self.dy0)
 
     def condition_initial(self, y0, dy0=None) -> ProDMP:
         """The same weight distribution from another initial state.

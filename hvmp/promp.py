@@ -295,6 +295,12 @@ class ProMP:
         return self.mean_w.shape[-2]
 
     @property
+    def solve_dtype(self) -> torch.dtype:
+        """The dtype this primitive conditions in (:data:`SOLVE_DTYPE`, or its own where that is wider or the
+        device has no float64): what :meth:`via_terms` computes in."""
+        return _solve_dtype(self.mean_w.dtype, self.mean_w.device)
+
+    @property
     def n_weights(self) -> int:
         return self.mean_w.shape[-2] * self.mean_w.shape[-1]
 
@@ -776,13 +782,15 @@ class ProMP:
         z_via, y_via, cov_via = self.check_via(z_via, y_via, cov_via)
         return self.condition_on(z_via, y_via, cov_via)
 
-    def via_terms(self, z_via) -> Gain:
+    def via_terms(self, z_via, phi: torch.Tensor | None = None) -> Gain:
         """What conditioning at phases ``z_via`` needs: the basis there, ``S = H Sigma_w H^T`` and products
         with the cross-covariance ``U = Sigma_w H^T`` (``H`` is the observation matrix of eq. 2.9).
-        In the solve dtype: :data:`SOLVE_DTYPE`, or the primitive's own where that is wider (or on MPS)."""
+        In the solve dtype: :data:`SOLVE_DTYPE`, or the primitive's own where that is wider (or on MPS)
+        (:attr:`solve_dtype`). ``phi``: the basis at ``z_via`` in that dtype, ``[*B, n_via, K]``, where the
+        caller evaluated it already (ProDMP does, beside its initial-state functions)."""
         wide = self._wide()
         if wide is not self:
-            return wide.via_terms(z_via.to(wide.dtype))
+            return wide.via_terms(z_via.to(wide.dtype), phi)
         d, k = self.n_dof, self.basis.n_basis
         n_via = z_via.shape[-1]
         shared = self._downdate is None and self.mean_w.dim() == 2
@@ -790,7 +798,7 @@ class ProMP:
         live = None if dense else self._live_factor()
         if shared and live is not None:
             return FastGain(self, z_via)
-        phi = self.basis(z_via)  # [*B, V, K]
+        phi = self.basis(z_via) if phi is None else phi  # [*B, V, K]
         if live is not None and self._downdate is None:
             # Sigma_w = F F^T + lam I with F [DK, R], R = n_demos: every product goes through rank R
             factor, lam = live

@@ -19,6 +19,8 @@ took. Either way the conditioned mean passes through every via point.
 
 from __future__ import annotations
 
+import itertools
+
 import torch
 
 from hvmp import _validation as V
@@ -350,14 +352,8 @@ class VMP:
         z_via, y_via, cov_via = self.shape.check_via(z_via, y_via, cov_via)
         # via points that share a phase: the newest (the last) wins, in both branches
         n_via = z_via.shape[-1]
-        same = z_via[..., :, None] == z_via[..., None, :] if n_via > 1 else None  # [*B, V, V]
-        # all phases distinct (the common case) needs no gather; on the CPU that check is cheaper than the
-        # gather, on a GPU (and under torch.compile) it would be a host sync (a graph break)
-        if same is not None and (
-            z_via.device.type != "cpu"
-            or torch.compiler.is_compiling()
-            or int(same.sum()) > same.shape[:-1].numel()
-        ):
+        if n_via > 1 and _may_tie(z_via):
+            same = z_via[..., :, None] == z_via[..., None, :]  # [*B, V, V]
             newest = torch.where(same, torch.arange(n_via, device=z_via.device), -1).amax(-1)  # [*Bz, V]
             # gathered over the batch all three broadcast to: y_via and cov_via may carry more of it than z_via
             batch = V.broadcast_shapes(
@@ -474,6 +470,33 @@ def _interp(knot_z: torch.Tensor, knot_y: torch.Tensor, z: torch.Tensor) -> torc
     return _interp_t(knot_z, knot_y, z).transpose(-1, -2)
 
 
+#: at most this many phases are checked for ties in Python (one tolist) rather than by tensor operations
+_FEW_PHASES = 64
+
+
+def _may_tie(z: torch.Tensor, is_sorted: bool = False) -> bool:
+    """Whether two phases in a row of ``z [*B, n]`` may be equal: False only where it is known that none are.
+
+    All phases distinct is the common case and needs no newest-wins gather. On the CPU the check is cheaper
+    than the gather: a few phases are compared in Python after one ``tolist`` (each dispatched operation
+    costs more than its arithmetic there), more by tensor operations. On a GPU (and under torch.compile) the
+    check would be a host sync (a graph break), so there the gather always runs. ``is_sorted``: each row is
+    ascending, so equal phases are neighbours.
+    """
+    if z.device.type != "cpu" or torch.compiler.is_compiling():
+        return True
+    n = z.shape[-1]
+    if z.numel() <= _FEW_PHASES:
+        rows = z.reshape(-1, n).tolist()
+        if is_sorted:
+            return any(a == b for row in rows for a, b in itertools.pairwise(row))
+        return any(len(set(row)) < n for row in rows)
+    if is_sorted:
+        return bool((z[..., 1:] == z[..., :-1]).any())
+    same = z[..., :, None] == z[..., None, :]
+    return int(same.sum()) > same.shape[:-1].numel()
+
+
 def _merge_knots(knot_z, knot_y, z_via, y_via):
     """Insert via knots into ``h``'s knots; at equal phases the newest knot wins.
 
@@ -492,7 +515,9 @@ def _merge_knots(knot_z, knot_y, z_via, y_via):
     all_z = torch.cat([ex(knot_z, 1), ex(z_via, 1)], dim=-1)
     all_y = torch.cat([ex(knot_y, 2), ex(y_via, 2)], dim=-2)
     all_z, order = torch.sort(all_z, dim=-1, stable=True)
-    all_y = torch.gather(all_y, -2, order.unsqueeze(-1).expand(*order.shape, d))
+    all_y = torch.take_along_dim(all_y, order.unsqueeze(-1), -2)
+    if not _may_tie(all_z, is_sorted=True):  # no group of equal phases: every knot is its own newest
+        return all_z, all_y
     # the last index of each knot's group of equal phases: in the sorted phases, the last one not above it
     last = torch.searchsorted(all_z, all_z, right=True) - 1
     # the group's phase is the newest knot's as well: the same value, but the segment that ends at the group
