@@ -63,6 +63,28 @@ def test_grad_and_no_grad_paths_agree():
     torch.testing.assert_close(slow.detach(), fast, atol=1e-16, rtol=0)
 
 
+@pytest.mark.parametrize(("dtype", "tol"), [(torch.float32, 1e-6), (F64, 1e-15)])
+@pytest.mark.parametrize("n_basis", [1, 7, 20])
+def test_few_phases_take_the_short_path_to_the_same_basis(dtype, tol, n_basis, monkeypatch):
+    """At most ``_FEW`` phases without autograd (via points) take softmin of the scaled distances: the thesis's
+    normalized Gaussians, at the edges and between centers, as the long path computes them."""
+    basis = NormalizedRBF(n_basis, margin=0.05)
+    z = torch.cat(
+        [torch.tensor([0.0, 1.0, 1e-12, 0.5]), torch.rand(40, generator=torch.Generator().manual_seed(2))]
+    )
+    z = z.to(dtype).reshape(4, 11)
+    assert z.numel() <= NormalizedRBF._FEW
+    short = basis(z)
+    monkeypatch.setattr(NormalizedRBF, "_FEW", -1)
+    long = basis(z)
+    assert short.shape == (4, 11, n_basis) and short.dtype == dtype
+    torch.testing.assert_close(short, long, atol=tol, rtol=0)
+    reference = reference_basis(z.reshape(-1).double(), basis.centers(z).double(), basis.width).reshape(
+        short.shape
+    )
+    torch.testing.assert_close(short.double(), reference, atol=tol, rtol=0)
+
+
 def test_gradcheck_wrt_phase():
     z = torch.tensor([0.03, 0.31, 0.5, 0.77, 0.99], dtype=F64, requires_grad=True)
     assert torch.autograd.gradcheck(NormalizedRBF(7), (z,))

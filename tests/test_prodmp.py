@@ -166,6 +166,21 @@ def test_batched_conditioning_equals_one_by_one(prodmp):
     torch.testing.assert_close(cond.mean(z_via), y_via, atol=1e-6, rtol=0)
 
 
+def test_a_batch_of_initial_velocities_conditions_row_by_row(prodmp):
+    """A batch from the initial velocity alone (``dy0 [B, D]``, ``y0 [D]``) broadcasts in the via points'
+    initial-state term: each row passes through the via points and equals its own ProDMP conditioned."""
+    dy0 = prodmp.dy0 + 0.2 * torch.randn(3, 2, dtype=F64, generator=torch.Generator().manual_seed(4))
+    batched = hvmp.ProDMP(prodmp.shape, prodmp.y0, dy0)
+    z_via = torch.tensor([0.3, 0.7], dtype=F64)
+    y_via = prodmp.mean(z_via) + 0.25
+    cond = batched.condition(z_via, y_via)
+    assert cond.batch_shape == (3,)
+    torch.testing.assert_close(cond.mean(z_via), y_via.expand(3, 2, 2), atol=1e-6, rtol=0)
+    for i in range(3):
+        one = hvmp.ProDMP(prodmp.shape, prodmp.y0, dy0[i]).condition(z_via, y_via)
+        torch.testing.assert_close(cond.mean(Z)[i], one.mean(Z), atol=1e-10, rtol=0)
+
+
 def test_a_via_point_at_the_start_sets_the_initial_position(prodmp):
     """Every basis function is zero at z = 0, so a via point there (the environment's particle at the start of
     an episode) becomes the initial position; the other via points are still hit from there. Batched: only

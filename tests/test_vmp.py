@@ -337,6 +337,24 @@ def test_the_newest_via_point_wins_at_a_shared_phase(vmp, dtype, first, second):
         torch.testing.assert_close(cond.mean(zz), newer, atol=VIA_TOL[dtype] * 10, rtol=0)
 
 
+@pytest.mark.parametrize("batch", [3, 40], ids=["few phases", "many phases"])
+def test_the_newest_via_point_wins_in_a_batch_with_and_without_ties(vmp, batch):
+    """Ties are found in Python at a few via points and by tensor operations beyond: in a batch where some
+    rows have two via points at one phase, or one at the goal, those rows pass through the newer one, and
+    the rows without ties equal their own conditioning."""
+    g = torch.Generator().manual_seed(7)
+    z_via = torch.rand(batch, 2, dtype=F64, generator=g) * 0.8 + 0.1
+    z_via[0, 1] = z_via[0, 0]  # two via points at one phase
+    z_via[1, 1] = 1.0  # a via point on the goal knot
+    y_via = vmp.mean(z_via) + 0.3 * torch.randn(batch, 2, 2, dtype=F64, generator=g)
+    cond = vmp.condition(z_via, y_via)
+    torch.testing.assert_close(cond.mean(z_via[:, 1:]), y_via[:, 1:], atol=VIA_TOL[F64], rtol=0)
+    torch.testing.assert_close(cond.mean(z_via)[2:], y_via[2:], atol=VIA_TOL[F64], rtol=0)
+    for i in (0, 1, batch - 1):
+        one = vmp.condition(z_via[i], y_via[i])
+        torch.testing.assert_close(cond[i].mean(Z), one.mean(Z), atol=1e-10, rtol=0)
+
+
 @pytest.mark.parametrize("layout", ["shared", "per trajectory"])
 def test_mean_without_autograd_equals_the_autograd_path(vmp, layout):
     """Without autograd ``f`` is decoded and ``h`` added in place a chunk of trajectories at a time; over
