@@ -239,10 +239,11 @@ class ProDMPBasis:
         the kernel faults in one by one; chunked, the temporaries are reused and the basis costs about a sixth
         (the basis alone on 4096 x 200 phases, 1 thread, a training job on the other core: 1.27 s -> 0.19 s).
         """
-        k, flat = self.n_forcing, z.reshape(-1)
+        k, flat = self.n_forcing, z if z.dim() == 1 else z.reshape(-1)
         cells = self._cell_table(z)
         if flat.numel() <= self._SMALL:
-            return self._call_small(flat, cells, initial).reshape(*z.shape, k + 1 + 2 * initial)
+            out = self._call_small(flat, cells, initial)
+            return out if z.dim() == 1 else out.reshape(*z.shape, k + 1 + 2 * initial)
         out = torch.empty(flat.numel(), k + 1 + 2 * initial, dtype=z.dtype, device=z.device)
         buffer = torch.empty(min(self._CHUNK, flat.numel()), 3 * k, dtype=z.dtype, device=z.device)
         eps = torch.finfo(z.dtype).eps
@@ -276,13 +277,14 @@ class ProDMPBasis:
         and one subnormal flush), which is what conditioning on a few via points costs."""
         k = self.n_forcing
         u = flat.clamp(0.0, 1.0).mul_(self.n_grid - 1)
-        cell = u.floor().clamp_max_(self.n_grid - 2)
+        # truncation is the floor of u >= 0; the cell index stays an integer tensor (no float floor and cast)
+        cell = u.long().clamp_max_(self.n_grid - 2)
         u = u.sub_(cell)
         if flat.dtype == torch.float32:  # as in _call_no_grad: no subnormal products with the table
             u.masked_fill_(u < torch.finfo(flat.dtype).eps, 0.0)
-        c = cells.index_select(0, cell.long())  # [n, 3K]
+        c0, c1, c2 = cells.index_select(0, cell).view(-1, 3, k).unbind(1)  # [n, K] each
         u = u.unsqueeze_(-1)
-        forcing = torch.addcmul(c[:, :k], u, torch.addcmul(c[:, k : 2 * k], u, c[:, 2 * k :]))
+        forcing = torch.addcmul(c0, u, torch.addcmul(c1, u, c2))
         decay = torch.exp(-self.k * flat)
         ramp = (1.0 + self.k * flat) * decay  # y1 + k y2: the goal column is 1 - it
         tail = torch.stack([1.0 - ramp, ramp, flat * decay], -1) if initial else (1.0 - ramp).unsqueeze(-1)
