@@ -133,9 +133,11 @@ def regularized(s: torch.Tensor, cov_via, n_via: int, d: int) -> torch.Tensor:
     if cov_via is None:  # the jitter (:func:`jitter`) added to a copy's diagonal, without an identity matrix
         out = s.clone()
         diag = out.diagonal(dim1=-2, dim2=-1)
-        diag.add_(
-            diag.mean(-1, keepdim=True).clamp_min_(1e-12), alpha=1e-12 if s.dtype == torch.float64 else 1e-6
-        )
+        # the mean as a sum, its 1 / n folded into add_'s alpha: a reduction's dtype checks cost more than its
+        # few numbers (the sum clamped at n * 1e-12, as jitter() clamps the mean at 1e-12)
+        n = diag.shape[-1]
+        rel = 1e-12 if s.dtype == torch.float64 else 1e-6
+        diag.add_(diag.sum(-1, keepdim=True).clamp_min_(n * 1e-12), alpha=rel / n)
         return out
     return s + via_noise(s, cov_via, n_via, d)
 

@@ -612,12 +612,13 @@ class ProDMP:
             Batch shape ``broadcast(self.batch_shape, B)``; the initial velocity unchanged.
         """
         z_via, y_via, cov_via = self.shape.check_via(z_via, y_via, cov_via)
-        at_zero = z_via == 0
         # On a GPU (and under torch.compile) a where over the batch, not a host sync on whether any via point
-        # is at z = 0; on the CPU that check is cheaper than the where's six operations it usually skips
+        # is at z = 0; on the CPU that check is cheaper than the where's six operations it usually skips (a few
+        # via points are read in Python)
         known = z_via.device.type == "cpu" and not torch.compiler.is_compiling()
-        if not known or bool(at_zero.any()):
-            at_start = at_zero.to(y_via.dtype).unsqueeze(-1)  # [*B, n_via, 1]
+        values = V.few_values(z_via) if known else None
+        if not known or (0.0 in values if values is not None else bool((z_via == 0).any())):
+            at_start = (z_via == 0).to(y_via.dtype).unsqueeze(-1)  # [*B, n_via, 1]
             count = at_start.sum(-2)  # [*B, 1]
             y0 = torch.where(count > 0, (y_via * at_start).sum(-2) / count.clamp_min(1), self.y0)
             # y0 is a parameter, not part of the weight distribution: earlier via points were solved for the
@@ -639,13 +640,23 @@ class ProDMP:
         # they share an exponential, and the initial-state term is one matmul (some twenty dispatched calls
         # fewer than evaluating them apart, each of which costs more than its arithmetic at a few via points)
         wide = self.shape.solve_dtype
-        both = self.basis.with_initial(z_via.to(wide))  # [*B, V, K + 3]
-        n = self.basis.n_basis
-        dy0 = self.dy0
-        pair = (y0, dy0) if y0.shape == dy0.shape else torch.broadcast_tensors(y0, dy0)
+        wide_z = z_via.to(wide)
+        phi, fns = self.basis.with_initial(wide_z).split(
+            [self.basis.n_basis, 2], -1
+        )  # [*B, V, K + 1], [*B, V, 2]
+        pair = (y0, self.dy0)
+        if y0.shape != self.dy0.shape:
+            shape = V.broadcast_shapes(y0.shape, self.dy0.shape)
+            pair = (V.expand_to(y0, shape), V.expand_to(self.dy0, shape))
         initial = torch.stack(pair, -2).to(wide)  # [*B, 2, D]
-        target = y_via - both[..., n:] @ initial  # [*B', V, D], in the solve dtype
-        terms = self.shape.via_terms(z_via, phi=both[..., :n])
+        y_via = y_via.to(wide, memory_format=torch.contiguous_format)
+        if (
+            y_via.dim() == 3 and y_via.shape[0] == fns.shape[0] == initial.shape[0]
+        ):  # one bmm, the residual in it
+            target = torch.baddbmm(y_via, fns, initial, alpha=-1.0)
+        else:
+            target = y_via - fns @ initial  # [*B', V, D], in the solve dtype
+        terms = self.shape.via_terms(wide_z, phi=phi)
         return self._unchecked(self.shape.condition_on(z_via, target, cov_via, terms=terms), y0, self.dy0)
 
     def condition_initial(self, y0, dy0=None) -> ProDMP:

@@ -790,7 +790,7 @@ class ProMP:
         caller evaluated it already (ProDMP does, beside its initial-state functions)."""
         wide = self._wide()
         if wide is not self:
-            return wide.via_terms(z_via.to(wide.dtype), phi)
+            return wide.via_terms(z_via if z_via.dtype == wide.dtype else z_via.to(wide.dtype), phi)
         d, k = self.n_dof, self.basis.n_basis
         n_via = z_via.shape[-1]
         shared = self._downdate is None and self.mean_w.dim() == 2
@@ -892,7 +892,8 @@ class ProMP:
         gain = self.via_terms(z_via) if terms is None else terms
         # contiguous in the cast the dtype needs anyway: a transposed y_via (a decoded mean) would otherwise
         # make the residual's reshape below copy it once more
-        y_via = y_via.to(wide.dtype, memory_format=torch.contiguous_format)
+        if y_via.dtype != wide.dtype or not y_via.is_contiguous():
+            y_via = y_via.to(wide.dtype, memory_format=torch.contiguous_format)
         cov_via = None if cov_via is None else cov_via.to(wide.dtype)
         if isinstance(gain, FastGain):
             batch = V.broadcast_shapes(

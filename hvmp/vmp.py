@@ -470,24 +470,20 @@ def _interp(knot_z: torch.Tensor, knot_y: torch.Tensor, z: torch.Tensor) -> torc
     return _interp_t(knot_z, knot_y, z).transpose(-1, -2)
 
 
-#: at most this many phases are checked for ties in Python (one tolist) rather than by tensor operations
-_FEW_PHASES = 64
-
-
 def _may_tie(z: torch.Tensor, is_sorted: bool = False) -> bool:
     """Whether two phases in a row of ``z [*B, n]`` may be equal: False only where it is known that none are.
 
     All phases distinct is the common case and needs no newest-wins gather. On the CPU the check is cheaper
-    than the gather: a few phases are compared in Python after one ``tolist`` (each dispatched operation
-    costs more than its arithmetic there), more by tensor operations. On a GPU (and under torch.compile) the
-    check would be a host sync (a graph break), so there the gather always runs. ``is_sorted``: each row is
-    ascending, so equal phases are neighbours.
+    than the gather: a few phases are compared in Python (:func:`hvmp._validation.few_values`), more by
+    tensor operations. On a GPU (and under torch.compile) the check would be a host sync (a graph break),
+    so there the gather always runs. ``is_sorted``: each row is ascending, so equal phases are neighbours.
     """
     if z.device.type != "cpu" or torch.compiler.is_compiling():
         return True
     n = z.shape[-1]
-    if z.numel() <= _FEW_PHASES:
-        rows = z.reshape(-1, n).tolist()
+    values = V.few_values(z)
+    if values is not None:
+        rows = [values[i : i + n] for i in range(0, len(values), n)]
         if is_sorted:
             return any(a == b for row in rows for a, b in itertools.pairwise(row))
         return any(len(set(row)) < n for row in rows)
