@@ -82,18 +82,18 @@ def decode_t_rows(basis, z: torch.Tensor, weights: torch.Tensor, each=None) -> t
     # shared grid: one basis for the batch, decoded by one GEMM, without expanding the phases
     shared = z.shape[:-1].numel() == 1
     if shared:
-        z = z.reshape(n_z)
+        z = V.reshape_to(z, (n_z,))
     rows = max(1, ROW_CHUNK // max(1, n_z * (d if shared else max(d, k))))  # the largest block of a chunk
     z = z if shared else V.expand_to(z, (*batch, n_z)).reshape(n, n_z)
     first = basis(z if shared else z[:rows])  # [n_z, K] or [rows, n_z, K]
     if V.needs_grad(first):
         return None
-    weights = V.expand_to(weights, (*batch, d, k)).reshape(n, d, k)
+    weights = V.reshape_to(V.expand_to(weights, (*batch, d, k)), (n, d, k))
     if n <= rows:  # one chunk: the plain decode, without the copies
         out = decode_t(first, weights)  # [n, D, n_z], contiguous
         if each is not None:
             each(out, slice(0, n))
-        return out.reshape(*batch, d, n_z)
+        return V.reshape_to(out, (*batch, d, n_z))
     out = torch.empty(n, d, n_z, dtype=weights.dtype, device=weights.device)
     for start in range(0, n, rows):
         chunk = slice(start, start + rows)

@@ -75,6 +75,11 @@ def expand_to(x: torch.Tensor, shape) -> torch.Tensor:
     return x if x.shape == shape else x.expand(shape)
 
 
+def reshape_to(x: torch.Tensor, shape) -> torch.Tensor:
+    """``x.reshape(shape)``, or ``x`` itself where it has that shape already (as :func:`expand_to`)."""
+    return x if x.shape == shape else x.reshape(shape)
+
+
 def broadcast_shapes(*shapes) -> torch.Size:
     """``torch.broadcast_shapes`` for plain shapes, in a tenth of its time: the primitives call it several times
     per conditioning, where torch's version (its reference implementation) was 16 % of a small batch's cost.

@@ -277,11 +277,12 @@ class VMP:
             # without autograd: f decoded and h added a chunk of trajectories at a time, in the cache
             batch = V.broadcast_shapes(self.batch_shape, z.shape[:-1])
             (m, d), n_z, n = knot_y.shape[-2:], z.shape[-1], batch.numel()
-            flat_knot_z = V.expand_to(knot_z, (*batch, m)).reshape(n, m)
-            flat_knot_y = V.expand_to(knot_y, (*batch, m, d)).reshape(n, m, d)
-            flat_z = (
-                z.reshape(n_z) if z.shape[:-1].numel() == 1 else V.expand_to(z, (*batch, n_z)).reshape(n, n_z)
-            )
+            flat_knot_z = V.reshape_to(V.expand_to(knot_z, (*batch, m)), (n, m))
+            flat_knot_y = V.reshape_to(V.expand_to(knot_y, (*batch, m, d)), (n, m, d))
+            if z.shape[:-1].numel() == 1:
+                flat_z = V.reshape_to(z, (n_z,))
+            else:
+                flat_z = V.reshape_to(V.expand_to(z, (*batch, n_z)), (n, n_z))
 
             segments = _segments(flat_knot_z, flat_knot_y)
 
@@ -437,10 +438,13 @@ def _add_h_(segments, z: torch.Tensor, out: torch.Tensor) -> None:
 def _segments(knot_z: torch.Tensor, knot_y: torch.Tensor):
     """The segments of ``h``: their start phases ``z0 [*B, M-1, 1]``, inverse lengths ``inv [*B, M-1, 1]``,
     value steps ``steps [*B, D, M-1]`` and the value at phase 0, ``start [*B, D, 1]``."""
-    z0 = knot_z[..., :-1, None]
-    inv = (knot_z[..., 1:, None] - z0).clamp_min(torch.finfo(knot_z.dtype).tiny ** 0.5).reciprocal()
-    steps = knot_y.diff(dim=-2).transpose(-1, -2)
-    return z0, inv, steps, knot_y[..., 0, :, None]
+    # narrow and select rather than indexing with an ellipsis: the same views at a third of the cost each
+    m = knot_z.shape[-1]
+    knots = knot_z.unsqueeze(-1)  # [*B, M, 1]
+    z0 = knots.narrow(-2, 0, m - 1)
+    inv = (knots.narrow(-2, 1, m - 1) - z0).clamp_min_(torch.finfo(knot_z.dtype).tiny ** 0.5).reciprocal_()
+    steps = (knot_y.narrow(-2, 1, m - 1) - knot_y.narrow(-2, 0, m - 1)).transpose(-1, -2)
+    return z0, inv, steps, knot_y.select(-2, 0).unsqueeze(-1)
 
 
 def _slope(knot_z: torch.Tensor, knot_y: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
