@@ -55,18 +55,21 @@ def add_to_samples(deterministic: torch.Tensor, samples: torch.Tensor) -> torch.
     return deterministic + samples
 
 
-#: at most this many values are read into Python by :func:`few_values`
+#: at most this many values are read into Python by :func:`few_rows`
 FEW_VALUES = 64
 
 
-def few_values(x: torch.Tensor) -> list | None:
-    """``x``'s values as a flat Python list where that is the cheapest way to inspect them: a CPU tensor of at
-    most :data:`FEW_VALUES` entries, outside torch.compile (one ``tolist`` instead of the several dispatched
-    operations of a test by tensors, each of which costs more than its arithmetic at a few via points).
-    None elsewhere: on a GPU the read would be a host sync, under torch.compile a graph break."""
+def few_rows(x: torch.Tensor) -> list[list] | None:
+    """The rows of ``x [*B, n]`` (its last axis) as Python lists, where that is the cheapest way to inspect a
+    few values: a CPU tensor of at most :data:`FEW_VALUES` entries, outside torch.compile (one ``tolist``
+    instead of the several dispatched operations of a test by tensors, each of which costs more than its
+    arithmetic at a few via points). None elsewhere: on a GPU the read would be a host sync, under
+    torch.compile a graph break."""
     if x.device.type != "cpu" or x.numel() > FEW_VALUES or torch.compiler.is_compiling():
         return None
-    return (x if x.dim() == 1 else x.reshape(-1)).tolist()
+    if x.dim() == 2:
+        return x.tolist()
+    return [x.tolist()] if x.dim() == 1 else x.reshape(-1, x.shape[-1]).tolist()
 
 
 def expand_to(x: torch.Tensor, shape) -> torch.Tensor:

@@ -110,9 +110,11 @@ class NormalizedRBF:
             self._centers[key] = c
         return c
 
-    #: at most this many phases (and no gradient) take the short path of :meth:`__call__`; on a whole grid
-    #: its softmax kernel meets the subnormal exponentials the -80 clamp avoids and is slower
-    _FEW = 64
+    #: rows of at most this many phases (via points; no gradient) take the short path of :meth:`__call__`,
+    #: whatever the batch: decided per row, so a row's numbers never depend on how many rows come with it
+    #: (the environment's runs stepped together rely on that). On a whole grid its softmax kernel meets the
+    #: subnormal exponentials the -80 clamp avoids and is slower.
+    _FEW = 8
 
     def _scaled_centers(self, like: torch.Tensor) -> torch.Tensor:
         """The centers times ``1 / sqrt(2 h)``, shape (n_basis,), with ``like``'s dtype and device."""
@@ -139,7 +141,7 @@ class NormalizedRBF:
             # far outside the centers every Gaussian underflows; softmax normalizes in log space instead
             return torch.softmax((z.unsqueeze(-1) - self.centers(z)).square() * (-0.5 / self.width), dim=-1)
         grad = torch.is_grad_enabled() and z.requires_grad
-        if not grad and z.numel() <= self._FEW:
+        if not grad and z.dim() > 0 and z.shape[-1] <= self._FEW:
             # a few phases (via points): four dispatched calls instead of eight, each of which costs more than
             # its arithmetic here. softmin(((c - z) s)^2) with s^2 = 1 / (2 h) is the same normalized Gaussian;
             # it subtracts the row's minimum first, so nothing underflows

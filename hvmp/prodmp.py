@@ -616,8 +616,8 @@ class ProDMP:
         # is at z = 0; on the CPU that check is cheaper than the where's six operations it usually skips (a few
         # via points are read in Python)
         known = z_via.device.type == "cpu" and not torch.compiler.is_compiling()
-        values = V.few_values(z_via) if known else None
-        if not known or (0.0 in values if values is not None else bool((z_via == 0).any())):
+        rows = V.few_rows(z_via) if known else None
+        if not known or (any(0.0 in row for row in rows) if rows is not None else bool((z_via == 0).any())):
             at_start = (z_via == 0).to(y_via.dtype).unsqueeze(-1)  # [*B, n_via, 1]
             count = at_start.sum(-2)  # [*B, 1]
             y0 = torch.where(count > 0, (y_via * at_start).sum(-2) / count.clamp_min(1), self.y0)

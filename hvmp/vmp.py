@@ -353,7 +353,10 @@ class VMP:
         z_via, y_via, cov_via = self.shape.check_via(z_via, y_via, cov_via)
         # via points that share a phase: the newest (the last) wins, in both branches
         n_via = z_via.shape[-1]
-        if n_via > 1 and _may_tie(z_via):
+        rows = V.few_rows(
+            z_via
+        )  # a few via points' phases in Python: ties and the knots' order by comparisons
+        if n_via > 1 and _may_tie(z_via, rows):
             same = z_via[..., :, None] == z_via[..., None, :]  # [*B, V, V]
             newest = torch.where(same, torch.arange(n_via, device=z_via.device), -1).amax(-1)  # [*Bz, V]
             # gathered over the batch all three broadcast to: y_via and cov_via may carry more of it than z_via
@@ -383,7 +386,7 @@ class VMP:
         f_target = torch.where(mask, y_via - h_via, f_mean)
         knot_vals = torch.where(mask, h_via, y_via - f_mean)
         shape = self.shape.condition_on(z_via, f_target, cov_via, terms=terms)
-        knot_z, knot_y = _merge_knots(self.knot_z, self.knot_y, z_via, knot_vals)
+        knot_z, knot_y = _merge_knots(self.knot_z, self.knot_y, z_via, knot_vals, rows)
         return self._unchecked(shape, knot_z, knot_y, self.confidence, inside, d2)
 
     def __repr__(self) -> str:
@@ -474,30 +477,57 @@ def _interp(knot_z: torch.Tensor, knot_y: torch.Tensor, z: torch.Tensor) -> torc
     return _interp_t(knot_z, knot_y, z).transpose(-1, -2)
 
 
-def _may_tie(z: torch.Tensor, is_sorted: bool = False) -> bool:
+def _may_tie(z: torch.Tensor, rows: list[list] | None = None, is_sorted: bool = False) -> bool:
     """Whether two phases in a row of ``z [*B, n]`` may be equal: False only where it is known that none are.
 
     All phases distinct is the common case and needs no newest-wins gather. On the CPU the check is cheaper
-    than the gather: a few phases are compared in Python (:func:`hvmp._validation.few_values`), more by
-    tensor operations. On a GPU (and under torch.compile) the check would be a host sync (a graph break),
+    than the gather: a few phases are compared in Python (``rows``, :func:`hvmp._validation.few_rows`), more
+    by tensor operations. On a GPU (and under torch.compile) the check would be a host sync (a graph break),
     so there the gather always runs. ``is_sorted``: each row is ascending, so equal phases are neighbours.
     """
     if z.device.type != "cpu" or torch.compiler.is_compiling():
         return True
-    n = z.shape[-1]
-    values = V.few_values(z)
-    if values is not None:
-        rows = [values[i : i + n] for i in range(0, len(values), n)]
+    rows = V.few_rows(z) if rows is None else rows
+    if rows is not None:
         if is_sorted:
             return any(a == b for row in rows for a, b in itertools.pairwise(row))
-        return any(len(set(row)) < n for row in rows)
+        return any(len(set(row)) < len(row) for row in rows)
     if is_sorted:
         return bool((z[..., 1:] == z[..., :-1]).any())
     same = z[..., :, None] == z[..., None, :]
     return int(same.sum()) > same.shape[:-1].numel()
 
 
-def _merge_knots(knot_z, knot_y, z_via, y_via):
+#: permutations of ``[knots, vias]`` into phase order, by (n_knots, n_via, segment, device) (:func:`_known_order`)
+_ORDERS: dict[tuple, torch.Tensor] = {}
+
+
+def _known_order(knot_z: torch.Tensor, rows: list[list] | None) -> torch.Tensor | None:
+    """The permutation that sorts ``[knots, vias]`` where it is known without sorting, else None: unbatched
+    knots and every row of via phases (``rows``) ascending, distinct and strictly inside one and the same
+    segment of ``h`` (the environment's case: two via points ahead on the prior's one segment). Then the
+    order is ``[knots up to the segment, vias, the rest]``, one index_select instead of a sort and a gather."""
+    if not rows or knot_z.dim() != 1:  # None, or an empty batch
+        return None
+    knots = knot_z.tolist()
+    first = rows[0][0]
+    j = next((i for i in range(len(knots) - 1) if knots[i] < first < knots[i + 1]), None)
+    if j is None:
+        return None
+    low, high = knots[j], knots[j + 1]
+    for row in rows:
+        if not (low < row[0] and row[-1] < high and all(a < b for a, b in itertools.pairwise(row))):
+            return None
+    m, v = len(knots), len(rows[0])
+    key = (m, v, j, knot_z.device)
+    order = _ORDERS.get(key)
+    if order is None:
+        order = [*range(j + 1), *range(m, m + v), *range(j + 1, m)]
+        order = _ORDERS[key] = torch.tensor(order, device=knot_z.device)
+    return order
+
+
+def _merge_knots(knot_z, knot_y, z_via, y_via, rows=None):
     """Insert via knots into ``h``'s knots; at equal phases the newest knot wins.
 
     Knots that share a phase (a via point at 0 or 1 and the start or goal, two via points at one phase, chained
@@ -514,6 +544,9 @@ def _merge_knots(knot_z, knot_y, z_via, y_via):
     # so the newest knot of every group of equal phases comes last in it
     all_z = torch.cat([ex(knot_z, 1), ex(z_via, 1)], dim=-1)
     all_y = torch.cat([ex(knot_y, 2), ex(y_via, 2)], dim=-2)
+    order = _known_order(knot_z, rows)
+    if order is not None:  # sorted without a sort, and without ties
+        return all_z.index_select(-1, order), all_y.index_select(-2, order)
     all_z, order = torch.sort(all_z, dim=-1, stable=True)
     all_y = torch.take_along_dim(all_y, order.unsqueeze(-1), -2)
     if not _may_tie(all_z, is_sorted=True):  # no group of equal phases: every knot is its own newest

@@ -72,17 +72,27 @@ def test_few_phases_take_the_short_path_to_the_same_basis(dtype, tol, n_basis, m
     z = torch.cat(
         [torch.tensor([0.0, 1.0, 1e-12, 0.5]), torch.rand(40, generator=torch.Generator().manual_seed(2))]
     )
-    z = z.to(dtype).reshape(4, 11)
-    assert z.numel() <= NormalizedRBF._FEW
+    z = z.to(dtype).reshape(11, 4)
+    assert z.shape[-1] <= NormalizedRBF._FEW
     short = basis(z)
     monkeypatch.setattr(NormalizedRBF, "_FEW", -1)
     long = basis(z)
-    assert short.shape == (4, 11, n_basis) and short.dtype == dtype
+    assert short.shape == (11, 4, n_basis) and short.dtype == dtype
     torch.testing.assert_close(short, long, atol=tol, rtol=0)
     reference = reference_basis(z.reshape(-1).double(), basis.centers(z).double(), basis.width).reshape(
         short.shape
     )
     torch.testing.assert_close(short.double(), reference, atol=tol, rtol=0)
+
+
+@pytest.mark.parametrize("n_phases", [2, 200], ids=["via points", "grid"])
+def test_a_rows_activations_do_not_depend_on_the_rows_beside_it(n_phases):
+    """Bit for bit, whatever the batch: the environment's runs stepped as one rely on it."""
+    z = torch.rand(100, n_phases, generator=torch.Generator().manual_seed(3))
+    basis = NormalizedRBF(20)
+    with torch.no_grad():
+        assert torch.equal(basis(z[:2]), basis(z)[:2])
+        assert torch.equal(basis(z[0]), basis(z)[0])
 
 
 def test_gradcheck_wrt_phase():
