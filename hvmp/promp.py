@@ -306,10 +306,10 @@ class ProMP:
 
     @property
     def batch_shape(self) -> torch.Size:
-        shapes = [self.mean_w.shape[:-2], self.prior_cov_w.shape[:-2]]
-        if self._downdate is not None:
-            shapes.append(self._downdate.shape[:-2])
-        return V.broadcast_shapes(*shapes)
+        mean, cov, pending = self.mean_w.shape[:-2], self._prior_cov_w.shape[:-2], self._downdate
+        if pending is None:
+            return V.broadcast_shapes(mean, cov)
+        return V.broadcast_shapes(mean, cov, pending.shape[:-2])
 
     @property
     def dtype(self) -> torch.dtype:
@@ -523,7 +523,7 @@ class ProMP:
         z = V.as_tensor(z, name, like=self.mean_w)
         if z.dim() == 0:
             raise ValueError(f"{name} must have shape [*B, n_z] (or [n_z]), got a scalar; use z.reshape(1)")
-        if z.dim() > 1:
+        if z.dim() > 1 and z.shape[:-1].numel() != 1:  # leading ones ([1, n_z]) broadcast with any batch
             batch = (self if owner is None else owner).batch_shape
             try:
                 V.broadcast_shapes(z.shape[:-1], batch)
