@@ -106,7 +106,7 @@ def decode_t_rows(basis, z: torch.Tensor, weights: torch.Tensor, each=None) -> t
 
 def decode(phi: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
     """phi [*Bz, n_z, K], weights [*B, D, K] -> [*B', n_z, D] (a transposed view of :func:`decode_t`)."""
-    if weights.dim() == 2:  # shared weights (a prior at via points): matmul folds phases and batch into one GEMM
+    if weights.dim() == 2:  # shared weights (a prior at via points): matmul folds the batch into one GEMM
         return torch.matmul(phi, weights.mT)
     return decode_t(phi, weights).transpose(-1, -2)
 

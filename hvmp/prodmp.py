@@ -549,7 +549,10 @@ class ProDMP:
         weights = torch.cat(
             [V.expand_to(mean_w, (*batch, *mean_w.shape[-2:])), initial], -1
         )  # [*B, D, K + 3]
-        if z.dim() > 1 and not needs_grad(z, weights):  # a grid per trajectory: its basis by chunks
+        # a grid per trajectory: its basis by chunks; but one grid with leading ones that the batch absorbs
+        # ([1, n_z], the environment's layout at one trajectory) is decoded like a shared one
+        single = z.shape[:-1].numel() == 1 and z.dim() <= weights.dim() - 1
+        if z.dim() > 1 and not single and not needs_grad(z, weights):
             out = decode_t_rows(self.basis.with_initial, z, weights)
             if out is not None:
                 return out.transpose(-1, -2)
@@ -636,14 +639,15 @@ class ProDMP:
         else:  # the shape the where gives: the via points' batch and the initial state's
             batch = V.broadcast_shapes(z_via.shape[:-1], y_via.shape[:-2], self.y0.shape[:-1])
             y0 = V.expand_to(self.y0, (*batch, self.n_dof))
-        # the basis and the initial-state functions at the via points in one evaluation, in the solve dtype:
-        # they share an exponential, and the initial-state term is one matmul (some twenty dispatched calls
-        # fewer than evaluating them apart, each of which costs more than its arithmetic at a few via points)
+        # a few via points: the basis and the initial-state functions in one evaluation, in the solve dtype
+        # (they share an exponential; some twenty dispatched calls fewer than evaluating them apart, each of
+        # which costs more than its arithmetic there); the initial-state term is one matmul either way
         wide = self.shape.solve_dtype
         wide_z = z_via.to(wide)
-        phi, fns = self.basis.with_initial(wide_z).split(
-            [self.basis.n_basis, 2], -1
-        )  # [*B, V, K + 1], [*B, V, 2]
+        if wide_z.numel() <= self.basis._SMALL:  # [*B, V, K + 1], [*B, V, 2]
+            phi, fns = self.basis.with_initial(wide_z).split([self.basis.n_basis, 2], -1)
+        else:  # thousands of via points: the conditioning's batch-last path evaluates the basis its own way
+            phi, fns = None, self.basis.initial(wide_z)
         pair = (y0, self.dy0)
         if y0.shape != self.dy0.shape:
             shape = V.broadcast_shapes(y0.shape, self.dy0.shape)

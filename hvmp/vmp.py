@@ -523,7 +523,8 @@ def _known_order(knot_z: torch.Tensor, rows: list[list] | None) -> torch.Tensor 
     order = _ORDERS.get(key)
     if order is None:
         order = [*range(j + 1), *range(m, m + v), *range(j + 1, m)]
-        order = _ORDERS[key] = torch.tensor(order, device=knot_z.device)
+        with torch.inference_mode(False):  # a cached inference tensor could not be saved for backward later
+            order = _ORDERS[key] = torch.tensor(order, device=knot_z.device)
     return order
 
 

@@ -355,6 +355,20 @@ def test_the_newest_via_point_wins_in_a_batch_with_and_without_ties(vmp, batch):
         torch.testing.assert_close(cond[i].mean(Z), one.mean(Z), atol=1e-10, rtol=0)
 
 
+def test_conditioning_first_met_under_inference_mode_still_backpropagates(vmp, monkeypatch):
+    """What a conditioning caches for later calls (the knots' merge order) is made outside inference mode: a
+    first call under ``torch.inference_mode()`` (an evaluation) must not break a later one with autograd."""
+    import hvmp.vmp
+
+    monkeypatch.setattr(hvmp.vmp, "_ORDERS", {})
+    z_via = torch.tensor([[0.3, 0.6]], dtype=F64)
+    with torch.inference_mode():
+        vmp.condition(z_via, vmp.mean(z_via))
+    y_via = vmp.mean(z_via).requires_grad_()
+    vmp.condition(z_via, y_via).mean(Z).sum().backward()
+    assert y_via.grad is not None and bool(torch.isfinite(y_via.grad).all())
+
+
 @pytest.mark.parametrize("layout", ["shared", "per trajectory"])
 def test_mean_without_autograd_equals_the_autograd_path(vmp, layout):
     """Without autograd ``f`` is decoded and ``h`` added in place a chunk of trajectories at a time; over
