@@ -286,7 +286,8 @@ class Gain:
         if ut is not None and mean_w.dim() == 2 and ut.dim() == 3 and c.shape[:-2] == ut.shape[:-2]:
             # a shared prior mean and one batch dimension: one baddbmm ([B, 1, V*D] @ [B, V*D, D*K] plus the
             # mean) instead of six dispatched calls; c [B, V*D, 1] is laid out as [B, 1, V*D] already
-            out = torch.baddbmm(mean_w.view(1, ut.shape[-1]), c.view(c.shape[0], 1, c.shape[-2]), ut)
+            # reshape, not view: a transposed or expanded prior mean is valid too (no copy when contiguous)
+            out = torch.baddbmm(mean_w.reshape(1, ut.shape[-1]), c.view(c.shape[0], 1, c.shape[-2]), ut)
             return out.view(c.shape[0], *mean_w.shape)
         return mean_w + self.delta_mean(c)
 

@@ -88,7 +88,8 @@ class NormalizedRBF:
         if not width > 0 or not math.isfinite(width):
             raise ValueError(f"width must be positive, got {width!r}")
         self.width = float(width)
-        # The fast paths clamp exponents at -80 (below). Inside [0, 1] the nearest center is at most half a
+        # The long no-grad and the autograd paths clamp exponents at -80 (below; the short path normalizes by
+        # softmin, which needs no clamp). Inside [0, 1] the nearest center is at most half a
         # spacing away; where even its exponent could pass -40 (a width under spacing^2 / 320, ~1000x narrower
         # than the default), the clamp would change the basis, so such a basis normalizes by softmax instead.
         self._narrow = (0.5 * spacing) ** 2 / (2.0 * self.width) > 40.0 and n_basis > 1
@@ -110,11 +111,13 @@ class NormalizedRBF:
             self._centers[key] = c
         return c
 
-    #: rows of at most this many phases (via points; no gradient) take the short path of :meth:`__call__`,
-    #: whatever the batch: decided per row, so a row's numbers never depend on how many rows come with it
-    #: (the environment's runs stepped together rely on that). On a whole grid its softmax kernel meets the
-    #: subnormal exponentials the -80 clamp avoids and is slower.
+    #: rows of at most ``_FEW`` phases (via points; no gradient), ``_FEW_TOTAL`` phases in all, take the short
+    #: path of :meth:`__call__`. Decided by the row length first, so that a via point's numbers do not depend
+    #: on the rows beside it wherever the conditioning is dense (up to 256 trajectories x 4 via points; the
+    #: environment's runs stepped together rely on it). Softmax's per-row kernel is slower than the long path's
+    #: for long rows (a whole grid) and for many short ones (3-7x at 4,096 rows of 8), hence both bounds.
     _FEW = 8
+    _FEW_TOTAL = 1024
 
     def _scaled_centers(self, like: torch.Tensor) -> torch.Tensor:
         """The centers times ``1 / sqrt(2 h)``, shape (n_basis,), with ``like``'s dtype and device."""
@@ -141,10 +144,11 @@ class NormalizedRBF:
             # far outside the centers every Gaussian underflows; softmax normalizes in log space instead
             return torch.softmax((z.unsqueeze(-1) - self.centers(z)).square() * (-0.5 / self.width), dim=-1)
         grad = torch.is_grad_enabled() and z.requires_grad
-        if not grad and z.dim() > 0 and z.shape[-1] <= self._FEW:
+        if not grad and z.dim() > 0 and z.shape[-1] <= self._FEW and z.numel() <= self._FEW_TOTAL:
             # a few phases (via points): four dispatched calls instead of eight, each of which costs more than
             # its arithmetic here. softmin(((c - z) s)^2) with s^2 = 1 / (2 h) is the same normalized Gaussian;
-            # it subtracts the row's minimum first, so nothing underflows
+            # it subtracts the row's minimum first, so the nearest center counts exp(0) = 1 and the
+            # normalizer cannot underflow (far centers still may, to zero, as in the long path)
             scaled = self._scaled_centers(z)
             return torch.nn.functional.softmin(
                 torch.add(scaled, z.unsqueeze(-1), alpha=-self._scale).square_(), dim=-1

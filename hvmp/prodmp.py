@@ -549,10 +549,11 @@ class ProDMP:
         weights = torch.cat(
             [V.expand_to(mean_w, (*batch, *mean_w.shape[-2:])), initial], -1
         )  # [*B, D, K + 3]
-        # a grid per trajectory: its basis by chunks; but one grid with leading ones that the batch absorbs
-        # ([1, n_z], the environment's layout at one trajectory) is decoded like a shared one
-        single = z.shape[:-1].numel() == 1 and z.dim() <= weights.dim() - 1
-        if z.dim() > 1 and not single and not needs_grad(z, weights):
+        if 1 < z.dim() <= weights.dim() - 1 and z.shape[:-1].numel() == 1:
+            # one grid with leading ones that the batch absorbs ([1, n_z], the environment's layout at one
+            # trajectory): the shared grid's single GEMM gives the same values and shape
+            z = z.reshape(z.shape[-1])
+        if z.dim() > 1 and not needs_grad(z, weights):  # a grid per trajectory: its basis by chunks
             out = decode_t_rows(self.basis.with_initial, z, weights)
             if out is not None:
                 return out.transpose(-1, -2)
@@ -646,7 +647,7 @@ class ProDMP:
         wide_z = z_via.to(wide)
         if wide_z.numel() <= self.basis._SMALL:  # [*B, V, K + 1], [*B, V, 2]
             phi, fns = self.basis.with_initial(wide_z).split([self.basis.n_basis, 2], -1)
-        else:  # thousands of via points: the conditioning's batch-last path evaluates the basis its own way
+        else:  # thousands: the basis alone, as via_terms wants it (its batch-last path evaluates its own)
             phi, fns = None, self.basis.initial(wide_z)
         pair = (y0, self.dy0)
         if y0.shape != self.dy0.shape:
@@ -654,9 +655,8 @@ class ProDMP:
             pair = (V.expand_to(y0, shape), V.expand_to(self.dy0, shape))
         initial = torch.stack(pair, -2).to(wide)  # [*B, 2, D]
         y_via = y_via.to(wide, memory_format=torch.contiguous_format)
-        if (
-            y_via.dim() == 3 and y_via.shape[0] == fns.shape[0] == initial.shape[0]
-        ):  # one bmm, the residual in it
+        three = y_via.dim() == fns.dim() == initial.dim() == 3  # a batch of initial states may add dimensions
+        if three and y_via.shape[0] == fns.shape[0] == initial.shape[0]:  # one bmm, the residual in it
             target = torch.baddbmm(y_via, fns, initial, alpha=-1.0)
         else:
             target = y_via - fns @ initial  # [*B', V, D], in the solve dtype

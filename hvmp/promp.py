@@ -787,7 +787,8 @@ class ProMP:
         with the cross-covariance ``U = Sigma_w H^T`` (``H`` is the observation matrix of eq. 2.9).
         In the solve dtype: :data:`SOLVE_DTYPE`, or the primitive's own where that is wider (or on MPS)
         (:attr:`solve_dtype`). ``phi``: the basis at ``z_via`` in that dtype, ``[*B, n_via, K]``, where the
-        caller evaluated it already (ProDMP does, beside its initial-state functions)."""
+        caller evaluated it already (ProDMP does, beside its initial-state functions); the batch-last path for
+        a shared low-rank prior (:class:`~hvmp._conditioning.FastGain`) lays out its own and ignores it."""
         wide = self._wide()
         if wide is not self:
             return wide.via_terms(z_via if z_via.dtype == wide.dtype else z_via.to(wide.dtype), phi)

@@ -353,9 +353,8 @@ class VMP:
         z_via, y_via, cov_via = self.shape.check_via(z_via, y_via, cov_via)
         # via points that share a phase: the newest (the last) wins, in both branches
         n_via = z_via.shape[-1]
-        rows = V.few_rows(
-            z_via
-        )  # a few via points' phases in Python: ties and the knots' order by comparisons
+        # a few via points' phases in Python: ties and the knots' order found by comparisons
+        rows = V.few_rows(z_via)
         if n_via > 1 and _may_tie(z_via, rows):
             same = z_via[..., :, None] == z_via[..., None, :]  # [*B, V, V]
             newest = torch.where(same, torch.arange(n_via, device=z_via.device), -1).amax(-1)  # [*Bz, V]

@@ -95,6 +95,17 @@ def test_a_rows_activations_do_not_depend_on_the_rows_beside_it(n_phases):
         assert torch.equal(basis(z[0]), basis(z)[0])
 
 
+def test_many_short_rows_take_the_long_path():
+    """Past ``_FEW_TOTAL`` phases in all, short rows take the long path (softmax's per-row kernel is slower
+    there); the two agree to rounding."""
+    z = torch.rand(4096, 8, generator=torch.Generator().manual_seed(1), dtype=F64)
+    assert z.numel() > NormalizedRBF._FEW_TOTAL
+    basis = NormalizedRBF(20)
+    with torch.no_grad():
+        torch.testing.assert_close(basis(z)[:2], basis(z[:2]), atol=1e-15, rtol=0)
+        assert torch.equal(basis(z)[:2], basis(z[:2].repeat(512, 1))[:2])
+
+
 def test_gradcheck_wrt_phase():
     z = torch.tensor([0.03, 0.31, 0.5, 0.77, 0.99], dtype=F64, requires_grad=True)
     assert torch.autograd.gradcheck(NormalizedRBF(7), (z,))

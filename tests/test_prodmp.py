@@ -181,6 +181,35 @@ def test_a_batch_of_initial_velocities_conditions_row_by_row(prodmp):
         torch.testing.assert_close(cond.mean(Z)[i], one.mean(Z), atol=1e-10, rtol=0)
 
 
+def test_initial_states_batched_beyond_the_via_points_condition_row_by_row():
+    """A ProDMP batched [2, 2] in its weights and initial state, conditioned on via points batched [2]: the
+    initial-state term has more batch dimensions than the via points (no single bmm), and each row equals
+    its own conditioning."""
+    model = random_prodmp(seed=6, batch=(2, 2))
+    z_via = torch.tensor([[0.3, 0.6], [0.2, 0.7]], dtype=F64)
+    y_via = torch.randn(2, 2, 2, dtype=F64, generator=torch.Generator().manual_seed(1))
+    cond = model.condition(z_via, y_via)
+    assert cond.batch_shape == (2, 2)
+    torch.testing.assert_close(cond.mean(z_via), y_via.expand(2, 2, 2, 2), atol=1e-6, rtol=0)
+    one = ProDMP(
+        ProMP(BASIS, model.shape.mean_w[1, 0], model.shape.prior_cov_w), model.y0[1, 0], model.dy0[1, 0]
+    )
+    torch.testing.assert_close(
+        cond.mean(Z)[1, 0], one.condition(z_via[0], y_via[0]).mean(Z), atol=1e-10, rtol=0
+    )
+
+
+@pytest.mark.parametrize("n_z", [5, 200])
+def test_a_grid_with_leading_ones_decodes_as_the_shared_grid(n_z):
+    """``[1, n_z]`` (the environment's layout at one trajectory) gives the shared grid's numbers bit for bit,
+    for a batch of weights too."""
+    model = random_prodmp(seed=2, batch=(4,)).to(dtype=torch.float32)
+    grid = torch.linspace(0.0, 1.0, n_z)
+    with torch.no_grad():
+        assert torch.equal(model.mean(grid[None]), model.mean(grid))
+        assert torch.equal(model[:1].mean(grid[None]), model[:1].mean(grid))
+
+
 def test_a_via_point_at_the_start_sets_the_initial_position(prodmp):
     """Every basis function is zero at z = 0, so a via point there (the environment's particle at the start of
     an episode) becomes the initial position; the other via points are still hit from there. Batched: only

@@ -633,3 +633,20 @@ def test_fast_paths_fall_back_for_a_trainable_basis_and_handle_empty_grids(demos
         for z, shape in (((3, 0), (3, 0, 2)), ((0,), (0, 2))):
             with torch.no_grad():
                 assert model.mean(torch.rand(*z, dtype=torch.float64)).shape == shape
+
+
+@pytest.mark.parametrize("layout", ["transposed", "expanded"])
+def test_a_non_contiguous_prior_mean_conditions(layout):
+    """A prior mean that is a transposed or expanded view conditions as its contiguous copy does."""
+    g = torch.Generator().manual_seed(0)
+    a = torch.randn(12, 12, dtype=torch.float64, generator=g)
+    cov = a @ a.T / 12 + torch.eye(12, dtype=torch.float64)
+    if layout == "transposed":
+        mean_w = torch.randn(6, 2, dtype=torch.float64, generator=g).T
+    else:
+        mean_w = torch.randn(1, 6, dtype=torch.float64, generator=g).expand(2, 6)
+    z = torch.tensor([[0.3, 0.6]] * 3, dtype=torch.float64)
+    y = torch.randn(3, 2, 2, dtype=torch.float64, generator=g)
+    view = hvmp.ProMP(hvmp.NormalizedRBF(6), mean_w, cov).condition(z, y)
+    copy = hvmp.ProMP(hvmp.NormalizedRBF(6), mean_w.contiguous(), cov).condition(z, y)
+    torch.testing.assert_close(view.mean_w, copy.mean_w, atol=1e-14, rtol=0)
