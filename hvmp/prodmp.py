@@ -29,6 +29,11 @@ from hvmp.similarity import mahalanobis
 __all__ = ["ProDMP", "ProDMPBasis"]
 
 
+#: the float32 just below float32's eps: ``threshold(u, it, 0)`` zeroes exactly the float32 ``u < eps`` (one call
+#: where a mask and a fill take two)
+_BELOW_EPS32 = torch.finfo(torch.float32).eps * (1.0 - 2.0**-24)
+
+
 def _flush_subnormal(x: torch.Tensor) -> torch.Tensor:
     """``x`` with subnormal entries set to zero. Near z = 0 the basis is a difference of nearly equal terms and
     ``exp(-k z)`` underflows near z = 1, which leaves float32 subnormals in it, and a GEMM that meets them runs
@@ -246,7 +251,6 @@ class ProDMPBasis:
             return out if z.dim() == 1 else out.reshape(*z.shape, k + 1 + 2 * initial)
         out = torch.empty(flat.numel(), k + 1 + 2 * initial, dtype=z.dtype, device=z.device)
         buffer = torch.empty(min(self._CHUNK, flat.numel()), 3 * k, dtype=z.dtype, device=z.device)
-        eps = torch.finfo(z.dtype).eps
         for start in range(0, flat.numel(), self._CHUNK):
             u = flat[start : start + self._CHUNK].clamp(0.0, 1.0).mul_(self.n_grid - 1)
             cell = u.floor().clamp_max_(self.n_grid - 2)
@@ -255,7 +259,7 @@ class ProDMPBasis:
             # (0 or >= tiny / eps) is never subnormal
             u = u.sub_(cell)
             if z.dtype == torch.float32:
-                u.masked_fill_(u < eps, 0.0)
+                torch.nn.functional.threshold_(u, _BELOW_EPS32, 0.0)  # u < eps -> 0, in one call
             u = u.unsqueeze_(-1)
             c = buffer[: u.shape[0]]
             torch.index_select(cells, 0, cell.long(), out=c)
@@ -281,7 +285,7 @@ class ProDMPBasis:
         cell = u.long().clamp_max_(self.n_grid - 2)
         u = u.sub_(cell)
         if flat.dtype == torch.float32:  # as in _call_no_grad: no subnormal products with the table
-            u.masked_fill_(u < torch.finfo(flat.dtype).eps, 0.0)
+            torch.nn.functional.threshold_(u, _BELOW_EPS32, 0.0)
         c0, c1, c2 = cells.index_select(0, cell).view(-1, 3, k).unbind(1)  # [n, K] each
         u = u.unsqueeze_(-1)
         forcing = torch.addcmul(c0, u, torch.addcmul(c1, u, c2))

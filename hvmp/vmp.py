@@ -293,7 +293,8 @@ class VMP:
                     _add_h_(segments, flat_z, out)
 
             weights = V.expand_to(mean_w, (*batch, *mean_w.shape[-2:]))
-            out = decode_t_rows(self.shape.basis, z, weights, each=add_h)
+            # the flattened shared grid: decode_t_rows would reshape a [1, n_z] grid once more
+            out = decode_t_rows(self.shape.basis, flat_z if flat_z.dim() == 1 else z, weights, each=add_h)
             if out is not None:  # None: the basis needs gradients
                 return out.transpose(-1, -2)
         f = decode_t(self.shape.basis(z), mean_w)  # [*B, D, n_z]
