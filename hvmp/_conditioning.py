@@ -111,10 +111,18 @@ def decode(phi: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
     return decode_t(phi, weights).transpose(-1, -2)
 
 
+#: the floor of the mean diagonal of ``S`` that :func:`jitter` scales (an all-zero S still gets a jitter)
+JITTER_FLOOR = 1e-12
+
+
+def jitter_rel(dtype: torch.dtype) -> float:
+    """The jitter relative to the mean diagonal of ``S`` in ``dtype``."""
+    return 1e-12 if dtype == torch.float64 else 1e-6
+
+
 def jitter(s: torch.Tensor, diag_mean: torch.Tensor) -> torch.Tensor:
     """Relative diagonal jitter: keeps exact (cov_via = 0) and coincident via points solvable."""
-    rel = 1e-12 if s.dtype == torch.float64 else 1e-6
-    return rel * diag_mean.clamp_min(1e-12)
+    return jitter_rel(s.dtype) * diag_mean.clamp_min(JITTER_FLOOR)
 
 
 def via_noise(s: torch.Tensor, cov_via, n_via: int, d: int) -> torch.Tensor:
@@ -134,10 +142,9 @@ def regularized(s: torch.Tensor, cov_via, n_via: int, d: int) -> torch.Tensor:
         out = s.clone()
         diag = out.diagonal(dim1=-2, dim2=-1)
         # the mean as a sum, its 1 / n folded into add_'s alpha: a reduction's dtype checks cost more than its
-        # few numbers (the sum clamped at n * 1e-12, as jitter() clamps the mean at 1e-12)
+        # few numbers (the sum clamped at n times the floor jitter() clamps the mean at)
         n = diag.shape[-1]
-        rel = 1e-12 if s.dtype == torch.float64 else 1e-6
-        diag.add_(diag.sum(-1, keepdim=True).clamp_min_(n * 1e-12), alpha=rel / n)
+        diag.add_(diag.sum(-1, keepdim=True).clamp_min_(n * JITTER_FLOOR), alpha=jitter_rel(s.dtype) / n)
         return out
     return s + via_noise(s, cov_via, n_via, d)
 
