@@ -192,10 +192,17 @@ def _check_continuation(cfg: DictConfig, state: dict, path: Path) -> None:
             f"{' ...' if len(differ) > 6 else ''}. A run continues as what it is; start a new one in another "
             "directory. Nothing was changed."
         )
-    if state["frames"] > cfg.collector.total_frames:
+    _check_budget(cfg.collector.total_frames, state["frames"], path)
+
+
+def _check_budget(total_frames: int, frames: int, where: Path) -> None:
+    """ValueError unless a budget of ``total_frames`` reaches the checkpoint at env step ``frames``
+    (``where``: the run directory or its checkpoint): the command line checks before config.yaml is
+    rewritten (:func:`_resume_config`), the Python API when it loads the checkpoint."""
+    if frames > total_frames:
         raise ValueError(
-            f"collector.total_frames ({cfg.collector.total_frames}) must be >= {state['frames']}: {path} is "
-            "checkpointed at that env step, and a resumed run continues from there. Nothing was changed."
+            f"collector.total_frames ({total_frames}) must be >= {frames}: {where} is checkpointed at env step "
+            f"{frames}, and a resumed run continues from there. Nothing was changed."
         )
 
 
@@ -804,12 +811,8 @@ def _resume_config(cfg: DictConfig, run_dir: Path, overrides: list[str] | None =
             )
         saved = merged
     path = run_dir / ckpt.CHECKPOINT
-    if path.exists() and (frames := ckpt.checkpoint_frames(path)) > saved.collector.total_frames:
-        # refused before the saved config.yaml is rewritten with a budget the run never had
-        raise ValueError(
-            f"collector.total_frames ({saved.collector.total_frames}) must be >= {frames}: {run_dir} is "
-            f"checkpointed at env step {frames}, and a resumed run continues from there. Nothing was changed."
-        )
+    if path.exists():  # refused before the saved config.yaml is rewritten with a budget the run never had
+        _check_budget(saved.collector.total_frames, ckpt.checkpoint_frames(path), run_dir)
     saved.resume = str(run_dir)
     return saved
 
